@@ -1,0 +1,3 @@
+//! The simulated table + IMU: same bytes as the hardware, known truth.
+
+pub mod kinematics;

@@ -1,0 +1,1 @@
+//! The three-axis table controller: protocol codec, typed commands/replies, client.

@@ -1,0 +1,1 @@
+//! Shared helpers for the station's end-to-end tests.
