@@ -1,1 +1,11 @@
-//! The three-axis table controller: protocol codec, typed commands/replies, client.
+//! The three-axis table controller (`shared/spec/table-protocol.md`): the line codec
+//! with typed commands and replies ([`codec`]) and a client task with a cloneable
+//! handle ([`client`]).
+
+pub mod client;
+pub mod codec;
+
+pub use client::{
+    AxisSnapshot, ClientConfig, Identity, TableError, TableHandle, TableSnapshot, spawn, spawn_with,
+};
+pub use codec::{Axis, AxisSel, Command, ErrorCode, Mode, Reply, Status};

@@ -1,0 +1,727 @@
+//! The table client: one task owns the line (`Framed<T, ClientCodec>`), callers hold a
+//! cloneable [`TableHandle`] that sends each command with a oneshot for its reply.
+//!
+//! - Every request has a reply timeout ([`ClientConfig::reply_timeout`]).
+//! - A disconnect (EOF, EIO of a closed pty, any read/write error) ends the task: every
+//!   pending and later call returns [`TableError::Disconnected`] at once.
+//! - After any `!`/`#` reply the task drains the `ERR?` FIFO (until `%0,NO ERROR`, at most
+//!   10 entries) and logs what it held.
+//! - Waits ([`TableHandle::move_to`], [`TableHandle::spin`], ...) poll `STAT?` and have a
+//!   wall-clock timeout; on a timeout or a latched fault they issue `STOP ALL` (`ABORT` if
+//!   that fails) before returning the typed error.
+//! - Every `POS?`/`VEL?`/`STAT?`/`MODE?`/`*IDN?` answer updates a [`TableSnapshot`]
+//!   (`watch`), read cheaply with [`TableHandle::snapshot`].
+//!
+//! The protocol has no request ids: a reply that arrives after its request timed out is
+//! discarded (with a warning) if it arrives before the next command is sent.
+
+use std::fmt;
+use std::sync::Arc;
+use std::time::Duration;
+
+use futures::{SinkExt, StreamExt};
+use tokio::io::{AsyncRead, AsyncWrite};
+use tokio::sync::{mpsc, oneshot, watch};
+use tokio::task::JoinHandle;
+use tokio::time::Instant;
+use tokio_util::codec::Framed;
+
+use super::codec::{Axis, AxisSel, ClientCodec, Command, ErrorCode, MAX_LINE, Mode, Reply, Status};
+
+/// What a table operation can fail with.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum TableError {
+    /// `!<code>,<text>`: the controller refused the command; nothing changed.
+    #[error("table rejected the command: !{code},{text}")]
+    Rejected { code: u16, text: String },
+    /// `#<code>,<text>` or a fault bit seen while waiting: a latched fault or interlock.
+    #[error("table fault: #{code},{text}")]
+    Fault { code: u16, text: String },
+    /// No reply, or the awaited state was not reached, within `after`.
+    #[error("table timeout: {what} not done within {after:?}")]
+    Timeout { what: String, after: Duration },
+    /// The line is gone (EOF, EIO, write error) or the client task has ended.
+    #[error("table disconnected")]
+    Disconnected,
+    /// The controller answered something the protocol does not allow.
+    #[error("table protocol error: {0}")]
+    Protocol(String),
+    /// The caller's arguments cannot be sent (not finite, line too long).
+    #[error("invalid table command: {0}")]
+    InvalidArgument(String),
+}
+
+/// Client settings.
+#[derive(Debug, Clone)]
+pub struct ClientConfig {
+    /// How long to wait for each reply line.
+    pub reply_timeout: Duration,
+    /// `STAT?` polling period of the waits.
+    pub poll_period: Duration,
+    /// Requests queued to the client task.
+    pub queue: usize,
+}
+
+impl Default for ClientConfig {
+    fn default() -> Self {
+        Self {
+            reply_timeout: Duration::from_secs(2),
+            poll_period: Duration::from_millis(20),
+            queue: 32,
+        }
+    }
+}
+
+/// `*IDN?` answer: `<maker>,<model>,<serial>,<firmware>`.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Identity {
+    pub maker: String,
+    pub model: String,
+    pub serial: String,
+    pub firmware: String,
+}
+
+impl fmt::Display for Identity {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{},{},{},{}",
+            self.maker, self.model, self.serial, self.firmware
+        )
+    }
+}
+
+impl Identity {
+    pub fn parse(data: &str) -> Result<Identity, TableError> {
+        let parts: Vec<&str> = data.split(',').collect();
+        match parts[..] {
+            [maker, model, serial, firmware] => Ok(Identity {
+                maker: maker.into(),
+                model: model.into(),
+                serial: serial.into(),
+                firmware: firmware.into(),
+            }),
+            _ => Err(TableError::Protocol(format!(
+                "*IDN? answer {data:?} is not <maker>,<model>,<serial>,<firmware>"
+            ))),
+        }
+    }
+}
+
+/// The last values the client saw for one axis (`None` until first read).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct AxisSnapshot {
+    pub angle_deg: Option<f64>,
+    pub rate_dps: Option<f64>,
+    pub status: Option<Status>,
+    pub mode: Option<Mode>,
+}
+
+/// The client's view of the table, updated from every answer it reads.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TableSnapshot {
+    pub connected: bool,
+    pub identity: Option<Identity>,
+    /// Axes 1, 2, 3.
+    pub axes: [AxisSnapshot; 3],
+    /// The last `!`/`#` reply or fault seen, as text.
+    pub last_error: Option<String>,
+}
+
+impl Default for TableSnapshot {
+    fn default() -> Self {
+        Self {
+            connected: true,
+            identity: None,
+            axes: Default::default(),
+            last_error: None,
+        }
+    }
+}
+
+struct Request {
+    cmd: Command,
+    reply: oneshot::Sender<Result<Reply, TableError>>,
+}
+
+/// Cloneable handle to the client task.
+#[derive(Clone)]
+pub struct TableHandle {
+    tx: mpsc::Sender<Request>,
+    cfg: Arc<ClientConfig>,
+    snapshot: Arc<watch::Sender<TableSnapshot>>,
+}
+
+impl fmt::Debug for TableHandle {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("TableHandle")
+            .field("cfg", &self.cfg)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Starts the client task on `io` with default settings.
+pub fn spawn<T>(io: T) -> (TableHandle, JoinHandle<()>)
+where
+    T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
+    spawn_with(io, ClientConfig::default())
+}
+
+/// Starts the client task on `io`. The task ends when the line disconnects or every
+/// handle is dropped.
+pub fn spawn_with<T>(io: T, cfg: ClientConfig) -> (TableHandle, JoinHandle<()>)
+where
+    T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
+    let (tx, rx) = mpsc::channel(cfg.queue.max(1));
+    let snap_tx = Arc::new(watch::Sender::new(TableSnapshot::default()));
+    let cfg = Arc::new(cfg);
+    let task = ClientTask {
+        framed: Framed::new(io, ClientCodec::new()),
+        cfg: cfg.clone(),
+        snapshot: snap_tx.clone(),
+    };
+    let join = tokio::spawn(task.run(rx));
+    (
+        TableHandle {
+            tx,
+            cfg,
+            snapshot: snap_tx,
+        },
+        join,
+    )
+}
+
+/// The line is dead.
+struct Gone;
+
+struct ClientTask<T> {
+    framed: Framed<T, ClientCodec>,
+    cfg: Arc<ClientConfig>,
+    snapshot: Arc<watch::Sender<TableSnapshot>>,
+}
+
+impl<T> ClientTask<T>
+where
+    T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
+    async fn run(mut self, mut rx: mpsc::Receiver<Request>) {
+        loop {
+            tokio::select! {
+                req = rx.recv() => {
+                    let Some(req) = req else {
+                        tracing::debug!("table client: all handles dropped");
+                        return;
+                    };
+                    let result = self.exchange(req.cmd).await;
+                    let gone = matches!(result, Err(TableError::Disconnected));
+                    let failed = matches!(result, Ok(Reply::Rejected { .. } | Reply::Fault { .. }));
+                    if let Ok(reply) = &result {
+                        self.observe(&req.cmd, reply);
+                    }
+                    let _ = req.reply.send(result);
+                    if gone || (failed && self.drain_errors().await.is_err()) {
+                        break;
+                    }
+                }
+                item = self.framed.next() => match item {
+                    Some(Ok(line)) => {
+                        tracing::warn!(?line, "table client: discarding unsolicited or late reply");
+                    }
+                    Some(Err(e)) => {
+                        tracing::warn!(error = %e, "table line read error: disconnected");
+                        break;
+                    }
+                    None => {
+                        tracing::warn!("table line closed (EOF): disconnected");
+                        break;
+                    }
+                },
+            }
+        }
+        self.snapshot.send_modify(|s| s.connected = false);
+        rx.close();
+        while let Ok(req) = rx.try_recv() {
+            let _ = req.reply.send(Err(TableError::Disconnected));
+        }
+    }
+
+    /// Sends one command and reads its reply.
+    async fn exchange(&mut self, cmd: Command) -> Result<Reply, TableError> {
+        let t = self.cfg.reply_timeout;
+        match tokio::time::timeout(t, self.framed.send(cmd)).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => {
+                tracing::warn!(error = %e, %cmd, "table line write error: disconnected");
+                return Err(TableError::Disconnected);
+            }
+            Err(_) => {
+                return Err(TableError::Timeout {
+                    what: format!("sending {cmd}"),
+                    after: t,
+                });
+            }
+        }
+        match tokio::time::timeout(t, self.framed.next()).await {
+            Ok(Some(Ok(Ok(reply)))) => {
+                tracing::trace!(%cmd, %reply, "table");
+                Ok(reply)
+            }
+            Ok(Some(Ok(Err(e)))) => Err(TableError::Protocol(format!("reply to {cmd}: {e}"))),
+            Ok(Some(Err(e))) => {
+                tracing::warn!(error = %e, %cmd, "table line read error: disconnected");
+                Err(TableError::Disconnected)
+            }
+            Ok(None) => {
+                tracing::warn!(%cmd, "table line closed (EOF): disconnected");
+                Err(TableError::Disconnected)
+            }
+            Err(_) => {
+                tracing::warn!(%cmd, ?t, "table: no reply");
+                Err(TableError::Timeout {
+                    what: format!("reply to {cmd}"),
+                    after: t,
+                })
+            }
+        }
+    }
+
+    /// Pops the `ERR?` FIFO until empty (at most 10 entries) and logs it.
+    async fn drain_errors(&mut self) -> Result<(), Gone> {
+        for _ in 0..10 {
+            match self.exchange(Command::QueryError).await {
+                Ok(Reply::Ok(d)) if d.starts_with("0,") || d == "0" => return Ok(()),
+                Ok(Reply::Ok(d)) => tracing::warn!(entry = %d, "table error FIFO"),
+                Ok(other) => {
+                    tracing::warn!(reply = %other, "table: ERR? itself failed");
+                    return Ok(());
+                }
+                Err(TableError::Disconnected) => return Err(Gone),
+                Err(e) => {
+                    tracing::warn!(error = %e, "table: ERR? drain stopped");
+                    return Ok(());
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn observe(&self, cmd: &Command, reply: &Reply) {
+        let data = match reply {
+            Reply::Ok(d) => d,
+            other => {
+                let text = other.to_string();
+                self.snapshot
+                    .send_modify(|s| s.last_error = Some(format!("{cmd}: {text}")));
+                return;
+            }
+        };
+        self.snapshot.send_modify(|s| match cmd {
+            Command::Identify => s.identity = Identity::parse(data).ok(),
+            Command::QueryPosition(a) => s.axes[a.index()].angle_deg = data.parse().ok(),
+            Command::QueryVelocity(a) => s.axes[a.index()].rate_dps = data.parse().ok(),
+            Command::QueryStatus(a) => s.axes[a.index()].status = Status::parse(data),
+            Command::QueryMode(a) => {
+                s.axes[a.index()].mode = match data.as_str() {
+                    "POS" => Some(Mode::Pos),
+                    "RATE" => Some(Mode::Rate),
+                    _ => None,
+                }
+            }
+            Command::SetMode(a, m) => s.axes[a.index()].mode = Some(*m),
+            Command::Clear => s.last_error = None,
+            _ => {}
+        });
+    }
+}
+
+fn check_finite(what: &str, v: f64) -> Result<(), TableError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(TableError::InvalidArgument(format!(
+            "{what} {v} is not a finite number"
+        )))
+    }
+}
+
+fn parse_number(cmd: &Command, data: &str) -> Result<f64, TableError> {
+    data.trim()
+        .parse::<f64>()
+        .ok()
+        .filter(|v| v.is_finite())
+        .ok_or_else(|| TableError::Protocol(format!("answer {data:?} to {cmd} is not a number")))
+}
+
+impl TableHandle {
+    pub fn config(&self) -> &ClientConfig {
+        &self.cfg
+    }
+
+    /// The last state the client saw (cheap; no traffic).
+    pub fn snapshot(&self) -> TableSnapshot {
+        self.snapshot.borrow().clone()
+    }
+
+    /// A `watch` of the snapshot, changed on every answer read.
+    pub fn subscribe(&self) -> watch::Receiver<TableSnapshot> {
+        self.snapshot.subscribe()
+    }
+
+    /// False once the line has disconnected (or the task ended).
+    pub fn is_connected(&self) -> bool {
+        self.snapshot.borrow().connected && !self.tx.is_closed()
+    }
+
+    /// Sends one command and returns its reply line as it came (`!`/`#` included).
+    pub async fn request(&self, cmd: Command) -> Result<Reply, TableError> {
+        let len = cmd.to_string().len();
+        if len > MAX_LINE {
+            return Err(TableError::InvalidArgument(format!(
+                "{cmd:?} makes a {len}-character line, limit {MAX_LINE}"
+            )));
+        }
+        let (tx, rx) = oneshot::channel();
+        self.tx
+            .send(Request { cmd, reply: tx })
+            .await
+            .map_err(|_| TableError::Disconnected)?;
+        rx.await.unwrap_or(Err(TableError::Disconnected))
+    }
+
+    /// Sends one command; `%data` gives `data`, `!`/`#` become typed errors.
+    pub async fn command(&self, cmd: Command) -> Result<String, TableError> {
+        match self.request(cmd).await? {
+            Reply::Ok(d) => Ok(d),
+            Reply::Rejected { code, text } => Err(TableError::Rejected { code, text }),
+            Reply::Fault { code, text } => Err(TableError::Fault { code, text }),
+        }
+    }
+
+    /// Sends a command line given as text (parsed first, so only protocol commands go).
+    pub async fn raw(&self, line: &str) -> Result<Reply, TableError> {
+        let cmd = Command::parse(line.trim())
+            .map_err(|e| TableError::InvalidArgument(format!("{line:?}: {e}")))?;
+        self.request(cmd).await
+    }
+
+    async fn expect_empty(&self, cmd: Command) -> Result<(), TableError> {
+        self.command(cmd).await.map(|_| ())
+    }
+
+    /// `*IDN?`.
+    pub async fn identify(&self) -> Result<Identity, TableError> {
+        Identity::parse(&self.command(Command::Identify).await?)
+    }
+
+    /// `ENABLE` (servo on).
+    pub async fn enable(&self, sel: impl Into<AxisSel>) -> Result<(), TableError> {
+        self.expect_empty(Command::Enable(sel.into())).await
+    }
+
+    /// `DISABLE` (servo off).
+    pub async fn disable(&self, sel: impl Into<AxisSel>) -> Result<(), TableError> {
+        self.expect_empty(Command::Disable(sel.into())).await
+    }
+
+    /// `MODE <ax> POS|RATE`.
+    pub async fn set_mode(&self, axis: Axis, mode: Mode) -> Result<(), TableError> {
+        self.expect_empty(Command::SetMode(axis, mode)).await
+    }
+
+    /// `MODE? <ax>`.
+    pub async fn mode(&self, axis: Axis) -> Result<Mode, TableError> {
+        let cmd = Command::QueryMode(axis);
+        match self.command(cmd).await?.as_str() {
+            "POS" => Ok(Mode::Pos),
+            "RATE" => Ok(Mode::Rate),
+            other => Err(TableError::Protocol(format!(
+                "answer {other:?} to {cmd} is not POS or RATE"
+            ))),
+        }
+    }
+
+    /// `POS? <ax>`, degrees.
+    pub async fn position(&self, axis: Axis) -> Result<f64, TableError> {
+        let cmd = Command::QueryPosition(axis);
+        parse_number(&cmd, &self.command(cmd).await?)
+    }
+
+    /// `VEL? <ax>`, deg/s.
+    pub async fn rate(&self, axis: Axis) -> Result<f64, TableError> {
+        let cmd = Command::QueryVelocity(axis);
+        parse_number(&cmd, &self.command(cmd).await?)
+    }
+
+    /// `STAT? <ax>`.
+    pub async fn status(&self, axis: Axis) -> Result<Status, TableError> {
+        let cmd = Command::QueryStatus(axis);
+        let data = self.command(cmd).await?;
+        Status::parse(&data)
+            .ok_or_else(|| TableError::Protocol(format!("answer {data:?} to {cmd} is not 0x<hex>")))
+    }
+
+    /// `STOP` (controlled deceleration, then hold). Does not wait.
+    pub async fn stop(&self, sel: impl Into<AxisSel>) -> Result<(), TableError> {
+        self.expect_empty(Command::Stop(sel.into())).await
+    }
+
+    /// `ABORT` (immediate stop of every axis).
+    pub async fn abort(&self) -> Result<(), TableError> {
+        self.expect_empty(Command::Abort).await
+    }
+
+    /// `CLR` (clears latched faults and the error FIFO).
+    pub async fn clear(&self) -> Result<(), TableError> {
+        self.expect_empty(Command::Clear).await
+    }
+
+    /// Reads position, rate and status of every axis (refreshes the snapshot).
+    pub async fn refresh(&self) -> Result<TableSnapshot, TableError> {
+        for a in Axis::ALL {
+            self.position(a).await?;
+            self.rate(a).await?;
+            self.status(a).await?;
+        }
+        Ok(self.snapshot())
+    }
+
+    /// Pops the whole `ERR?` FIFO (at most 10 entries), oldest first.
+    pub async fn errors(&self) -> Result<Vec<String>, TableError> {
+        let mut out = Vec::new();
+        for _ in 0..10 {
+            let d = self.command(Command::QueryError).await?;
+            if d.starts_with("0,") || d == "0" {
+                break;
+            }
+            out.push(d);
+        }
+        Ok(out)
+    }
+
+    /// `STOP ALL`, or `ABORT` if that fails. Used before returning a wait's error.
+    pub async fn safe_stop(&self) {
+        match self.stop(AxisSel::All).await {
+            Ok(()) => tracing::info!("table: STOP ALL after a failed wait"),
+            Err(TableError::Disconnected) => {}
+            Err(e) => {
+                tracing::warn!(error = %e, "table: STOP ALL failed, sending ABORT");
+                if let Err(e) = self.abort().await {
+                    tracing::error!(error = %e, "table: ABORT failed too; the table may still move");
+                }
+            }
+        }
+    }
+
+    /// Stops the table, then returns `err` (for a motion command's own failure).
+    async fn fail<V>(&self, err: TableError) -> Result<V, TableError> {
+        if !matches!(
+            err,
+            TableError::Rejected { .. } | TableError::Disconnected | TableError::InvalidArgument(_)
+        ) {
+            self.safe_stop().await;
+        }
+        Err(err)
+    }
+
+    /// The fault behind a fault bit: the first `#` entry of the error FIFO.
+    async fn fault_from_fifo(&self, st: Status) -> TableError {
+        let entries = self.errors().await.unwrap_or_default();
+        for e in &entries {
+            tracing::warn!(entry = %e, "table error FIFO");
+        }
+        let fault = entries.iter().find_map(|e| {
+            let (code, text) = e.split_once(',')?;
+            let code: u16 = code.parse().ok()?;
+            (code >= 20).then(|| (code, text.to_string()))
+        });
+        let (code, text) = fault.unwrap_or_else(|| {
+            if st.interlock_open() {
+                (
+                    ErrorCode::InterlockOpen.code(),
+                    ErrorCode::InterlockOpen.text().into(),
+                )
+            } else if st.limit() {
+                (ErrorCode::Limit.code(), ErrorCode::Limit.text().into())
+            } else {
+                (0, format!("FAULT BIT SET, STAT {st}"))
+            }
+        });
+        TableError::Fault { code, text }
+    }
+
+    /// Polls `STAT? <axis>` until `done(status)`, `also` read each round too (for the
+    /// snapshot). Stops the table on a fault bit, an error, or at `deadline`.
+    async fn wait_until(
+        &self,
+        axis: Axis,
+        what: &str,
+        started: Instant,
+        deadline: Instant,
+        also: Option<Command>,
+        done: impl Fn(Status) -> bool,
+    ) -> Result<(), TableError> {
+        loop {
+            let st = match tokio::time::timeout_at(deadline, self.status(axis)).await {
+                Ok(Ok(st)) => st,
+                Ok(Err(e)) => return self.fail(e).await,
+                Err(_) => break,
+            };
+            if st.fault() || st.interlock_open() {
+                self.safe_stop().await;
+                let err = self.fault_from_fifo(st).await;
+                self.snapshot_error(&err);
+                return Err(err);
+            }
+            if done(st) {
+                return Ok(());
+            }
+            if let Some(cmd) = also {
+                let _ = self.request(cmd).await;
+            }
+            if Instant::now() + self.cfg.poll_period >= deadline {
+                break;
+            }
+            tokio::time::sleep(self.cfg.poll_period).await;
+        }
+        let err = TableError::Timeout {
+            what: format!("{what} (axis {axis})"),
+            after: started.elapsed(),
+        };
+        self.snapshot_error(&err);
+        self.fail(err).await
+    }
+
+    fn snapshot_error(&self, err: &TableError) {
+        tracing::warn!(error = %err, "table wait failed");
+        let text = err.to_string();
+        self.snapshot.send_modify(|s| s.last_error = Some(text));
+    }
+
+    /// `MOVEABS <axis> <deg> [<vel>]`, then waits until the controller reports in
+    /// position. Needs the axis in position mode and enabled.
+    pub async fn move_to(
+        &self,
+        axis: Axis,
+        deg: f64,
+        vel_dps: Option<f64>,
+        timeout: Duration,
+    ) -> Result<(), TableError> {
+        check_finite("position", deg)?;
+        if let Some(v) = vel_dps {
+            check_finite("velocity", v)?;
+        }
+        let started = Instant::now();
+        let deadline = started + timeout;
+        if let Err(e) = self.command(Command::MoveAbs { axis, deg, vel_dps }).await {
+            return self.fail(e).await;
+        }
+        // Give the controller one poll period to leave the old in-position state.
+        tokio::time::sleep(self.cfg.poll_period).await;
+        self.wait_until(
+            axis,
+            "move to position",
+            started,
+            deadline,
+            Some(Command::QueryPosition(axis)),
+            |s| s.in_position() && !s.moving(),
+        )
+        .await
+    }
+
+    /// `RATE <axis> <dps> [<acc>]`, then waits until the controller reports at rate.
+    /// Needs the axis in rate mode and enabled.
+    pub async fn spin(
+        &self,
+        axis: Axis,
+        dps: f64,
+        acc_dps2: Option<f64>,
+        timeout: Duration,
+    ) -> Result<(), TableError> {
+        check_finite("rate", dps)?;
+        if let Some(a) = acc_dps2 {
+            check_finite("acceleration", a)?;
+        }
+        let started = Instant::now();
+        let deadline = started + timeout;
+        if let Err(e) = self
+            .command(Command::Rate {
+                axis,
+                dps,
+                acc_dps2,
+            })
+            .await
+        {
+            return self.fail(e).await;
+        }
+        tokio::time::sleep(self.cfg.poll_period).await;
+        self.wait_until(
+            axis,
+            "spin up to rate",
+            started,
+            deadline,
+            Some(Command::QueryVelocity(axis)),
+            |s| s.at_rate() && !s.moving(),
+        )
+        .await
+    }
+
+    /// `HOME`, then waits until every selected axis is homed and in position.
+    pub async fn home(&self, sel: impl Into<AxisSel>, timeout: Duration) -> Result<(), TableError> {
+        let sel = sel.into();
+        let started = Instant::now();
+        let deadline = started + timeout;
+        if let Err(e) = self.command(Command::Home(sel)).await {
+            return self.fail(e).await;
+        }
+        tokio::time::sleep(self.cfg.poll_period).await;
+        for axis in sel.axes() {
+            self.wait_until(
+                axis,
+                "home",
+                started,
+                deadline,
+                Some(Command::QueryPosition(axis)),
+                |s| s.homed() && s.in_position() && !s.moving(),
+            )
+            .await?;
+        }
+        Ok(())
+    }
+
+    /// `STOP`, then waits until every selected axis has stopped moving and reads
+    /// (almost) zero rate.
+    pub async fn stop_and_wait(
+        &self,
+        sel: impl Into<AxisSel>,
+        timeout: Duration,
+    ) -> Result<(), TableError> {
+        let sel = sel.into();
+        let started = Instant::now();
+        let deadline = started + timeout;
+        if let Err(e) = self.stop(sel).await {
+            return self.fail(e).await;
+        }
+        for axis in sel.axes() {
+            loop {
+                self.wait_until(axis, "stop", started, deadline, None, |s| !s.moving())
+                    .await?;
+                match self.rate(axis).await {
+                    Ok(r) if r.abs() < 1e-3 => break,
+                    Ok(_) => {}
+                    Err(e) => return self.fail(e).await,
+                }
+                if Instant::now() >= deadline {
+                    let err = TableError::Timeout {
+                        what: format!("stop (axis {axis})"),
+                        after: started.elapsed(),
+                    };
+                    return self.fail(err).await;
+                }
+                tokio::time::sleep(self.cfg.poll_period).await;
+            }
+        }
+        Ok(())
+    }
+}
