@@ -1,0 +1,666 @@
+//! Solve: per accelerometer, weighted least squares over positions of
+//! (W_k, ρ0) = Â_k − Â0_k with W_k = (ω_k, se)·ω_k − |ω_k|²·se, its GUM budget, residuals
+//! and χ², the tilt, per-revolution estimates, static fits and relative arms.
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::accumulate::{RotationStats, StaticStats};
+use crate::geometry::{GeometryError, TableGeometry, spin_axis_p, w_vector};
+use crate::plan::{ImuLayout, Plan, PlanError};
+use crate::predict::{NoiseModel, drift_functional};
+use crate::static_fit::{
+    HarmonicFit, HarmonicObservation, SensitiveAxis, TiltEstimate, estimate_sensitive_vector,
+    estimate_tilt, fit_harmonic, harmonic_coeff_var,
+};
+use crate::stats::{coverage_factor, welch_satterthwaite};
+use crate::uncertainty::{Design, TermEffects, TypeBContext, TypeBInputs, type_b_terms};
+
+/// Finished statistics of one plan position, in plan order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PositionData {
+    /// One window per static azimuth, in azimuth order α_n = n·360°/azimuths.
+    pub statics: Vec<StaticStats>,
+    pub rotation: RotationStats,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SolveInput {
+    pub plan: Plan,
+    pub imu: ImuLayout,
+    #[serde(default)]
+    pub geometry: TableGeometry,
+    #[serde(default)]
+    pub noise: NoiseModel,
+    #[serde(default)]
+    pub type_b: TypeBInputs,
+    pub positions: Vec<PositionData>,
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SolveError {
+    #[error(transparent)]
+    Invalid(#[from] PlanError),
+    #[error(transparent)]
+    Geometry(#[from] GeometryError),
+    #[error("{what}: expected {expected}, got {got}")]
+    Mismatch {
+        what: String,
+        expected: String,
+        got: String,
+    },
+    #[error("accelerometer {0} observes no direction of its lever arm")]
+    Blind(usize),
+}
+
+fn mismatch(what: impl Into<String>, expected: impl ToString, got: impl ToString) -> SolveError {
+    SolveError::Mismatch {
+        what: what.into(),
+        expected: expected.to_string(),
+        got: got.to_string(),
+    }
+}
+
+/// One accelerometer's result (contract field names).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AccelerometerResult {
+    pub index: usize,
+    pub axis: [f64; 3],
+    /// ρ = ρ0 + ПО, relative to П, mm.
+    pub rho_mm: [f64; 3],
+    /// ρ0, relative to O, mm (minimum-norm in blind directions).
+    pub rho0_mm: [f64; 3],
+    /// Combined standard uncertainty; null for an unobservable component.
+    pub std_mm: [Option<f64>; 3],
+    pub expanded_mm: [Option<f64>; 3],
+    /// Largest t-factor over the observable components (95.45 %, → 2 for large ν_eff).
+    pub coverage_factor: f64,
+    /// Combined covariance of ρ0 (= of ρ), mm²; zero in blind directions.
+    pub covariance_mm2: [[f64; 3]; 3],
+    pub observable: [bool; 3],
+    /// Welch–Satterthwaite ν_eff per component; null when infinite or unobservable.
+    pub dof_eff: [Option<f64>; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BudgetTerm {
+    pub name: String,
+    /// "A" or "B".
+    #[serde(rename = "type")]
+    pub kind: String,
+    pub std_mm: [f64; 3],
+    /// Degrees of freedom (null = infinite).
+    pub dof: Option<f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AccelerometerBudget {
+    pub index: usize,
+    pub terms: Vec<BudgetTerm>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResidualEntry {
+    pub index: usize,
+    /// Â − Â0, m/s².
+    pub delta_mps2: f64,
+    /// (W, ρ0) of the solution, m/s².
+    pub fitted_mps2: f64,
+    pub residual_mps2: f64,
+    /// Standard uncertainty of Â − Â0 (Type A + drift), m/s².
+    pub std_mps2: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PositionResidual {
+    /// 1-based position.
+    pub position: usize,
+    pub gamma_deg: f64,
+    pub beta_deg: f64,
+    pub accelerometers: Vec<ResidualEntry>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Chi2Entry {
+    pub index: usize,
+    pub chi2: f64,
+    pub dof: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Chi2 {
+    pub value: f64,
+    pub dof: usize,
+    pub accelerometers: Vec<Chi2Entry>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RevolutionEstimate {
+    /// 1-based revolution.
+    pub revolution: usize,
+    /// Per accelerometer: Â_rev − Â0, m/s².
+    pub delta_mps2: Vec<f64>,
+    /// Per accelerometer: (ρ0, W/|W|) from this revolution alone, mm (null when |W| = 0).
+    pub projection_mm: Vec<Option<f64>>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PositionRevolutions {
+    pub position: usize,
+    /// Per accelerometer: W/|W| (the direction each projection measures).
+    pub directions: Vec<Option<[f64; 3]>>,
+    /// Per accelerometer: sample standard deviation of the projections, mm.
+    pub scatter_mm: Vec<Option<f64>>,
+    pub lost_samples: u64,
+    pub revolutions: Vec<RevolutionEstimate>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PositionStaticFit {
+    pub position: usize,
+    pub lost_samples: u64,
+    pub accelerometers: Vec<HarmonicFit>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RelativeArm {
+    /// 1-based accelerometers: delta = ρ_to − ρ_from.
+    pub from: usize,
+    pub to: usize,
+    pub delta_mm: [f64; 3],
+    pub std_mm: [Option<f64>; 3],
+}
+
+/// The answer: the contract's `accelerometers` plus everything a metrologist checks.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Calibration {
+    pub accelerometers: Vec<AccelerometerResult>,
+    pub budget: Vec<AccelerometerBudget>,
+    pub residuals: Vec<PositionResidual>,
+    pub chi2: Chi2,
+    pub tilt: Option<TiltEstimate>,
+    pub per_revolution: Vec<PositionRevolutions>,
+    pub static_fit: Vec<PositionStaticFit>,
+    pub relative_arms: Vec<RelativeArm>,
+    pub sensitive_axes: Vec<SensitiveAxis>,
+}
+
+/// Per-accelerometer intermediate for relative arms.
+struct Solved {
+    observable: [bool; 3],
+    rho0: Vector3<f64>,
+    random_var: Vector3<f64>,
+    terms: Vec<TermEffects>,
+}
+
+fn check_input(inp: &SolveInput) -> Result<(), SolveError> {
+    inp.plan.validate()?;
+    inp.imu.validate()?;
+    inp.geometry.validate()?;
+    inp.noise.validate()?;
+    inp.type_b.validate()?;
+    let plan = &inp.plan;
+    if inp.positions.len() != plan.positions.len() {
+        return Err(mismatch(
+            "positions",
+            plan.positions.len(),
+            inp.positions.len(),
+        ));
+    }
+    for (k, p) in inp.positions.iter().enumerate() {
+        if p.statics.len() != plan.azimuths as usize {
+            return Err(mismatch(
+                format!("positions[{k}].statics"),
+                plan.azimuths,
+                p.statics.len(),
+            ));
+        }
+        let r = &p.rotation;
+        if (r.rate_dps.abs() - plan.rate_dps).abs() > 1e-9 * plan.rate_dps {
+            return Err(mismatch(
+                format!("positions[{k}].rotation.rate_dps"),
+                plan.rate_dps,
+                r.rate_dps,
+            ));
+        }
+        if r.revolutions.is_empty() {
+            return Err(mismatch(
+                format!("positions[{k}].rotation.revolutions"),
+                plan.revolutions,
+                0,
+            ));
+        }
+        for (n, s) in p.statics.iter().enumerate() {
+            if s.count == 0 || s.rate_hz != r.rate_hz {
+                return Err(mismatch(
+                    format!("positions[{k}].statics[{n}].rate_hz"),
+                    r.rate_hz,
+                    s.rate_hz,
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Solves a finished run.
+pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
+    check_input(inp)?;
+    let plan = &inp.plan;
+    let k_n = plan.positions.len();
+    let n_acc = inp.imu.accelerometers.len();
+    let omega = plan.rate_dps.to_radians();
+    let angles: Vec<(f64, f64)> = plan
+        .positions
+        .iter()
+        .map(|p| (p.beta_deg.to_radians(), p.gamma_deg.to_radians()))
+        .collect();
+    let spin: Vec<Vector3<f64>> = angles.iter().map(|&(b, g)| spin_axis_p(b, g)).collect();
+    let az_rad: Vec<f64> = (0..plan.azimuths)
+        .map(|n| plan.azimuth_deg(n).to_radians())
+        .collect();
+    let q2 = inp.noise.q_mps2_rts().powi(2);
+
+    // Static fits per position and accelerometer.
+    let fits: Vec<Vec<HarmonicFit>> = inp
+        .positions
+        .iter()
+        .map(|p| {
+            (0..n_acc)
+                .map(|i| {
+                    let means: Vec<f64> = p.statics.iter().map(|s| s.mean_mps2[i]).collect();
+                    let vars: Vec<f64> = p
+                        .statics
+                        .iter()
+                        .map(|s| s.var_mps2[i] / s.count as f64)
+                        .collect();
+                    fit_harmonic(i + 1, &az_rad, &means, &vars)
+                })
+                .collect()
+        })
+        .collect();
+
+    // Timeline per position: bias drift between the static and rotation windows.
+    let drift: Vec<f64> = inp
+        .positions
+        .iter()
+        .map(|p| {
+            let fs = p.rotation.rate_hz;
+            let st: Vec<(f64, f64)> = p
+                .statics
+                .iter()
+                .map(|s| (s.first_index as f64 / fs, (s.last_index + 1) as f64 / fs))
+                .collect();
+            let t0 = p.rotation.start_index as f64 / fs;
+            q2 * drift_functional(&st, (t0, t0 + p.rotation.duration_s()))
+        })
+        .collect();
+
+    let mut results = Vec::new();
+    let mut budgets = Vec::new();
+    let mut solved = Vec::new();
+    let mut sensitive_axes = Vec::new();
+    let mut residual_entries: Vec<Vec<ResidualEntry>> = vec![Vec::new(); k_n];
+    let mut chi2_entries = Vec::new();
+    let mut rev_directions: Vec<Vec<Option<[f64; 3]>>> = vec![Vec::new(); k_n];
+    let mut tilt_obs = Vec::new();
+
+    for i in 0..n_acc {
+        let e = inp.imu.axis(i);
+        // Â0_k and its Type A variance (static scatter about the harmonic).
+        let c: Vec<f64> = (0..k_n).map(|k| fits[k][i].constant_mps2).collect();
+        let var_c: Vec<f64> = (0..k_n)
+            .map(|k| fits[k][i].constant_std_mps2.powi(2))
+            .collect();
+        let nu_c: Vec<f64> = (0..k_n).map(|k| fits[k][i].dof).collect();
+        // Effective sensitive vector from the static gravity directions.
+        let span_s = {
+            let f = |p: &PositionData| p.statics[0].first_index as f64 / p.rotation.rate_hz;
+            let t0 = inp.positions.iter().map(f).fold(f64::INFINITY, f64::min);
+            let t1 = inp
+                .positions
+                .iter()
+                .map(f)
+                .fold(f64::NEG_INFINITY, f64::max);
+            t1 - t0
+        };
+        let se_vars: Vec<f64> = var_c.iter().map(|v| v + q2 * span_s + 1e-30).collect();
+        let est = estimate_sensitive_vector(&spin, &c, &se_vars);
+        let (se, se_cov, bias) = match est {
+            Some((se, b, cov)) => (se, Some(cov), Some(b)),
+            None => (e, None, None),
+        };
+        sensitive_axes.push(SensitiveAxis {
+            index: i + 1,
+            estimated: est.is_some(),
+            vector: se.into(),
+            scale_error_ppm: (se.norm() - 1.0) * 1e6,
+            misalignment_mrad: se.normalize().dot(&e).clamp(-1.0, 1.0).acos() * 1e3,
+            bias_mps2: bias,
+        });
+
+        // Â_k and its Type A variance (per-revolution scatter).
+        let mut a_mean = Vec::with_capacity(k_n);
+        let mut var_a = Vec::with_capacity(k_n);
+        let mut nu_a = Vec::with_capacity(k_n);
+        let mut model_var = Vec::with_capacity(k_n);
+        let sigma2 = inp.noise.sample_std_mps2().powi(2);
+        for (k, p) in inp.positions.iter().enumerate() {
+            let revs = &p.rotation.revolutions;
+            let w: f64 = revs.iter().map(|r| r.weight).sum();
+            let m = revs.iter().map(|r| r.weight * r.mean_mps2[i]).sum::<f64>() / w;
+            let r_n = revs.len() as f64;
+            let (v, nu) = if revs.len() >= 2 {
+                let s2 = revs
+                    .iter()
+                    .map(|r| (r.mean_mps2[i] - m).powi(2))
+                    .sum::<f64>()
+                    / (r_n - 1.0);
+                let w2: f64 = revs.iter().map(|r| r.weight * r.weight).sum();
+                (s2 * w2 / (w * w), r_n - 1.0)
+            } else {
+                (
+                    revs[0].var_mps2[i] / revs[0].weight,
+                    (revs[0].weight - 1.0).max(1.0),
+                )
+            };
+            a_mean.push(m);
+            var_a.push(v);
+            nu_a.push(nu);
+            let n_static: f64 = p.statics.iter().map(|s| 1.0 / s.count as f64).sum::<f64>()
+                / (plan.azimuths as f64).powi(2);
+            model_var.push(sigma2 * (n_static + 1.0 / w) + drift[k]);
+        }
+        let d: Vec<f64> = (0..k_n).map(|k| a_mean[k] - c[k]).collect();
+        let ws: Vec<Vector3<f64>> = spin.iter().map(|s| w_vector(&(s * omega), &se)).collect();
+        let vs: Vec<f64> = model_var
+            .iter()
+            .map(|v| if *v > 0.0 { *v } else { 1.0 })
+            .collect();
+        let design = Design::new(ws, vs);
+        if design.rank == 0 {
+            return Err(SolveError::Blind(i + 1));
+        }
+        let rho0 = design.solve(&d);
+        let observable = design.observable();
+        let residuals: Vec<f64> = (0..k_n).map(|k| d[k] - design.ws[k].dot(&rho0)).collect();
+        let var_d: Vec<f64> = (0..k_n).map(|k| var_c[k] + var_a[k] + drift[k]).collect();
+        let chi2: f64 = (0..k_n)
+            .map(|k| residuals[k].powi(2) / var_d[k].max(1e-300))
+            .sum();
+        chi2_entries.push(Chi2Entry {
+            index: i + 1,
+            chi2,
+            dof: k_n.saturating_sub(design.rank),
+        });
+        for k in 0..k_n {
+            residual_entries[k].push(ResidualEntry {
+                index: i + 1,
+                delta_mps2: d[k],
+                fitted_mps2: design.ws[k].dot(&rho0),
+                residual_mps2: residuals[k],
+                std_mps2: var_d[k].sqrt(),
+            });
+            let wn = design.ws[k].norm();
+            rev_directions[k].push((wn > 1e-9 * omega * omega).then(|| (design.ws[k] / wn).into()));
+            tilt_obs.push(HarmonicObservation {
+                beta: angles[k].0,
+                gamma: angles[k].1,
+                se,
+                a: fits[k][i].cos_mps2,
+                b: fits[k][i].sin_mps2,
+                var: harmonic_coeff_var(&fits[k][i]),
+            });
+        }
+
+        // Type B.
+        let harmonic: Vec<f64> = (0..k_n).map(|k| fits[k][i].amplitude_mps2).collect();
+        let gating: Vec<f64> = inp
+            .positions
+            .iter()
+            .map(|p| {
+                let r = &p.rotation;
+                let window = r.samples_per_revolution * r.revolutions.len() as f64;
+                (inp.type_b.gating_samples + r.lost as f64) / window
+                    + (inp.type_b.rate_ppm + inp.type_b.imu_clock_ppm) * 1e-6
+            })
+            .collect();
+        let terms = type_b_terms(
+            &design,
+            &TypeBContext {
+                type_b: &inp.type_b,
+                angles: &angles,
+                omega_radps: omega,
+                se,
+                se_cov,
+                rho0,
+                residuals: &residuals,
+                harmonic_mps2: &harmonic,
+                gating_fraction: &gating,
+            },
+        );
+
+        // Type A and drift propagated through the fixed coefficients c_k.
+        let coeffs: Vec<Vector3<f64>> = (0..k_n).map(|k| design.coeff(k)).collect();
+        let prop = |v: &[f64]| -> Vector3<f64> {
+            (0..k_n)
+                .map(|k| coeffs[k].component_mul(&coeffs[k]) * v[k])
+                .sum()
+        };
+        let va_static = prop(&var_c);
+        let va_rot = prop(&var_a);
+        let v_drift = prop(&drift);
+        let mut cov = Matrix3::zeros();
+        for k in 0..k_n {
+            cov += coeffs[k] * coeffs[k].transpose() * (var_c[k] + var_a[k] + drift[k]);
+        }
+        for t in &terms {
+            for eff in &t.effects {
+                cov += eff * eff.transpose();
+            }
+        }
+        let ws_dof = |j: usize| -> f64 {
+            let mut parts = Vec::new();
+            for k in 0..k_n {
+                let c2 = coeffs[k][j].powi(2);
+                parts.push((c2 * var_c[k], nu_c[k]));
+                parts.push((c2 * var_a[k], nu_a[k]));
+                parts.push((c2 * drift[k], f64::INFINITY));
+            }
+            for t in &terms {
+                parts.push((t.variance()[j], f64::INFINITY));
+            }
+            welch_satterthwaite(parts)
+        };
+        let dof_static = |j: usize| {
+            welch_satterthwaite((0..k_n).map(|k| (coeffs[k][j].powi(2) * var_c[k], nu_c[k])))
+        };
+        let dof_rot = |j: usize| {
+            welch_satterthwaite((0..k_n).map(|k| (coeffs[k][j].powi(2) * var_a[k], nu_a[k])))
+        };
+        let mut k_cov: f64 = 0.0;
+        let mut dof_eff = [None; 3];
+        let mut std = [None; 3];
+        for j in 0..3 {
+            if observable[j] {
+                let nu = ws_dof(j);
+                k_cov = k_cov.max(coverage_factor(nu));
+                dof_eff[j] = nu.is_finite().then_some(nu);
+                std[j] = Some(cov[(j, j)].sqrt() * 1e3);
+            }
+        }
+        if k_cov == 0.0 {
+            k_cov = 2.0;
+        }
+        let fin = |v: f64| v.is_finite().then_some(v);
+        let mut budget_terms = vec![
+            BudgetTerm {
+                name: "static azimuth scatter (Â0)".into(),
+                kind: "A".into(),
+                std_mm: std::array::from_fn(|j| va_static[j].sqrt() * 1e3),
+                dof: fin(dof_static(0).min(dof_static(1)).min(dof_static(2))),
+            },
+            BudgetTerm {
+                name: "per-revolution scatter (Â)".into(),
+                kind: "A".into(),
+                std_mm: std::array::from_fn(|j| va_rot[j].sqrt() * 1e3),
+                dof: fin(dof_rot(0).min(dof_rot(1)).min(dof_rot(2))),
+            },
+            BudgetTerm {
+                name: "bias drift between static and rotation windows (noise model)".into(),
+                kind: "B".into(),
+                std_mm: std::array::from_fn(|j| v_drift[j].sqrt() * 1e3),
+                dof: None,
+            },
+        ];
+        for t in &terms {
+            let v = t.variance();
+            budget_terms.push(BudgetTerm {
+                name: t.name.into(),
+                kind: "B".into(),
+                std_mm: std::array::from_fn(|j| v[j].sqrt() * 1e3),
+                dof: None,
+            });
+        }
+        budgets.push(AccelerometerBudget {
+            index: i + 1,
+            terms: budget_terms,
+        });
+        let rho0_mm: [f64; 3] = std::array::from_fn(|j| rho0[j] * 1e3);
+        results.push(AccelerometerResult {
+            index: i + 1,
+            axis: inp.imu.accelerometers[i].axis,
+            rho_mm: std::array::from_fn(|j| rho0_mm[j] + inp.imu.reference_offset_mm[j]),
+            rho0_mm,
+            std_mm: std,
+            expanded_mm: std.map(|s| s.map(|s| s * k_cov)),
+            coverage_factor: k_cov,
+            covariance_mm2: std::array::from_fn(|r| std::array::from_fn(|c| cov[(r, c)] * 1e6)),
+            observable,
+            dof_eff,
+        });
+        solved.push(Solved {
+            observable,
+            rho0,
+            random_var: va_static + va_rot + v_drift,
+            terms,
+        });
+    }
+
+    // Per-revolution estimates.
+    let per_revolution = inp
+        .positions
+        .iter()
+        .enumerate()
+        .map(|(k, p)| {
+            let dirs = &rev_directions[k];
+            let revolutions: Vec<RevolutionEstimate> = p
+                .rotation
+                .revolutions
+                .iter()
+                .enumerate()
+                .map(|(r, rev)| {
+                    let delta: Vec<f64> = (0..n_acc)
+                        .map(|i| rev.mean_mps2[i] - fits[k][i].constant_mps2)
+                        .collect();
+                    let projection_mm = (0..n_acc)
+                        .map(|i| {
+                            dirs[i].map(|_| {
+                                let w = w_vector(
+                                    &(spin[k] * omega),
+                                    &Vector3::from(sensitive_axes[i].vector),
+                                )
+                                .norm();
+                                delta[i] / w * 1e3
+                            })
+                        })
+                        .collect();
+                    RevolutionEstimate {
+                        revolution: r + 1,
+                        delta_mps2: delta,
+                        projection_mm,
+                    }
+                })
+                .collect();
+            let scatter_mm = (0..n_acc)
+                .map(|i| {
+                    let v: Vec<f64> = revolutions
+                        .iter()
+                        .filter_map(|r| r.projection_mm[i])
+                        .collect();
+                    (v.len() >= 2).then(|| {
+                        let m = v.iter().sum::<f64>() / v.len() as f64;
+                        (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64)
+                            .sqrt()
+                    })
+                })
+                .collect();
+            PositionRevolutions {
+                position: k + 1,
+                directions: dirs.clone(),
+                scatter_mm,
+                lost_samples: p.rotation.lost,
+                revolutions,
+            }
+        })
+        .collect();
+
+    // Relative arms: independent parts add, shared Type B causes subtract.
+    let mut relative_arms = Vec::new();
+    for a in 0..n_acc {
+        for b in a + 1..n_acc {
+            let (sa, sb) = (&solved[a], &solved[b]);
+            let mut var = sa.random_var + sb.random_var;
+            for (ta, tb) in sa.terms.iter().zip(&sb.terms) {
+                if ta.shared {
+                    for (ea, eb) in ta.effects.iter().zip(&tb.effects) {
+                        let d = eb - ea;
+                        var += d.component_mul(&d);
+                    }
+                } else {
+                    var += ta.variance() + tb.variance();
+                }
+            }
+            relative_arms.push(RelativeArm {
+                from: a + 1,
+                to: b + 1,
+                delta_mm: std::array::from_fn(|j| (sb.rho0[j] - sa.rho0[j]) * 1e3),
+                std_mm: std::array::from_fn(|j| {
+                    (sa.observable[j] && sb.observable[j]).then(|| var[j].sqrt() * 1e3)
+                }),
+            });
+        }
+    }
+
+    let chi2 = Chi2 {
+        value: chi2_entries.iter().map(|c| c.chi2).sum(),
+        dof: chi2_entries.iter().map(|c| c.dof).sum(),
+        accelerometers: chi2_entries,
+    };
+    Ok(Calibration {
+        accelerometers: results,
+        budget: budgets,
+        residuals: (0..k_n)
+            .map(|k| PositionResidual {
+                position: k + 1,
+                gamma_deg: plan.positions[k].gamma_deg,
+                beta_deg: plan.positions[k].beta_deg,
+                accelerometers: std::mem::take(&mut residual_entries[k]),
+            })
+            .collect(),
+        chi2,
+        tilt: estimate_tilt(&tilt_obs),
+        per_revolution,
+        static_fit: fits
+            .into_iter()
+            .enumerate()
+            .map(|(k, f)| PositionStaticFit {
+                position: k + 1,
+                lost_samples: inp.positions[k].statics.iter().map(|s| s.lost).sum(),
+                accelerometers: f,
+            })
+            .collect(),
+        relative_arms,
+        sensitive_axes,
+    })
+}

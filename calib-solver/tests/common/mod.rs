@@ -1,0 +1,158 @@
+//! Synthetic runs: samples generated from the rigid-body model and fed through the
+//! accumulators exactly as the server does (settle discarded, exact windows, gate).
+#![allow(dead_code)]
+
+use calib_solver::geometry::{G, gravity_p, spin_axis_p};
+use calib_solver::{
+    ImuLayout, NoiseModel, Plan, PositionData, Progress, RotationGate, SolveInput,
+    StaticAccumulator, TableGeometry, TypeBInputs, window_samples,
+};
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use rand::rngs::StdRng;
+use rand_distr::{Distribution, StandardNormal};
+
+#[derive(Clone)]
+pub struct Truth {
+    /// ρ0 from O, m, per accelerometer.
+    pub rho0: Vec<Vector3<f64>>,
+    /// True sensitive vectors s·e.
+    pub se: Vec<Vector3<f64>>,
+    pub bias_mps2: Vec<f64>,
+    /// Horizontal components of "up" in B (sin θ cos φ, sin θ sin φ).
+    pub tilt: [f64; 2],
+    pub noise: NoiseModel,
+    /// Samples between steps (table moves), not fed.
+    pub gap_samples: u64,
+    /// Drop every sample whose index satisfies this (lost samples).
+    pub lose: Option<fn(u64) -> bool>,
+}
+
+impl Truth {
+    pub fn nominal(rho0_mm: &[[f64; 3]], noise: NoiseModel) -> Self {
+        let n = rho0_mm.len();
+        Self {
+            rho0: rho0_mm.iter().map(|r| Vector3::from(*r) * 1e-3).collect(),
+            se: (0..n).map(|i| Vector3::ith(i, 1.0)).collect(),
+            bias_mps2: vec![0.0; n],
+            tilt: [0.0, 0.0],
+            noise,
+            gap_samples: 50,
+            lose: None,
+        }
+    }
+}
+
+pub fn rng(seed: u64) -> StdRng {
+    StdRng::seed_from_u64(seed)
+}
+
+/// Generates a run and returns the solver input.
+pub fn run(
+    plan: &Plan,
+    imu: &ImuLayout,
+    truth: &Truth,
+    type_b: TypeBInputs,
+    seed: u64,
+) -> SolveInput {
+    let mut rng = rng(seed);
+    let fs = truth.noise.rate_hz;
+    let sigma = truth.noise.sample_std_mps2();
+    let q_step = truth.noise.q_mps2_rts() / fs.sqrt();
+    let n_acc = imu.accelerometers.len();
+    let mut bias: Vec<f64> = truth.bias_mps2.clone();
+    let mut index: u64 = 1000;
+    let omega = plan.rate_dps.to_radians();
+    let mut normal = move || -> f64 { StandardNormal.sample(&mut rng) };
+    // Advance the clock by one sample: bias walks.
+    let tick = |bias: &mut Vec<f64>, normal: &mut dyn FnMut() -> f64| {
+        for b in bias.iter_mut() {
+            *b += q_step * normal();
+        }
+    };
+    let mut positions = Vec::new();
+    let settle = window_samples(plan.settle_s, fs);
+    let dwell = window_samples(plan.static_dwell_s, fs);
+    for p in &plan.positions {
+        let (beta, gamma) = (p.beta_deg.to_radians(), p.gamma_deg.to_radians());
+        let spin = spin_axis_p(beta, gamma) * omega;
+        let mut statics = Vec::new();
+        for n in 0..plan.azimuths {
+            let alpha = plan.azimuth_deg(n).to_radians();
+            for _ in 0..truth.gap_samples + settle {
+                tick(&mut bias, &mut normal);
+                index += 1;
+            }
+            let g_p = gravity_p(alpha, beta, gamma, truth.tilt);
+            let mut acc = StaticAccumulator::new(index, dwell, fs).unwrap();
+            loop {
+                let mut a = [0.0; 3];
+                for i in 0..n_acc {
+                    a[i] = -g_p.dot(&truth.se[i]) + bias[i] + sigma * normal();
+                }
+                let lost = truth.lose.is_some_and(|f| f(index));
+                let done = if lost {
+                    index >= acc.last_index()
+                } else {
+                    acc.push(index, &a).unwrap() == Progress::Done
+                };
+                tick(&mut bias, &mut normal);
+                index += 1;
+                if done {
+                    break;
+                }
+            }
+            statics.push(acc.finish().unwrap());
+        }
+        for _ in 0..truth.gap_samples + settle {
+            tick(&mut bias, &mut normal);
+            index += 1;
+        }
+        let mut gate = RotationGate::new(index, fs, plan.rate_dps, plan.revolutions).unwrap();
+        let alpha0 = 0.3;
+        let start = index;
+        loop {
+            let t = (index - start) as f64 / fs;
+            let g_p = gravity_p(alpha0 + omega * t, beta, gamma, truth.tilt);
+            let mut a = [0.0; 3];
+            for i in 0..n_acc {
+                let r = truth.rho0[i];
+                let f = spin.cross(&spin.cross(&r)) - g_p;
+                a[i] = f.dot(&truth.se[i]) + bias[i] + sigma * normal();
+            }
+            let lost = truth.lose.is_some_and(|f| f(index));
+            let done = if lost {
+                index >= gate.last_index()
+            } else {
+                gate.push(index, &a).unwrap() == Progress::Done
+            };
+            tick(&mut bias, &mut normal);
+            index += 1;
+            if done {
+                break;
+            }
+        }
+        positions.push(PositionData {
+            statics,
+            rotation: gate.finish().unwrap(),
+        });
+    }
+    SolveInput {
+        plan: plan.clone(),
+        imu: imu.clone(),
+        geometry: TableGeometry::default(),
+        noise: truth.noise,
+        type_b,
+        positions,
+    }
+}
+
+pub fn noiseless(rate_hz: f64) -> NoiseModel {
+    NoiseModel {
+        rate_hz,
+        noise_density_ug_rthz: 0.0,
+        bias_random_walk_ug_rts: 0.0,
+    }
+}
+
+pub const GRAVITY: f64 = G;

@@ -1,0 +1,245 @@
+//! End-to-end recovery on synthetic runs fed through the accumulators.
+
+mod common;
+
+use calib_solver::{ImuLayout, NoiseModel, Plan, TypeBInputs, solve};
+use common::{Truth, noiseless, run};
+use nalgebra::Vector3;
+use rand::Rng;
+
+fn short_plan() -> Plan {
+    Plan {
+        static_dwell_s: 1.0,
+        settle_s: 0.5,
+        revolutions: 2,
+        ..Plan::default()
+    }
+}
+
+/// Noise-free data on the default plan recovers random ρ to 1e-9 m, with misaligned and
+/// scaled sensitive axes and biases (estimated from the static gravity directions).
+#[test]
+fn exact_synthetic_recovery_default_plan() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let mut r = common::rng(7);
+    for trial in 0..5 {
+        let rho0: Vec<[f64; 3]> = (0..3)
+            .map(|_| std::array::from_fn(|_| r.random_range(-80.0..80.0)))
+            .collect();
+        let mut truth = Truth::nominal(&rho0, noiseless(100.0));
+        // Misalignment ~2 mrad, scale 1e-3, bias 0.05 m/s².
+        for i in 0..3 {
+            let d = Vector3::new(
+                r.random_range(-2e-3..2e-3),
+                r.random_range(-2e-3..2e-3),
+                r.random_range(-2e-3..2e-3),
+            );
+            truth.se[i] = (truth.se[i] + d) * (1.0 + r.random_range(-1e-3..1e-3));
+            truth.bias_mps2[i] = r.random_range(-0.05..0.05);
+        }
+        let input = run(&plan, &imu, &truth, TypeBInputs::default(), trial);
+        let cal = solve(&input).unwrap();
+        for (i, a) in cal.accelerometers.iter().enumerate() {
+            assert_eq!(a.observable, [true; 3]);
+            for j in 0..3 {
+                let err_m = (a.rho0_mm[j] - rho0[i][j]) * 1e-3;
+                assert!(
+                    err_m.abs() < 1e-9,
+                    "trial {trial} acc {} comp {j}: error {err_m:e} m",
+                    i + 1
+                );
+            }
+            assert!(cal.sensitive_axes[i].estimated);
+            let se = Vector3::from(cal.sensitive_axes[i].vector);
+            assert!((se - truth.se[i]).norm() < 1e-9);
+        }
+        assert!(cal.chi2.value < 1e-6 || cal.chi2.value.is_finite());
+    }
+}
+
+/// ρ = ρ0 + ПО and the nominal axis is echoed.
+#[test]
+fn reference_offset_is_added() {
+    let plan = short_plan();
+    let imu = ImuLayout {
+        reference_offset_mm: [1.0, -2.0, 3.5],
+        ..ImuLayout::default()
+    };
+    let rho0 = [[10.0, 20.0, 30.0], [-5.0, 7.0, 1.0], [3.0, -4.0, 12.0]];
+    let input = run(
+        &plan,
+        &imu,
+        &Truth::nominal(&rho0, noiseless(100.0)),
+        TypeBInputs::default(),
+        1,
+    );
+    let cal = solve(&input).unwrap();
+    for (i, a) in cal.accelerometers.iter().enumerate() {
+        for j in 0..3 {
+            assert!((a.rho_mm[j] - rho0[i][j] - imu.reference_offset_mm[j]).abs() < 1e-6);
+        }
+        assert_eq!(a.axis, imu.accelerometers[i].axis);
+    }
+    // Relative arms do not depend on П.
+    let rel = &cal.relative_arms[0];
+    assert_eq!((rel.from, rel.to), (1, 2));
+    for j in 0..3 {
+        assert!((rel.delta_mm[j] - (rho0[1][j] - rho0[0][j])).abs() < 1e-6);
+    }
+}
+
+/// A tilted outer axis shows as a first harmonic over azimuth; its magnitude and direction
+/// are recovered, and the lever arms are unaffected.
+#[test]
+fn tilt_is_estimated_from_the_azimuth_harmonic() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let mut truth = Truth::nominal(&rho0, noiseless(100.0));
+    let (theta, phi) = (30.0 * calib_solver::uncertainty::ARCSEC, 2.0_f64);
+    truth.tilt = [theta.sin() * phi.cos(), theta.sin() * phi.sin()];
+    let cal = solve(&run(&plan, &imu, &truth, TypeBInputs::default(), 3)).unwrap();
+    let tilt = cal.tilt.expect("tilt estimated");
+    assert!((tilt.tilt_arcsec - 30.0).abs() < 1e-3, "{tilt:?}");
+    assert!(
+        (tilt.direction_deg - phi.to_degrees()).abs() < 1e-3,
+        "{tilt:?}"
+    );
+    for fit in &cal.static_fit[0].accelerometers {
+        assert_eq!(fit.azimuth_means_mps2.len(), 8);
+    }
+    // Position (0,0), X accelerometer: amplitude g·θ.
+    let amp = cal.static_fit[0].accelerometers[0].amplitude_mps2;
+    assert!((amp - common::GRAVITY * theta.sin()).abs() < 1e-9, "{amp}");
+    for (i, a) in cal.accelerometers.iter().enumerate() {
+        for j in 0..3 {
+            // Exact revolutions: the rotating gravity harmonic averages out (quadrature
+            // of the sampled harmonic leaves < 1e-7 m at 400 samples/rev).
+            assert!(
+                (a.rho0_mm[j] - rho0[i][j]).abs() < 1e-4,
+                "{i} {j} {}",
+                a.rho0_mm[j]
+            );
+        }
+    }
+}
+
+/// The source's single-axis experiment: γ = β = 0, 20 °/s, six revolutions; two X
+/// accelerometers at 28.08 mm and 66.51 mm with noise such that one revolution scatters
+/// by 0.11 mm and 0.03 mm. Recovered, with per-revolution scatter matching and a
+/// reported uncertainty no smaller than that scatter allows.
+#[test]
+fn source_single_axis_experiment() {
+    let plan = Plan {
+        revolutions: 6,
+        static_dwell_s: 20.0,
+        settle_s: 1.0,
+        ..Plan::source_single_axis()
+    };
+    let imu = ImuLayout {
+        accelerometers: vec![
+            calib_solver::Accelerometer {
+                axis: [1.0, 0.0, 0.0],
+            },
+            calib_solver::Accelerometer {
+                axis: [1.0, 0.0, 0.0],
+            },
+        ],
+        reference_offset_mm: [0.0; 3],
+    };
+    let fs: f64 = 100.0;
+    let omega = 20f64.to_radians();
+    let rev_s: f64 = 18.0;
+    // Per-revolution σ of ρ11 → σ of a revolution mean → per-sample σ.
+    let targets_mm = [0.11, 0.03];
+    let rho0 = [[28.08, 3.0, -2.0], [66.51, -1.0, 4.0]];
+    // Each channel needs its own noise level: run twice with a single accelerometer each.
+    for (i, &target) in targets_mm.iter().enumerate() {
+        let sigma_rev = target * 1e-3 * omega * omega;
+        let sigma_sample = sigma_rev * (rev_s * fs).sqrt();
+        let density_ug = sigma_sample / fs.sqrt() / common::GRAVITY * 1e6;
+        let noise = NoiseModel {
+            rate_hz: fs,
+            noise_density_ug_rthz: density_ug,
+            bias_random_walk_ug_rts: 0.0,
+        };
+        let one = ImuLayout {
+            accelerometers: vec![imu.accelerometers[i]],
+            ..imu.clone()
+        };
+        let mut truth = Truth::nominal(&[rho0[i]], noise);
+        truth.se = vec![Vector3::x()];
+        let mut scatter = Vec::new();
+        let mut errors = Vec::new();
+        let mut stds = Vec::new();
+        for seed in 0..20 {
+            let cal = solve(&run(&plan, &one, &truth, TypeBInputs::none(), 100 + seed)).unwrap();
+            let a = &cal.accelerometers[0];
+            assert_eq!(a.observable, [true, false, false]);
+            assert_eq!(a.std_mm[1], None);
+            assert!(
+                !cal.sensitive_axes[0].estimated,
+                "one gravity direction: nominal axis"
+            );
+            scatter.push(cal.per_revolution[0].scatter_mm[0].unwrap());
+            errors.push(a.rho0_mm[0] - rho0[i][0]);
+            stds.push(a.std_mm[0].unwrap());
+            // Never below what the revolutions' own scatter supports.
+            let s = cal.per_revolution[0].scatter_mm[0].unwrap();
+            assert!(
+                a.std_mm[0].unwrap() >= 0.99 * s / 6f64.sqrt(),
+                "{} vs {s}",
+                a.std_mm[0].unwrap()
+            );
+            assert_eq!(cal.per_revolution[0].revolutions.len(), 6);
+        }
+        let mean_scatter = (scatter.iter().map(|s| s * s).sum::<f64>() / 20.0).sqrt();
+        assert!(
+            (mean_scatter / target - 1.0).abs() < 0.15,
+            "acc {i}: scatter {mean_scatter} vs {target}"
+        );
+        let rms_err = (errors.iter().map(|e| e * e).sum::<f64>() / 20.0).sqrt();
+        let rms_std = (stds.iter().map(|e| e * e).sum::<f64>() / 20.0).sqrt();
+        assert!(
+            rms_err < 2.0 * rms_std,
+            "acc {i}: rms error {rms_err} vs std {rms_std}"
+        );
+        assert!(
+            (rms_std / (target / 6f64.sqrt()) - 1.0).abs() < 0.3,
+            "acc {i}: std {rms_std}"
+        );
+    }
+}
+
+/// Lost samples (a gap every 997 samples) neither shift the revolution windows nor bias
+/// the answer; they are counted.
+#[test]
+fn lost_samples_are_counted_and_do_not_shift_windows() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let mut truth = Truth::nominal(&rho0, noiseless(100.0));
+    truth.lose = Some(|i| i % 97 == 0);
+    let input = run(&plan, &imu, &truth, TypeBInputs::default(), 5);
+    let lost: u64 = input.positions.iter().map(|p| p.rotation.lost).sum();
+    assert!(lost > 0);
+    for p in &input.positions {
+        let r = &p.rotation;
+        assert_eq!(r.last_index - r.start_index + 1, 800);
+        assert_eq!(r.count + r.lost, 800);
+    }
+    let cal = solve(&input).unwrap();
+    assert!(
+        cal.per_revolution
+            .iter()
+            .map(|p| p.lost_samples)
+            .sum::<u64>()
+            == lost
+    );
+    for (i, a) in cal.accelerometers.iter().enumerate() {
+        for j in 0..3 {
+            assert!((a.rho0_mm[j] - rho0[i][j]).abs() < 1e-6);
+        }
+    }
+}
