@@ -70,11 +70,11 @@ impl Unobservable {
     }
 }
 
-/// Sign convention for reported directions: largest-magnitude component positive.
+/// Sign convention for reported directions: first non-zero component positive.
 pub(crate) fn canonical(v: Vector3<f64>) -> [f64; 3] {
     let v = v.normalize();
-    let i = v.iamax();
-    let v = if v[i] < 0.0 { -v } else { v };
+    let first = (0..3).find(|&i| v[i].abs() > 1e-9).unwrap_or(0);
+    let v = if v[first] < 0.0 { -v } else { v };
     // Clean round-off so "0.000" never prints as "-0.000".
     std::array::from_fn(|c| if v[c].abs() < 1e-12 { 0.0 } else { v[c] })
 }

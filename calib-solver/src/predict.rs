@@ -27,12 +27,13 @@ pub struct NoiseModel {
 }
 
 impl Default for NoiseModel {
-    /// A tactical-grade unit at 1000 Hz: 100 µg/√Hz, bias walk 0.5 µg/√s.
+    /// A tactical-grade unit at 1000 Hz: 100 µg/√Hz, bias walk 0.1 µg/√s (≈2.5 µg over
+    /// the ten minutes of one position). Pass the IMU's own figures where known.
     fn default() -> Self {
         Self {
             rate_hz: 1000.0,
             noise_density_ug_rthz: 100.0,
-            bias_random_walk_ug_rts: 0.5,
+            bias_random_walk_ug_rts: 0.1,
         }
     }
 }

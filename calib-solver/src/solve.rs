@@ -14,7 +14,9 @@ use crate::static_fit::{
     estimate_tilt, fit_harmonic, harmonic_coeff_var,
 };
 use crate::stats::{coverage_factor, welch_satterthwaite};
-use crate::uncertainty::{Design, TermEffects, TypeBContext, TypeBInputs, type_b_terms};
+use crate::uncertainty::{
+    Design, TermEffects, TypeBContext, TypeBInputs, random_walk_functional, type_b_terms,
+};
 
 /// Finished statistics of one plan position, in plan order.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -296,6 +298,29 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
         })
         .collect();
 
+    // Drift variance of the harmonic coefficients a, b (density (2/N)·cos α_n / D_n).
+    let drift_ab: Vec<f64> = inp
+        .positions
+        .iter()
+        .map(|p| {
+            let fs = p.rotation.rate_hz;
+            let n = p.statics.len() as f64;
+            let per = |f: fn(f64) -> f64| {
+                let w: Vec<(f64, f64, f64)> = p
+                    .statics
+                    .iter()
+                    .zip(&az_rad)
+                    .map(|(s, &a)| {
+                        let (t0, t1) = (s.first_index as f64 / fs, (s.last_index + 1) as f64 / fs);
+                        (t0, t1, 2.0 / n * f(a) / (t1 - t0))
+                    })
+                    .collect();
+                random_walk_functional(&w)
+            };
+            q2 * per(f64::cos).max(per(f64::sin))
+        })
+        .collect();
+
     let mut results = Vec::new();
     let mut budgets = Vec::new();
     let mut solved = Vec::new();
@@ -393,6 +418,12 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
             chi2,
             dof: k_n.saturating_sub(design.rank),
         });
+        // Harmonic coefficient variance pooled over positions: 1/s² weights from five
+        // dof each would understate the tilt's uncertainty (E[1/s²] = σ⁻²·ν/(ν−2)).
+        let pooled_coeff_var = (0..k_n)
+            .map(|k| harmonic_coeff_var(&fits[k][i]))
+            .sum::<f64>()
+            / k_n as f64;
         for k in 0..k_n {
             residual_entries[k].push(ResidualEntry {
                 index: i + 1,
@@ -409,7 +440,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 se,
                 a: fits[k][i].cos_mps2,
                 b: fits[k][i].sin_mps2,
-                var: harmonic_coeff_var(&fits[k][i]),
+                var: pooled_coeff_var + drift_ab[k],
             });
         }
 

@@ -22,8 +22,9 @@ pub struct Truth {
     /// Horizontal components of "up" in B (sin θ cos φ, sin θ sin φ).
     pub tilt: [f64; 2],
     pub noise: NoiseModel,
-    /// Samples between steps (table moves), not fed.
-    pub gap_samples: u64,
+    /// Samples between steps (table moves), not fed: before the first azimuth, before
+    /// the others, before the rotation (spin-up). Settle comes on top.
+    pub gap_samples: [u64; 3],
     /// Drop every sample whose index satisfies this (lost samples).
     pub lose: Option<fn(u64) -> bool>,
 }
@@ -37,7 +38,7 @@ impl Truth {
             bias_mps2: vec![0.0; n],
             tilt: [0.0, 0.0],
             noise,
-            gap_samples: 50,
+            gap_samples: [50, 50, 50],
             lose: None,
         }
     }
@@ -79,7 +80,12 @@ pub fn run(
         let mut statics = Vec::new();
         for n in 0..plan.azimuths {
             let alpha = plan.azimuth_deg(n).to_radians();
-            for _ in 0..truth.gap_samples + settle {
+            let gap = if n == 0 {
+                truth.gap_samples[0]
+            } else {
+                truth.gap_samples[1]
+            };
+            for _ in 0..gap + settle {
                 tick(&mut bias, &mut normal);
                 index += 1;
             }
@@ -104,7 +110,7 @@ pub fn run(
             }
             statics.push(acc.finish().unwrap());
         }
-        for _ in 0..truth.gap_samples + settle {
+        for _ in 0..truth.gap_samples[2] + settle {
             tick(&mut bias, &mut normal);
             index += 1;
         }
