@@ -1,0 +1,91 @@
+// The technician's page: routing between the New run form, a run (live, then its
+// result) and the history; the station panel and history list are always visible.
+// Talks only to the public API (service-contract.md, ARCHITECTURE.md).
+
+import { onTokenNeeded } from "./js/api.js";
+import { $ } from "./js/dom.js";
+import "./js/errors.js";
+import { refreshHistory, startHistory } from "./js/history.js";
+import { initNewRun, refreshPrediction } from "./js/newrun.js";
+import { initRun, leaveRun, onRunChange, showRun } from "./js/run.js";
+import { onStation, startStation } from "./js/station.js";
+
+const VIEWS = ["view-new", "view-run", "view-history"];
+let shownRun = null;
+
+function show(view) {
+  for (const v of VIEWS) $(`#${v}`).hidden = v !== view;
+  $("#nav-new").toggleAttribute("aria-current", view === "view-new");
+  $("#nav-history").toggleAttribute("aria-current", view === "view-history");
+}
+
+function route() {
+  const hash = location.hash || "#/new";
+  const m = hash.match(/^#\/runs\/([^/]+)$/);
+  if (m) {
+    const id = decodeURIComponent(m[1]);
+    show("view-run");
+    document.title = `Run ${id} · calibration station`;
+    if (shownRun !== id) {
+      shownRun = id;
+      showRun(id);
+    }
+    return;
+  }
+  shownRun = null;
+  leaveRun();
+  if (hash === "#/history") {
+    show("view-history");
+    document.title = "History · calibration station";
+    refreshHistory();
+  } else {
+    show("view-new");
+    document.title = "New run · calibration station";
+    refreshPrediction();
+  }
+}
+
+function focusMain() {
+  const main = $("#main");
+  if (main && document.activeElement === document.body) main.focus({ preventScroll: true });
+}
+
+// A banner pointing at the active run when the page shows something else.
+onStation((s) => {
+  const b = $("#active-run-banner");
+  const id = s.active_run;
+  if (id && shownRun !== String(id)) {
+    b.replaceChildren(`Run ${id} is active on the station. `, Object.assign(document.createElement("a"), { href: `#/runs/${encodeURIComponent(id)}`, textContent: "Follow it live" }));
+    b.hidden = false;
+  } else {
+    b.hidden = true;
+  }
+});
+
+onTokenNeeded(
+  () =>
+    new Promise((resolve) => {
+      const dlg = $("#token-dialog");
+      const input = $("#token-input");
+      input.value = "";
+      dlg.returnValue = "";
+      dlg.addEventListener("close", () => resolve(dlg.returnValue === "ok" ? input.value.trim() : ""), { once: true });
+      dlg.showModal();
+    }),
+);
+
+initNewRun((run) => {
+  refreshHistory();
+  location.hash = `#/runs/${encodeURIComponent(run.id)}`;
+});
+initRun();
+onRunChange(refreshHistory);
+startStation();
+startHistory();
+window.addEventListener("hashchange", () => {
+  route();
+  focusMain();
+});
+route();
+$("#boot-fallback").remove();
+document.body.dataset.ready = "true";

@@ -1,0 +1,174 @@
+// Station panel: table identity/connection and axes, IMU format/rate and counters,
+// polled from GET /api/station; a banner when a device is disconnected.
+
+import { get } from "./api.js";
+import { $, el, fill, fmt, isNum } from "./dom.js";
+
+const POLL_MS = 1000;
+let last = null;
+let unreachable = false;
+const listeners = [];
+
+/** Latest /api/station body (or null). */
+export const station = () => last;
+
+/** Calls `fn(body)` after every successful poll. */
+export function onStation(fn) {
+  listeners.push(fn);
+}
+
+const yesNo = (v) => (v === true ? "yes" : v === false ? "no" : "—");
+
+function flag(on, label, bad = false) {
+  if (on === null || on === undefined) return null;
+  return el("span", { class: `flag ${on ? (bad ? "flag-bad" : "flag-on") : "flag-off"}` }, label);
+}
+
+function conn(ok) {
+  return el("span", { class: ok ? "conn ok" : "conn down" }, ok ? "connected" : "disconnected");
+}
+
+function renderTable(t) {
+  const axes = Array.isArray(t.axes) ? t.axes : [];
+  const rows = axes.map((a) =>
+    el(
+      "tr",
+      { dataset: { axis: a.axis } },
+      el("th", { scope: "row" }, `${a.axis}`, el("span", { class: "muted" }, [" ", ["", "α outer", "β middle", "γ inner"][a.axis] || ""])),
+      el("td", { class: "num", dataset: { testid: `axis-${a.axis}-angle` } }, isNum(a.angle_deg) ? `${fmt(a.angle_deg, 3)}°` : "—"),
+      el("td", { class: "num" }, isNum(a.rate_dps) ? `${fmt(a.rate_dps, 2)} °/s` : "—"),
+      el(
+        "td",
+        { class: "flags" },
+        flag(a.enabled, "enabled"),
+        flag(a.in_position, "in position"),
+        flag(a.at_rate, "at rate"),
+        flag(a.moving, "moving"),
+        a.fault ? flag(true, "FAULT", true) : null,
+        a.mode ? el("span", { class: "muted" }, ` ${a.mode}`) : null,
+      ),
+    ),
+  );
+  return el(
+    "div",
+    { class: "device" },
+    el("h3", {}, "Table ", conn(!!t.connected)),
+    el(
+      "dl",
+      { class: "kv" },
+      el("dt", {}, "Identity"),
+      el("dd", { id: "table-identity" }, t.identity || "—"),
+      el("dt", {}, "Port"),
+      el("dd", {}, t.spec || "—"),
+      t.error ? [el("dt", {}, "Last error"), el("dd", { class: "bad" }, t.error)] : null,
+    ),
+    el(
+      "table",
+      { class: "axes", id: "axes-table" },
+      el("caption", { class: "sr" }, "Table axes"),
+      el("thead", {}, el("tr", {}, el("th", { scope: "col" }, "Axis"), el("th", { scope: "col" }, "Angle"), el("th", { scope: "col" }, "Rate"), el("th", { scope: "col" }, "Status"))),
+      el("tbody", {}, rows.length ? rows : el("tr", {}, el("td", { colspan: 4, class: "muted" }, "no axis data"))),
+    ),
+  );
+}
+
+/** The IMU counters as a definition list (also used by the live run panel). */
+export function countersList(c) {
+  c = c || {};
+  const items = [
+    ["frames", "Frames", c.frames],
+    ["rejected", "Rejected", c.rejected],
+    ["lost", "Lost", c.lost],
+    ["consumer_full", "Consumer full", c.consumer_full],
+    ["skipped_headers", "Skipped headers", c.skipped_headers],
+    ["device_errors", "Device errors", c.device_errors],
+  ];
+  const reasons = c.rejected_by_reason && typeof c.rejected_by_reason === "object" ? Object.entries(c.rejected_by_reason).filter(([, v]) => v) : [];
+  return [
+    ...items.flatMap(([key, label, v]) => [
+      el("dt", {}, label),
+      el("dd", { class: `num${(key === "lost" || key === "rejected") && v > 0 ? " warn" : ""}`, dataset: { counter: key } }, isNum(v) ? v.toLocaleString("en-US") : "—"),
+    ]),
+    reasons.length ? [el("dt", {}, "Rejected by reason"), el("dd", {}, reasons.map(([k, v]) => `${k} ${v}`).join(", "))] : null,
+  ];
+}
+
+function renderImu(m) {
+  const live = m.live || null;
+  return el(
+    "div",
+    { class: "device" },
+    el("h3", {}, "IMU ", conn(!!m.connected)),
+    el(
+      "dl",
+      { class: "kv" },
+      el("dt", {}, "Format"),
+      el("dd", { id: "imu-format" }, `${m.format || "—"}${m.gyro ? ` (gyro words: ${m.gyro})` : ""}`),
+      el("dt", {}, "Rate"),
+      el("dd", {}, isNum(m.rate_hz) ? `${m.rate_hz} Hz` : "—"),
+      el("dt", {}, "Port"),
+      el("dd", {}, m.spec || "—"),
+      el("dt", {}, "Last sample"),
+      el("dd", { class: "num" }, isNum(m.last_index) ? `#${m.last_index.toLocaleString("en-US")}` : "—"),
+      live && Array.isArray(live.accel_mps2)
+        ? [el("dt", {}, "Accel, m/s²"), el("dd", { class: "num" }, live.accel_mps2.map((v) => fmt(v, 4)).join("  "))]
+        : null,
+    ),
+    el("dl", { class: "kv counters", id: "imu-counters" }, countersList(m.counters)),
+  );
+}
+
+function render(s) {
+  const body = $("#station-body");
+  const t = s.table || {};
+  const m = s.imu || {};
+  fill(
+    body,
+    s.simulated ? el("p", { class: "sim-badge" }, "Built-in simulator (no hardware)") : null,
+    renderTable(t),
+    renderImu(m),
+  );
+  const problems = [];
+  if (t.connected === false) problems.push(`The table controller (${t.spec || "?"}) is disconnected${t.error ? `: ${t.error}` : ""}.`);
+  if (m.connected === false || (m.counters && m.counters.disconnected)) problems.push(`The IMU (${m.spec || "?"}) is disconnected: no samples are arriving.`);
+  const faults = (t.axes || []).filter((a) => a.fault).map((a) => a.axis);
+  if (faults.length) problems.push(`Table axis ${faults.join(", ")} reports a fault.`);
+  banner(problems);
+  const summary = $("#station-summary");
+  summary.textContent = `${s.simulated ? "Simulator" : "Hardware"} · table ${t.connected ? "connected" : "DISCONNECTED"} · IMU ${m.connected ? `${m.format || ""} ${isNum(m.rate_hz) ? m.rate_hz + " Hz" : ""}`.trim() : "DISCONNECTED"}${s.active_run ? ` · run ${s.active_run} active` : ""}`;
+}
+
+function banner(problems) {
+  const b = $("#device-banner");
+  if (!problems.length) {
+    b.hidden = true;
+    b.replaceChildren();
+    return;
+  }
+  fill(b, el("strong", {}, "Device problem. "), problems.join(" "));
+  b.hidden = false;
+}
+
+async function poll() {
+  try {
+    const s = await get("/api/station");
+    last = s;
+    if (unreachable) unreachable = false;
+    render(s);
+    for (const fn of listeners) fn(s);
+  } catch (e) {
+    if (!unreachable) {
+      // Logged once per outage; the banner stays while it lasts.
+      console.error(`Station status: ${e.message}`);
+      unreachable = true;
+    }
+    banner([`Cannot get the station's status: ${e.message}. Retrying every second.`]);
+    $("#station-summary").textContent = "Station unreachable";
+  } finally {
+    setTimeout(poll, document.hidden ? POLL_MS * 5 : POLL_MS);
+  }
+}
+
+export function startStation() {
+  poll();
+}
