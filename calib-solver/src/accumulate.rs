@@ -32,10 +32,15 @@ impl Sums {
             self.offset = *x;
         }
         self.w += w;
-        for c in 0..3 {
-            let d = x[c] - self.offset[c];
-            self.s1[c] += w * d;
-            self.s2[c] += w * d * d;
+        for ((s1, s2), (x, o)) in self
+            .s1
+            .iter_mut()
+            .zip(&mut self.s2)
+            .zip(x.iter().zip(&self.offset))
+        {
+            let d = x - o;
+            *s1 += w * d;
+            *s2 += w * d * d;
         }
     }
 

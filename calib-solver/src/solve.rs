@@ -15,7 +15,8 @@ use crate::static_fit::{
 };
 use crate::stats::{coverage_factor, welch_satterthwaite};
 use crate::uncertainty::{
-    Design, TermEffects, TypeBContext, TypeBInputs, random_walk_functional, type_b_terms,
+    Design, TermEffects, TypeBContext, TypeBInputs, random_walk_from_revolutions,
+    random_walk_functional, type_b_terms,
 };
 
 /// Finished statistics of one plan position, in plan order.
@@ -283,7 +284,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
         .collect();
 
     // Timeline per position: bias drift between the static and rotation windows.
-    let drift: Vec<f64> = inp
+    let drift_unit: Vec<f64> = inp
         .positions
         .iter()
         .map(|p| {
@@ -294,12 +295,12 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 .map(|s| (s.first_index as f64 / fs, (s.last_index + 1) as f64 / fs))
                 .collect();
             let t0 = p.rotation.start_index as f64 / fs;
-            q2 * drift_functional(&st, (t0, t0 + p.rotation.duration_s()))
+            drift_functional(&st, (t0, t0 + p.rotation.duration_s()))
         })
         .collect();
 
     // Drift variance of the harmonic coefficients a, b (density (2/N)·cos α_n / D_n).
-    let drift_ab: Vec<f64> = inp
+    let drift_ab_unit: Vec<f64> = inp
         .positions
         .iter()
         .map(|p| {
@@ -317,9 +318,42 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                     .collect();
                 random_walk_functional(&w)
             };
-            q2 * per(f64::cos).max(per(f64::sin))
+            per(f64::cos).max(per(f64::sin))
         })
         .collect();
+
+    // Bias random walk: the noise model's, unless the revolution means show a
+    // significantly stronger one (pooled over positions and accelerometers: one IMU);
+    // then the data's estimate, as a Type A term. Its power is limited (the long lags
+    // carry the information), so the stated noise model should be honest.
+    let q2_hat: Vec<f64> = (0..n_acc)
+        .flat_map(|i| {
+            inp.positions.iter().filter_map(move |p| {
+                let m: Vec<f64> = p
+                    .rotation
+                    .revolutions
+                    .iter()
+                    .map(|r| r.mean_mps2[i])
+                    .collect();
+                random_walk_from_revolutions(
+                    &m,
+                    p.rotation.samples_per_revolution / p.rotation.rate_hz,
+                )
+            })
+        })
+        .collect();
+    let (q2_i, nu_drift, drift_estimated) = if q2_hat.len() >= 3 {
+        let n = q2_hat.len() as f64;
+        let mean = q2_hat.iter().sum::<f64>() / n;
+        let se = (q2_hat.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0) / n).sqrt();
+        if mean - 2.0 * se > q2 {
+            (mean, n - 1.0, true)
+        } else {
+            (q2, f64::INFINITY, false)
+        }
+    } else {
+        (q2, f64::INFINITY, false)
+    };
 
     let mut results = Vec::new();
     let mut budgets = Vec::new();
@@ -330,6 +364,8 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
     let mut rev_directions: Vec<Vec<Option<[f64; 3]>>> = vec![Vec::new(); k_n];
     let mut tilt_obs = Vec::new();
 
+    // `i` is the accelerometer (sample channel) index across several per-position tables.
+    #[allow(clippy::needless_range_loop)]
     for i in 0..n_acc {
         let e = inp.imu.axis(i);
         // Â0_k and its Type A variance (static scatter about the harmonic).
@@ -364,6 +400,10 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
             bias_mps2: bias,
         });
 
+        let drift: Vec<f64> = drift_unit.iter().map(|d| d * q2_i).collect();
+        let drift_ab: Vec<f64> = drift_ab_unit.iter().map(|d| d * q2_i).collect();
+        let model_drift: Vec<f64> = drift_unit.iter().map(|d| d * q2).collect();
+
         // Â_k and its Type A variance (per-revolution scatter).
         let mut a_mean = Vec::with_capacity(k_n);
         let mut var_a = Vec::with_capacity(k_n);
@@ -394,7 +434,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
             nu_a.push(nu);
             let n_static: f64 = p.statics.iter().map(|s| 1.0 / s.count as f64).sum::<f64>()
                 / (plan.azimuths as f64).powi(2);
-            model_var.push(sigma2 * (n_static + 1.0 / w) + drift[k]);
+            model_var.push(sigma2 * (n_static + 1.0 / w) + model_drift[k]);
         }
         let d: Vec<f64> = (0..k_n).map(|k| a_mean[k] - c[k]).collect();
         let ws: Vec<Vector3<f64>> = spin.iter().map(|s| w_vector(&(s * omega), &se)).collect();
@@ -496,7 +536,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 let c2 = coeffs[k][j].powi(2);
                 parts.push((c2 * var_c[k], nu_c[k]));
                 parts.push((c2 * var_a[k], nu_a[k]));
-                parts.push((c2 * drift[k], f64::INFINITY));
+                parts.push((c2 * drift[k], nu_drift));
             }
             for t in &terms {
                 parts.push((t.variance()[j], f64::INFINITY));
@@ -537,11 +577,20 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 std_mm: std::array::from_fn(|j| va_rot[j].sqrt() * 1e3),
                 dof: fin(dof_rot(0).min(dof_rot(1)).min(dof_rot(2))),
             },
-            BudgetTerm {
-                name: "bias drift between static and rotation windows (noise model)".into(),
-                kind: "B".into(),
-                std_mm: std::array::from_fn(|j| v_drift[j].sqrt() * 1e3),
-                dof: None,
+            if drift_estimated {
+                BudgetTerm {
+                    name: "bias drift between static and rotation windows (estimated from the revolutions; exceeds the noise model)".into(),
+                    kind: "A".into(),
+                    std_mm: std::array::from_fn(|j| v_drift[j].sqrt() * 1e3),
+                    dof: fin(nu_drift),
+                }
+            } else {
+                BudgetTerm {
+                    name: "bias drift between static and rotation windows (noise model)".into(),
+                    kind: "B".into(),
+                    std_mm: std::array::from_fn(|j| v_drift[j].sqrt() * 1e3),
+                    dof: None,
+                }
             },
         ];
         for t in &terms {

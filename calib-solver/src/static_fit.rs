@@ -112,7 +112,7 @@ pub(crate) fn estimate_tilt(obs: &[HarmonicObservation]) -> Option<TiltEstimate>
     let mut n = nalgebra::Matrix2::zeros();
     let mut rhs = nalgebra::Vector2::zeros();
     for o in obs {
-        if !(o.var > 0.0) {
+        if o.var.is_nan() || o.var <= 0.0 {
             continue;
         }
         let m = outer_to_p(o.beta, o.gamma);

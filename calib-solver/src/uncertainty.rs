@@ -183,6 +183,31 @@ pub fn random_walk_functional(windows: &[(f64, f64, f64)]) -> f64 {
     total
 }
 
+/// Random-walk strength q² ((m/s²)²/s) estimated from consecutive revolution means of
+/// duration `rev_s`: E[(m_{j+h} − m_j)²] = 2σ_w² + q²·T·(h − 1/3) for white noise σ_w² per
+/// mean, so the slope over lags h = 1..R/2 estimates q²·T. None with fewer than 6 means.
+pub fn random_walk_from_revolutions(means: &[f64], rev_s: f64) -> Option<f64> {
+    let r = means.len();
+    if r < 6 {
+        return None;
+    }
+    let lags: Vec<(f64, f64)> = (1..=r / 2)
+        .map(|h| {
+            let d: f64 = (0..r - h)
+                .map(|j| (means[j + h] - means[j]).powi(2))
+                .sum::<f64>()
+                / (r - h) as f64;
+            (h as f64 - 1.0 / 3.0, d)
+        })
+        .collect();
+    let n = lags.len() as f64;
+    let mx = lags.iter().map(|l| l.0).sum::<f64>() / n;
+    let my = lags.iter().map(|l| l.1).sum::<f64>() / n;
+    let sxx: f64 = lags.iter().map(|l| (l.0 - mx).powi(2)).sum();
+    let sxy: f64 = lags.iter().map(|l| (l.0 - mx) * (l.1 - my)).sum();
+    Some(sxy / sxx / rev_s)
+}
+
 /// Per-position inputs to the Type B terms for one accelerometer.
 pub struct TypeBContext<'a> {
     pub type_b: &'a TypeBInputs,

@@ -1,5 +1,6 @@
 //! The spec's equations, observability of the printed and default plans, gating,
 //! compensation, validation and serde shapes.
+#![allow(clippy::needless_range_loop)] // (accelerometer, component) index tables
 
 use calib_solver::geometry::{G, TableGeometry, gravity_p, r_bp, spin_axis_p, w_vector};
 use calib_solver::observability::{analyse, check};
@@ -229,7 +230,7 @@ fn static_accumulator_window_and_statistics() {
     assert_eq!(acc.last_index(), 5199);
     assert!(acc.push(4999, &[0.0; 3]).is_err());
     // Large offset, small scatter: shifted sums keep the variance exact.
-    let x = |i: u64| 9.80665e3 + if i % 2 == 0 { 1e-3 } else { -1e-3 };
+    let x = |i: u64| 9.80665e3 + if i.is_multiple_of(2) { 1e-3 } else { -1e-3 };
     for i in 5000..5199 {
         assert_eq!(acc.push(i, &[x(i), 1.0, -2.0]).unwrap(), Progress::Accepted);
     }

@@ -2,6 +2,7 @@
 //! a tilted outer axis and misaligned sensitive axes on a reduced default plan (100 Hz,
 //! short windows). The k-intervals must cover 95 % ± 3 %, error/σ must have unit RMS, and
 //! the plan prediction must match the observed scatter.
+#![allow(clippy::needless_range_loop)] // (accelerometer, component) index tables
 
 mod common;
 
@@ -42,7 +43,7 @@ fn monte_carlo_coverage_and_prediction() {
     }
     let seeds = 200;
     let (mut covered, mut total, mut z2) = (0usize, 0usize, 0.0);
-    let mut errors = vec![[0.0f64; 3]; 3];
+    let mut errors = [[0.0f64; 3]; 3];
     let (mut tilt_z2, mut tilt_err) = (0.0, 0.0);
     for seed in 0..seeds {
         let cal = solve(&run(&plan, &imu, &truth, TypeBInputs::none(), 1000 + seed)).unwrap();
@@ -99,4 +100,57 @@ fn monte_carlo_coverage_and_prediction() {
             );
         }
     }
+}
+
+/// A bias walk five times stronger than the stated noise model: the revolution means
+/// reveal it, the budget says so, and the intervals still cover.
+#[test]
+fn drift_stronger_than_the_noise_model_is_detected() {
+    let plan = Plan {
+        static_dwell_s: 2.0,
+        settle_s: 0.5,
+        revolutions: 48,
+        ..Plan::default()
+    };
+    let imu = ImuLayout::default();
+    let stated = NoiseModel {
+        rate_hz: 100.0,
+        noise_density_ug_rthz: 30.0,
+        bias_random_walk_ug_rts: 1.0,
+    };
+    let actual = NoiseModel {
+        bias_random_walk_ug_rts: 5.0,
+        ..stated
+    };
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let mut truth = Truth::nominal(&rho0, actual);
+    truth.gap_samples = [700, 250, 300];
+    let seeds = 60;
+    let (mut covered, mut total, mut z2, mut flagged) = (0usize, 0usize, 0.0, 0usize);
+    for seed in 0..seeds {
+        let mut input = run(&plan, &imu, &truth, TypeBInputs::none(), 5000 + seed);
+        input.noise = stated;
+        let cal = solve(&input).unwrap();
+        flagged += cal.budget.iter().filter(|b| b.terms[2].kind == "A").count();
+        for (i, a) in cal.accelerometers.iter().enumerate() {
+            for j in 0..3 {
+                let err = a.rho0_mm[j] - rho0[i][j];
+                covered += usize::from(err.abs() <= a.expanded_mm[j].unwrap());
+                total += 1;
+                z2 += (err / a.std_mm[j].unwrap()).powi(2);
+            }
+        }
+    }
+    let coverage = covered as f64 / total as f64;
+    let rms_z = (z2 / total as f64).sqrt();
+    println!(
+        "stronger drift: coverage {coverage:.3}, RMS(error/σ) {rms_z:.3}, flagged {flagged}/{}",
+        3 * seeds
+    );
+    assert!(
+        flagged as f64 >= 0.8 * 3.0 * seeds as f64,
+        "flagged {flagged}"
+    );
+    assert!(coverage >= 0.9, "coverage {coverage}");
+    assert!(rms_z <= 1.25, "RMS(error/σ) {rms_z}");
 }

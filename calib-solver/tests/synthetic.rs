@@ -1,4 +1,5 @@
 //! End-to-end recovery on synthetic runs fed through the accumulators.
+#![allow(clippy::needless_range_loop)] // (accelerometer, component) index tables
 
 mod common;
 

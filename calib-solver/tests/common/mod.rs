@@ -1,6 +1,6 @@
 //! Synthetic runs: samples generated from the rigid-body model and fed through the
 //! accumulators exactly as the server does (settle discarded, exact windows, gate).
-#![allow(dead_code)]
+#![allow(dead_code, clippy::needless_range_loop)]
 
 use calib_solver::geometry::{G, gravity_p, spin_axis_p};
 use calib_solver::{
