@@ -25,26 +25,49 @@ pub use crate::imu::FrameEncoder;
 const UG: f64 = 1e-6 * STANDARD_GRAVITY;
 const DEG: f64 = std::f64::consts::PI / 180.0;
 
-/// One simulated single-axis accelerometer.
+/// One simulated single-axis accelerometer. In a config file `rho0_mm` and `axis` are
+/// required; the error terms default to the [`Default`] (typical tactical-grade) values.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
+#[serde(deny_unknown_fields)]
 pub struct AccelSimConfig {
     /// Lever arm ρ0 from O to the accelerometer's proof mass, in P, mm.
     pub rho0_mm: [f64; 3],
     /// Nominal sensitive axis, in P (normalised by the model).
     pub axis: [f64; 3],
     /// Small rotation (rotation vector, mrad, in P) taking the nominal axis to the true one.
+    #[serde(default)]
     pub misalignment_mrad: [f64; 3],
     /// Scale factor error, ppm (s = 1 + ppm·10⁻⁶).
+    #[serde(default = "d_scale_factor_ppm")]
     pub scale_factor_ppm: f64,
     /// Initial bias, µg.
+    #[serde(default = "d_bias_ug")]
     pub bias_ug: f64,
     /// Bias random walk, µg/√s (bias instability as a random walk).
+    #[serde(default = "d_bias_random_walk")]
     pub bias_random_walk_ug_per_sqrt_s: f64,
     /// White noise density, µg/√Hz.
+    #[serde(default = "d_noise_density")]
     pub noise_density_ug_per_sqrt_hz: f64,
     /// Output quantisation step (LSB), µg; 0 = none.
+    #[serde(default = "d_quantisation")]
     pub quantisation_ug: f64,
+}
+
+fn d_scale_factor_ppm() -> f64 {
+    150.0
+}
+fn d_bias_ug() -> f64 {
+    500.0
+}
+fn d_bias_random_walk() -> f64 {
+    0.3
+}
+fn d_noise_density() -> f64 {
+    120.0
+}
+fn d_quantisation() -> f64 {
+    0.5
 }
 
 impl Default for AccelSimConfig {
@@ -53,11 +76,11 @@ impl Default for AccelSimConfig {
             rho0_mm: [0.0; 3],
             axis: [1.0, 0.0, 0.0],
             misalignment_mrad: [0.0; 3],
-            scale_factor_ppm: 150.0,
-            bias_ug: 500.0,
-            bias_random_walk_ug_per_sqrt_s: 0.3,
-            noise_density_ug_per_sqrt_hz: 120.0,
-            quantisation_ug: 0.5,
+            scale_factor_ppm: d_scale_factor_ppm(),
+            bias_ug: d_bias_ug(),
+            bias_random_walk_ug_per_sqrt_s: d_bias_random_walk(),
+            noise_density_ug_per_sqrt_hz: d_noise_density(),
+            quantisation_ug: d_quantisation(),
         }
     }
 }
@@ -416,5 +439,32 @@ mod tests {
         assert_eq!(c.accelerometers, ImuSimConfig::default().accelerometers);
         let e = toml::from_str::<ImuSimConfig>("[temperature]\nstrat_c = 25.0\n").unwrap_err();
         assert!(e.to_string().contains("strat_c"), "{e}");
+    }
+
+    #[test]
+    fn accelerometers_in_toml_need_position_and_axis() {
+        let text = r#"
+            [[accelerometers]]
+            rho0_mm = [10.0, 40.0, 0.0]
+            axis = [1.0, 0.0, 0.0]
+            noise_density_ug_per_sqrt_hz = 50.0
+            [[accelerometers]]
+            rho0_mm = [0.0, 45.0, 5.0]
+            axis = [0.0, 1.0, 0.0]
+            [[accelerometers]]
+            rho0_mm = [0.0, 35.0, 12.0]
+            axis = [0.0, 0.0, 1.0]
+        "#;
+        let c: ImuSimConfig = toml::from_str(text).unwrap();
+        assert_eq!(c.accelerometers[2].axis, [0.0, 0.0, 1.0]);
+        assert_eq!(c.accelerometers[0].noise_density_ug_per_sqrt_hz, 50.0);
+        assert_eq!(c.accelerometers[1].noise_density_ug_per_sqrt_hz, 120.0);
+        assert_eq!(c.gyros, ImuSimConfig::default().gyros);
+        let e = toml::from_str::<ImuSimConfig>(&text.replace("axis = [0.0, 1.0, 0.0]", ""))
+            .unwrap_err();
+        assert!(e.to_string().contains("axis"), "{e}");
+        // Three accelerometers, no more, no fewer.
+        let two = text.rsplitn(2, "[[accelerometers]]").nth(1).unwrap();
+        assert!(toml::from_str::<ImuSimConfig>(two).is_err());
     }
 }
