@@ -158,6 +158,16 @@ impl Plan {
         f64::from(n) * 360.0 / f64::from(self.azimuths)
     }
 
+    /// Samples of one static azimuth window at `rate_hz` (what a StaticAccumulator takes).
+    pub fn static_window_samples(&self, rate_hz: f64) -> u64 {
+        window_samples(self.static_dwell_s, rate_hz)
+    }
+
+    /// Samples discarded after a move before a window starts.
+    pub fn settle_samples(&self, rate_hz: f64) -> u64 {
+        window_samples(self.settle_s, rate_hz)
+    }
+
     /// Duration of one revolution at the plan's rate, s.
     pub fn revolution_s(&self) -> f64 {
         360.0 / self.rate_dps

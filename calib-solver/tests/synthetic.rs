@@ -138,77 +138,76 @@ fn source_single_axis_experiment() {
         settle_s: 1.0,
         ..Plan::source_single_axis()
     };
+    let x = calib_solver::Accelerometer {
+        axis: [1.0, 0.0, 0.0],
+    };
     let imu = ImuLayout {
-        accelerometers: vec![
-            calib_solver::Accelerometer {
-                axis: [1.0, 0.0, 0.0],
-            },
-            calib_solver::Accelerometer {
-                axis: [1.0, 0.0, 0.0],
-            },
-        ],
+        accelerometers: vec![x, x],
         reference_offset_mm: [0.0; 3],
     };
     let fs: f64 = 100.0;
     let omega = 20f64.to_radians();
     let rev_s: f64 = 18.0;
-    // Per-revolution σ of ρ11 → σ of a revolution mean → per-sample σ.
     let targets_mm = [0.11, 0.03];
     let rho0 = [[28.08, 3.0, -2.0], [66.51, -1.0, 4.0]];
-    // Each channel needs its own noise level: run twice with a single accelerometer each.
-    for (i, &target) in targets_mm.iter().enumerate() {
-        let sigma_rev = target * 1e-3 * omega * omega;
-        let sigma_sample = sigma_rev * (rev_s * fs).sqrt();
-        let density_ug = sigma_sample / fs.sqrt() / common::GRAVITY * 1e6;
-        let noise = NoiseModel {
-            rate_hz: fs,
-            noise_density_ug_rthz: density_ug,
-            bias_random_walk_ug_rts: 0.0,
-        };
-        let one = ImuLayout {
-            accelerometers: vec![imu.accelerometers[i]],
-            ..imu.clone()
-        };
-        let mut truth = Truth::nominal(&[rho0[i]], noise);
-        truth.se = vec![Vector3::x()];
-        let mut scatter = Vec::new();
-        let mut errors = Vec::new();
-        let mut stds = Vec::new();
-        for seed in 0..20 {
-            let cal = solve(&run(&plan, &one, &truth, TypeBInputs::none(), 100 + seed)).unwrap();
-            let a = &cal.accelerometers[0];
+    // Per-revolution σ of ρ11 → σ of a revolution mean → per-sample σ → density.
+    let sample_sigma = |t: f64| t * 1e-3 * omega * omega * (rev_s * fs).sqrt();
+    let noise = NoiseModel {
+        rate_hz: fs,
+        noise_density_ug_rthz: sample_sigma(targets_mm[0]) / fs.sqrt() / common::GRAVITY * 1e6,
+        bias_random_walk_ug_rts: 0.0,
+    };
+    let mut truth = Truth::nominal(&rho0, noise);
+    truth.se = vec![Vector3::x(), Vector3::x()];
+    truth.noise_scale = vec![1.0, targets_mm[1] / targets_mm[0]];
+    let seeds = 20;
+    let mut scatter2 = [0.0; 2];
+    let mut err2 = [0.0; 2];
+    let mut std2 = [0.0; 2];
+    for seed in 0..seeds {
+        let cal = solve(&run(&plan, &imu, &truth, TypeBInputs::none(), 100 + seed)).unwrap();
+        assert_eq!(cal.per_revolution[0].revolutions.len(), 6);
+        for i in 0..2 {
+            let a = &cal.accelerometers[i];
             assert_eq!(a.observable, [true, false, false]);
             assert_eq!(a.std_mm[1], None);
             assert!(
-                !cal.sensitive_axes[0].estimated,
+                !cal.sensitive_axes[i].estimated,
                 "one gravity direction: nominal axis"
             );
-            scatter.push(cal.per_revolution[0].scatter_mm[0].unwrap());
-            errors.push(a.rho0_mm[0] - rho0[i][0]);
-            stds.push(a.std_mm[0].unwrap());
+            let s = cal.per_revolution[0].scatter_mm[i].unwrap();
             // Never below what the revolutions' own scatter supports.
-            let s = cal.per_revolution[0].scatter_mm[0].unwrap();
+            let std = a.std_mm[0].unwrap();
+            assert!(std >= 0.99 * s / 6f64.sqrt(), "{std} vs {s}");
+            scatter2[i] += s * s;
+            err2[i] += (a.rho0_mm[0] - rho0[i][0]).powi(2);
+            std2[i] += std * std;
+            // Few revolutions: the coverage factor widens beyond 2.
             assert!(
-                a.std_mm[0].unwrap() >= 0.99 * s / 6f64.sqrt(),
-                "{} vs {s}",
-                a.std_mm[0].unwrap()
+                a.coverage_factor > 2.1 && a.dof_eff[0].unwrap() < 30.0,
+                "k = {}",
+                a.coverage_factor
             );
-            assert_eq!(cal.per_revolution[0].revolutions.len(), 6);
         }
-        let mean_scatter = (scatter.iter().map(|s| s * s).sum::<f64>() / 20.0).sqrt();
+    }
+    for i in 0..2 {
+        let n = seeds as f64;
+        let scatter = (scatter2[i] / n).sqrt();
         assert!(
-            (mean_scatter / target - 1.0).abs() < 0.15,
-            "acc {i}: scatter {mean_scatter} vs {target}"
+            (scatter / targets_mm[i] - 1.0).abs() < 0.15,
+            "acc {i}: scatter {scatter} vs {}",
+            targets_mm[i]
         );
-        let rms_err = (errors.iter().map(|e| e * e).sum::<f64>() / 20.0).sqrt();
-        let rms_std = (stds.iter().map(|e| e * e).sum::<f64>() / 20.0).sqrt();
+        let (rms_err, rms_std) = ((err2[i] / n).sqrt(), (std2[i] / n).sqrt());
         assert!(
-            rms_err < 2.0 * rms_std,
+            rms_err < 1.6 * rms_std,
             "acc {i}: rms error {rms_err} vs std {rms_std}"
         );
+        // Rotation 108 s plus the static mean over 8 × 20 s with the same noise.
+        let expected = targets_mm[i] / 6f64.sqrt() * (1.0 + 108.0 / 160.0f64).sqrt();
         assert!(
-            (rms_std / (target / 6f64.sqrt()) - 1.0).abs() < 0.3,
-            "acc {i}: std {rms_std}"
+            (rms_std / expected - 1.0).abs() < 0.2,
+            "acc {i}: std {rms_std} vs {expected}"
         );
     }
 }
@@ -243,4 +242,136 @@ fn lost_samples_are_counted_and_do_not_shift_windows() {
             assert!((a.rho0_mm[j] - rho0[i][j]).abs() < 1e-6);
         }
     }
+}
+
+/// The result serialises with the contract's field names and shapes, and the solver's
+/// input and output survive a JSON round trip (the server stores both).
+#[test]
+fn calibration_json_has_the_contract_shape() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let noise = NoiseModel {
+        rate_hz: 100.0,
+        noise_density_ug_rthz: 50.0,
+        bias_random_walk_ug_rts: 0.5,
+    };
+    let input = run(
+        &plan,
+        &imu,
+        &Truth::nominal(&rho0, noise),
+        TypeBInputs::default(),
+        11,
+    );
+    // serde_json's default float parsing may differ in the last bit: compare answers.
+    let back: calib_solver::SolveInput =
+        serde_json::from_str(&serde_json::to_string(&input).unwrap()).unwrap();
+    let cal = solve(&input).unwrap();
+    let cal_back = solve(&back).unwrap();
+    for (a, b) in cal.accelerometers.iter().zip(&cal_back.accelerometers) {
+        for j in 0..3 {
+            assert!((a.rho0_mm[j] - b.rho0_mm[j]).abs() < 1e-9);
+            assert!((a.std_mm[j].unwrap() - b.std_mm[j].unwrap()).abs() < 1e-9);
+        }
+    }
+    let v: serde_json::Value = serde_json::to_value(&cal).unwrap();
+    let accs = v["accelerometers"].as_array().unwrap();
+    assert_eq!(accs.len(), 3);
+    for (i, a) in accs.iter().enumerate() {
+        assert_eq!(a["index"], i + 1);
+        for key in [
+            "axis",
+            "rho_mm",
+            "rho0_mm",
+            "std_mm",
+            "expanded_mm",
+            "observable",
+        ] {
+            let arr = a[key]
+                .as_array()
+                .unwrap_or_else(|| panic!("{key} is not an array"));
+            assert_eq!(arr.len(), 3, "{key}");
+        }
+        assert!(a["std_mm"][0].is_f64());
+        assert!(a["observable"][2].as_bool().unwrap());
+        assert!(a["coverage_factor"].as_f64().unwrap() >= 2.0);
+        let cov = a["covariance_mm2"].as_array().unwrap();
+        assert_eq!(cov.len(), 3);
+        assert!(cov.iter().all(|r| r.as_array().unwrap().len() == 3));
+        // Diagonal of the covariance is std².
+        let s = a["std_mm"][1].as_f64().unwrap();
+        assert!((cov[1][1].as_f64().unwrap() - s * s).abs() < 1e-12);
+    }
+    for key in [
+        "budget",
+        "residuals",
+        "chi2",
+        "tilt",
+        "per_revolution",
+        "static_fit",
+        "relative_arms",
+    ] {
+        assert!(!v[key].is_null(), "{key} missing");
+    }
+    let terms = v["budget"][0]["terms"].as_array().unwrap();
+    let names: Vec<&str> = terms.iter().map(|t| t["name"].as_str().unwrap()).collect();
+    for want in [
+        "table angle accuracy",
+        "rate accuracy",
+        "axis intersection",
+        "revolution gating",
+    ] {
+        assert!(names.contains(&want), "{want} not in {names:?}");
+    }
+    assert!(terms.iter().all(|t| t["type"] == "A" || t["type"] == "B"));
+    let back: calib_solver::Calibration = serde_json::from_value(v).unwrap();
+    assert_eq!(back.accelerometers.len(), 3);
+    assert!((back.accelerometers[2].rho_mm[2] - cal.accelerometers[2].rho_mm[2]).abs() < 1e-12);
+}
+
+/// Inputs that do not match the plan are refused with the field named.
+#[test]
+fn mismatched_input_is_refused() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let input = run(
+        &plan,
+        &imu,
+        &Truth::nominal(&rho0, noiseless(100.0)),
+        TypeBInputs::default(),
+        2,
+    );
+    let mut bad = input.clone();
+    bad.positions.pop();
+    assert!(
+        solve(&bad)
+            .unwrap_err()
+            .to_string()
+            .starts_with("positions: expected 5, got 4")
+    );
+    let mut bad = input.clone();
+    bad.positions[2].statics.pop();
+    assert!(
+        solve(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("positions[2].statics")
+    );
+    let mut bad = input.clone();
+    bad.positions[1].rotation.rate_dps = 45.0;
+    assert!(
+        solve(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("positions[1].rotation.rate_dps")
+    );
+    let mut bad = input;
+    bad.plan.rate_dps = -1.0;
+    assert!(
+        solve(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("plan.rate_dps")
+    );
 }

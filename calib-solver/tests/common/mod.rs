@@ -25,6 +25,8 @@ pub struct Truth {
     /// Samples between steps (table moves), not fed: before the first azimuth, before
     /// the others, before the rotation (spin-up). Settle comes on top.
     pub gap_samples: [u64; 3],
+    /// Per-channel multiplier of the white noise.
+    pub noise_scale: Vec<f64>,
     /// Drop every sample whose index satisfies this (lost samples).
     pub lose: Option<fn(u64) -> bool>,
 }
@@ -39,6 +41,7 @@ impl Truth {
             tilt: [0.0, 0.0],
             noise,
             gap_samples: [50, 50, 50],
+            noise_scale: vec![1.0; n],
             lose: None,
         }
     }
@@ -94,7 +97,8 @@ pub fn run(
             loop {
                 let mut a = [0.0; 3];
                 for i in 0..n_acc {
-                    a[i] = -g_p.dot(&truth.se[i]) + bias[i] + sigma * normal();
+                    a[i] =
+                        -g_p.dot(&truth.se[i]) + bias[i] + sigma * truth.noise_scale[i] * normal();
                 }
                 let lost = truth.lose.is_some_and(|f| f(index));
                 let done = if lost {
@@ -124,7 +128,7 @@ pub fn run(
             for i in 0..n_acc {
                 let r = truth.rho0[i];
                 let f = spin.cross(&spin.cross(&r)) - g_p;
-                a[i] = f.dot(&truth.se[i]) + bias[i] + sigma * normal();
+                a[i] = f.dot(&truth.se[i]) + bias[i] + sigma * truth.noise_scale[i] * normal();
             }
             let lost = truth.lose.is_some_and(|f| f(index));
             let done = if lost {
