@@ -245,8 +245,7 @@ pub fn predict(
         let vs = vec![var_static + var_rot + drift; k_n];
         let design = Design::new(ws, vs);
         let var_c = vec![var_static + drift; k_n];
-        let se_cov = crate::static_fit::estimate_sensitive_vector(&axes, &vec![0.0; k_n], &var_c)
-            .map(|s| s.2);
+        let se_fit = crate::static_fit::estimate_sensitive_vector(&axes, &vec![0.0; k_n], &var_c);
         let terms = type_b_terms(
             &design,
             &TypeBContext {
@@ -254,7 +253,7 @@ pub fn predict(
                 angles: &angles,
                 omega_radps: omega,
                 se: e,
-                se_cov,
+                se_fit: se_fit.as_ref(),
                 rho0: rho_assumed,
                 residuals: &vec![0.0; k_n],
                 harmonic_mps2: &vec![0.0; k_n],

@@ -385,11 +385,22 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 .fold(f64::NEG_INFINITY, f64::max);
             t1 - t0
         };
-        let se_vars: Vec<f64> = var_c.iter().map(|v| v + q2 * span_s + 1e-30).collect();
+        // Weights from the noise model (data-independent, like the main solution).
+        let sigma2 = inp.noise.sample_std_mps2().powi(2);
+        let se_vars: Vec<f64> = inp
+            .positions
+            .iter()
+            .map(|p| {
+                let v = sigma2 * p.statics.iter().map(|s| 1.0 / s.count as f64).sum::<f64>()
+                    / (plan.azimuths as f64).powi(2)
+                    + q2 * span_s;
+                if v > 0.0 { v } else { 1.0 }
+            })
+            .collect();
         let est = estimate_sensitive_vector(&spin, &c, &se_vars);
-        let (se, se_cov, bias) = match est {
-            Some((se, b, cov)) => (se, Some(cov), Some(b)),
-            None => (e, None, None),
+        let (se, bias) = match &est {
+            Some(fit) => (fit.se, Some(fit.bias)),
+            None => (e, None),
         };
         sensitive_axes.push(SensitiveAxis {
             index: i + 1,
@@ -409,7 +420,6 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
         let mut var_a = Vec::with_capacity(k_n);
         let mut nu_a = Vec::with_capacity(k_n);
         let mut model_var = Vec::with_capacity(k_n);
-        let sigma2 = inp.noise.sample_std_mps2().powi(2);
         for (k, p) in inp.positions.iter().enumerate() {
             let revs = &p.rotation.revolutions;
             let w: f64 = revs.iter().map(|r| r.weight).sum();
@@ -503,7 +513,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 angles: &angles,
                 omega_radps: omega,
                 se,
-                se_cov,
+                se_fit: est.as_ref(),
                 rho0,
                 residuals: &residuals,
                 harmonic_mps2: &harmonic,

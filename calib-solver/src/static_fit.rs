@@ -172,13 +172,23 @@ pub struct SensitiveAxis {
     pub bias_mps2: Option<f64>,
 }
 
+/// The fitted sensitive vector with its covariance and its gain on the data:
+/// δse = Σ_k gain_k·δc_k (how a disturbance of position k's constant moves it).
+#[derive(Debug, Clone)]
+pub(crate) struct SensitiveFit {
+    pub se: Vector3<f64>,
+    pub bias: f64,
+    pub cov: Matrix3<f64>,
+    pub gain: Vec<Vector3<f64>>,
+}
+
 /// Least squares c_k = g·(ω̂_k, se) + bias over positions; None when the gravity
 /// directions with the bias column do not have full rank (condition > 1e4).
 pub(crate) fn estimate_sensitive_vector(
     spin_axes: &[Vector3<f64>],
     constants: &[f64],
     vars: &[f64],
-) -> Option<(Vector3<f64>, f64, Matrix3<f64>)> {
+) -> Option<SensitiveFit> {
     let k = spin_axes.len();
     if k < 4 {
         return None;
@@ -197,8 +207,14 @@ pub(crate) fn estimate_sensitive_vector(
         return None;
     }
     let ntn_inv = (x.transpose() * &x).try_inverse()?;
-    let beta = &ntn_inv * x.transpose() * y;
-    let se = Vector3::new(beta[0], beta[1], beta[2]);
-    let cov = ntn_inv.fixed_view::<3, 3>(0, 0).into_owned();
-    Some((se, beta[3], cov))
+    let pinv = &ntn_inv * x.transpose();
+    let beta = &pinv * y;
+    Some(SensitiveFit {
+        se: Vector3::new(beta[0], beta[1], beta[2]),
+        bias: beta[3],
+        cov: ntn_inv.fixed_view::<3, 3>(0, 0).into_owned(),
+        gain: (0..k)
+            .map(|r| Vector3::new(pinv[(0, r)], pinv[(1, r)], pinv[(2, r)]) / vars[r].sqrt())
+            .collect(),
+    })
 }

@@ -216,8 +216,8 @@ pub struct TypeBContext<'a> {
     pub omega_radps: f64,
     /// Sensitive vector used in W.
     pub se: Vector3<f64>,
-    /// Covariance of the estimated sensitive vector, or None when nominal.
-    pub se_cov: Option<Matrix3<f64>>,
+    /// The sensitive-vector fit (covariance, gain), or None when the axis is nominal.
+    pub se_fit: Option<&'a crate::static_fit::SensitiveFit>,
     pub rho0: Vector3<f64>,
     pub residuals: &'a [f64],
     /// First-harmonic amplitude of gravity at each position, m/s².
@@ -252,14 +252,27 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
     };
     let mut terms = Vec::new();
 
-    // Table angle accuracy: each position's β and γ independently.
+    // Table angle accuracy: each position's β and γ independently. An angle error turns
+    // the spin axis (W_k) and, when se is estimated from the static gravity directions,
+    // moves the estimate: the static constant c_k changes by g·(δω̂_k, se).
     let du = tb.table_angle_arcsec * ARCSEC;
     let mut effects = Vec::new();
     for k in 0..k_n {
         let (b, g) = ctx.angles[k];
         for (db, dg) in [(du, 0.0), (0.0, du)] {
             let mut dws = vec![Vector3::zeros(); k_n];
+            let d_axis = spin_axis_p(b + db, g + dg) - spin_axis_p(b, g);
             dws[k] = w_of(b + db, g + dg, &ctx.se) - design.ws[k];
+            if let Some(fit) = ctx.se_fit {
+                // The solver reads c_k + δc_k with the nominal axis: its se moves by
+                // gain·δc while the data keep the true one (so this part enters with the
+                // opposite sign to the spin-axis change: δW = W_true − W_used).
+                let dse = fit.gain[k] * (crate::geometry::G * d_axis.dot(&ctx.se));
+                for (kk, dw) in dws.iter_mut().enumerate() {
+                    let (bb, gg) = ctx.angles[kk];
+                    *dw -= w_of(bb, gg, &(ctx.se + dse)) - design.ws[kk];
+                }
+            }
             effects.push(design.delta_for_w(&dws, &ctx.rho0, ctx.residuals));
         }
     }
@@ -289,9 +302,9 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
             .collect();
         effects.push(design.delta_for_w(&dws, &ctx.rho0, ctx.residuals));
     };
-    let name = match ctx.se_cov {
-        Some(cov) => {
-            let eig = cov.symmetric_eigen();
+    let name = match ctx.se_fit {
+        Some(fit) => {
+            let eig = fit.cov.symmetric_eigen();
             for i in 0..3 {
                 perturb(eig.eigenvectors.column(i) * eig.eigenvalues[i].max(0.0).sqrt());
             }

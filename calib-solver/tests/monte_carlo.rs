@@ -45,6 +45,7 @@ fn monte_carlo_coverage_and_prediction() {
     let (mut covered, mut total, mut z2) = (0usize, 0usize, 0.0);
     let mut errors = [[0.0f64; 3]; 3];
     let (mut tilt_z2, mut tilt_err) = (0.0, 0.0);
+    let (mut chi2, mut chi2_dof) = (0.0, 0usize);
     for seed in 0..seeds {
         let cal = solve(&run(&plan, &imu, &truth, TypeBInputs::none(), 1000 + seed)).unwrap();
         if seed == 0 {
@@ -62,6 +63,8 @@ fn monte_carlo_coverage_and_prediction() {
                 errors[i][j] += err * err;
             }
         }
+        chi2 += cal.chi2.value;
+        chi2_dof += cal.chi2.dof;
         let t = cal.tilt.unwrap();
         tilt_z2 += ((t.tilt_arcsec - 40.0) / t.tilt_std_arcsec).powi(2);
         tilt_err += t.tilt_arcsec - 40.0;
@@ -73,6 +76,10 @@ fn monte_carlo_coverage_and_prediction() {
         "coverage {coverage:.4}, RMS(error/σ) {rms_z:.3}, tilt RMS z {tilt_rms_z:.3}, mean tilt error {:.3}\"",
         tilt_err / seeds as f64
     );
+    // χ² over the 2 redundant positions per accelerometer: about its dof.
+    let chi2_ratio = chi2 / chi2_dof as f64;
+    println!("χ²/dof {chi2_ratio:.3}");
+    assert!((0.7..=1.5).contains(&chi2_ratio), "χ²/dof = {chi2_ratio}");
     assert!((coverage - 0.95).abs() <= 0.03, "coverage {coverage}");
     assert!((0.8..=1.2).contains(&rms_z), "RMS(error/σ) = {rms_z}");
     assert!(

@@ -55,7 +55,11 @@ fn exact_synthetic_recovery_default_plan() {
             let se = Vector3::from(cal.sensitive_axes[i].vector);
             assert!((se - truth.se[i]).norm() < 1e-9);
         }
-        assert!(cal.chi2.value < 1e-6 || cal.chi2.value.is_finite());
+        // Consistent equations: every residual vanishes.
+        for r in cal.residuals.iter().flat_map(|p| &p.accelerometers) {
+            assert!(r.residual_mps2.abs() < 1e-12, "{r:?}");
+            assert!((r.fitted_mps2 - r.delta_mps2).abs() < 1e-12);
+        }
     }
 }
 
@@ -374,4 +378,168 @@ fn mismatched_input_is_refused() {
             .to_string()
             .contains("plan.rate_dps")
     );
+}
+
+/// Type B terms propagate their causes: a rate error u scales W by 2u, so the rate term is
+/// 2u·|ρ0| per component; a table whose true rate is u fast biases ρ0 by 2u·ρ0, which
+/// the term covers.
+#[test]
+fn rate_term_matches_a_true_rate_error() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let type_b = TypeBInputs {
+        rate_ppm: 100.0,
+        ..TypeBInputs::none()
+    };
+    let cal = solve(&run(
+        &plan,
+        &imu,
+        &Truth::nominal(&rho0, noiseless(100.0)),
+        type_b,
+        4,
+    ))
+    .unwrap();
+    for (i, b) in cal.budget.iter().enumerate() {
+        let t = b.terms.iter().find(|t| t.name == "rate accuracy").unwrap();
+        assert_eq!(t.kind, "B");
+        for j in 0..3 {
+            assert!(
+                (t.std_mm[j] - 2e-4 * rho0[i][j].abs()).abs() < 1e-9,
+                "{i} {j}: {}",
+                t.std_mm[j]
+            );
+        }
+        // The other Type B terms are zero with zero inputs (nothing invented).
+        let others: f64 = b
+            .terms
+            .iter()
+            .filter(|t| t.name == "axis intersection")
+            .map(|t| t.std_mm[0])
+            .sum();
+        assert_eq!(others, 0.0);
+    }
+    // The true table turns 100 ppm fast: solved with the commanded rate, ρ0 comes out
+    // scaled by (1 + 1e-4)², the term's cause.
+    let fast = Plan {
+        rate_dps: plan.rate_dps * (1.0 + 1e-4),
+        ..plan.clone()
+    };
+    let mut input = run(
+        &fast,
+        &imu,
+        &Truth::nominal(&rho0, noiseless(100.0)),
+        type_b,
+        4,
+    );
+    // The station gated and solved with the commanded rate.
+    input.plan = plan.clone();
+    for p in &mut input.positions {
+        p.rotation.rate_dps = plan.rate_dps;
+    }
+    let cal2 = solve(&input).unwrap();
+    for (i, a) in cal2.accelerometers.iter().enumerate() {
+        for j in 0..3 {
+            let err = a.rho0_mm[j] - rho0[i][j];
+            assert!(
+                (err - 2e-4 * rho0[i][j]).abs() < 2e-6 * rho0[i][j].abs().max(1.0),
+                "{i} {j}: {err}"
+            );
+            assert!(
+                err.abs()
+                    <= 1.001
+                        * cal.budget[i]
+                            .terms
+                            .iter()
+                            .find(|t| t.name == "rate accuracy")
+                            .unwrap()
+                            .std_mm[j]
+            );
+        }
+    }
+}
+
+/// A table angle error of the stated size (any one position, β or γ) leaves an error the
+/// table-angle term covers: the term lists exactly these causes, first order.
+#[test]
+fn table_angle_term_covers_true_angle_errors() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let type_b = TypeBInputs {
+        table_angle_arcsec: 10.0,
+        ..TypeBInputs::none()
+    };
+    let u_deg = 10.0 / 3600.0;
+    let mut worst: f64 = 0.0;
+    for k in 0..plan.positions.len() {
+        for axis in 0..2 {
+            let mut actual = plan.clone();
+            if axis == 0 {
+                actual.positions[k].beta_deg += u_deg;
+            } else {
+                actual.positions[k].gamma_deg += u_deg;
+            }
+            let mut input = run(
+                &actual,
+                &imu,
+                &Truth::nominal(&rho0, noiseless(100.0)),
+                type_b,
+                4,
+            );
+            input.plan = plan.clone();
+            let cal = solve(&input).unwrap();
+            for (i, a) in cal.accelerometers.iter().enumerate() {
+                let t = cal.budget[i]
+                    .terms
+                    .iter()
+                    .find(|t| t.name == "table angle accuracy")
+                    .unwrap();
+                for j in 0..3 {
+                    let err = a.rho0_mm[j] - rho0[i][j];
+                    worst = worst.max(err.abs() / t.std_mm[j]);
+                }
+            }
+        }
+    }
+    println!("worst single-cause error / term = {worst}");
+    assert!(worst <= 1.01, "single-cause error / term = {worst}");
+    assert!(worst > 0.3, "the causes matter: {worst}");
+}
+
+/// Axes that miss each other by the stated distance (either horizontal direction of the
+/// outer gimbal) leave an error the axis-intersection term covers.
+#[test]
+fn axis_intersection_term_covers_true_offsets() {
+    let plan = short_plan();
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let type_b = TypeBInputs {
+        axis_intersection_mm: 0.05,
+        ..TypeBInputs::none()
+    };
+    let mut worst: f64 = 0.0;
+    for dir in [Vector3::x(), Vector3::z()] {
+        let mut truth = Truth::nominal(&rho0, noiseless(100.0));
+        truth.axis_offset = dir * 0.05e-3;
+        let cal = solve(&run(&plan, &imu, &truth, type_b, 4)).unwrap();
+        for (i, a) in cal.accelerometers.iter().enumerate() {
+            let t = cal.budget[i]
+                .terms
+                .iter()
+                .find(|t| t.name == "axis intersection")
+                .unwrap();
+            for j in 0..3 {
+                let err = a.rho0_mm[j] - rho0[i][j];
+                if t.std_mm[j] > 1e-9 {
+                    worst = worst.max(err.abs() / t.std_mm[j]);
+                } else {
+                    assert!(err.abs() < 1e-9);
+                }
+            }
+        }
+    }
+    println!("worst single-cause error / term = {worst}");
+    assert!(worst <= 1.0 + 1e-6, "single-cause error / term = {worst}");
+    assert!(worst > 0.5, "the causes matter: {worst}");
 }

@@ -2,7 +2,7 @@
 //! accumulators exactly as the server does (settle discarded, exact windows, gate).
 #![allow(dead_code, clippy::needless_range_loop)]
 
-use calib_solver::geometry::{G, gravity_p, spin_axis_p};
+use calib_solver::geometry::{G, gravity_p, outer_to_p, spin_axis_p};
 use calib_solver::{
     ImuLayout, NoiseModel, Plan, PositionData, Progress, RotationGate, SolveInput,
     StaticAccumulator, TableGeometry, TypeBInputs, window_samples,
@@ -25,6 +25,8 @@ pub struct Truth {
     /// Samples between steps (table moves), not fed: before the first azimuth, before
     /// the others, before the rotation (spin-up). Settle comes on top.
     pub gap_samples: [u64; 3],
+    /// Offset of the middle/inner axes from the outer axis, in the outer gimbal, m.
+    pub axis_offset: Vector3<f64>,
     /// Per-channel multiplier of the white noise.
     pub noise_scale: Vec<f64>,
     /// Drop every sample whose index satisfies this (lost samples).
@@ -42,6 +44,7 @@ impl Truth {
             noise,
             gap_samples: [50, 50, 50],
             noise_scale: vec![1.0; n],
+            axis_offset: Vector3::zeros(),
             lose: None,
         }
     }
@@ -126,7 +129,7 @@ pub fn run(
             let g_p = gravity_p(alpha0 + omega * t, beta, gamma, truth.tilt);
             let mut a = [0.0; 3];
             for i in 0..n_acc {
-                let r = truth.rho0[i];
+                let r = truth.rho0[i] + outer_to_p(beta, gamma) * truth.axis_offset;
                 let f = spin.cross(&spin.cross(&r)) - g_p;
                 a[i] = f.dot(&truth.se[i]) + bias[i] + sigma * truth.noise_scale[i] * normal();
             }
