@@ -175,7 +175,7 @@ pub struct SensitiveAxis {
 /// The fitted sensitive vector with its covariance and its gain on the data:
 /// δse = Σ_k gain_k·δc_k (how a disturbance of position k's constant moves it).
 #[derive(Debug, Clone)]
-pub(crate) struct SensitiveFit {
+pub struct SensitiveFit {
     pub se: Vector3<f64>,
     pub bias: f64,
     pub cov: Matrix3<f64>,
