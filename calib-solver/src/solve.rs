@@ -514,7 +514,9 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 omega_radps: omega,
                 se,
                 se_fit: est.as_ref(),
-                rho0,
+                // Blind components are unknown, not zero: couplings through them (e.g. a
+                // misalignment times an unseen arm) are evaluated at the expected arm.
+                rho0: rho0 + design.null_proj * Vector3::repeat(inp.type_b.expected_arm_mm * 1e-3),
                 residuals: &residuals,
                 harmonic_mps2: &harmonic,
                 gating_fraction: &gating,

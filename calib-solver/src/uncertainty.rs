@@ -30,7 +30,8 @@ pub struct TypeBInputs {
     pub gating_samples: f64,
     /// IMU sample-clock accuracy, ppm (a clock error stretches the revolution window).
     pub imu_clock_ppm: f64,
-    /// Lever-arm magnitude assumed by plan prediction for the ρ-proportional terms, mm.
+    /// Lever-arm magnitude assumed for the ρ-proportional terms where ρ is not measured:
+    /// by plan prediction, and in the blind directions of a partly observable plan, mm.
     pub expected_arm_mm: f64,
 }
 

@@ -543,3 +543,51 @@ fn axis_intersection_term_covers_true_offsets() {
     assert!(worst <= 1.0 + 1e-6, "single-cause error / term = {worst}");
     assert!(worst > 0.5, "the causes matter: {worst}");
 }
+
+/// With one gravity direction (single-axis plan) the sensitive axis cannot be estimated:
+/// the nominal misalignment/scale term must cover a true misalignment or scale error of
+/// the stated size.
+#[test]
+fn nominal_axis_term_covers_true_misalignment() {
+    let plan = Plan {
+        revolutions: 2,
+        static_dwell_s: 1.0,
+        settle_s: 0.5,
+        ..Plan::source_single_axis()
+    };
+    let x = calib_solver::Accelerometer {
+        axis: [1.0, 0.0, 0.0],
+    };
+    let imu = ImuLayout {
+        accelerometers: vec![x],
+        reference_offset_mm: [0.0; 3],
+    };
+    let rho0 = [[28.08, 3.0, -12.0]];
+    let type_b = TypeBInputs {
+        misalignment_mrad: 1.0,
+        scale_factor_ppm: 500.0,
+        // The unseen arm components (ρ12, ρ13) couple through a misalignment.
+        expected_arm_mm: 50.0,
+        ..TypeBInputs::none()
+    };
+    let mut worst: f64 = 0.0;
+    for se in [
+        Vector3::new(1.0, 0.0, 1e-3),
+        Vector3::new(1.0, -1e-3, 0.0),
+        Vector3::new(1.0 + 5e-4, 0.0, 0.0),
+    ] {
+        let mut truth = Truth::nominal(&rho0, noiseless(100.0));
+        truth.se = vec![se];
+        let cal = solve(&run(&plan, &imu, &truth, type_b, 4)).unwrap();
+        let t = cal.budget[0]
+            .terms
+            .iter()
+            .find(|t| t.name.starts_with("sensitive axis (nominal"))
+            .unwrap();
+        let err = cal.accelerometers[0].rho0_mm[0] - rho0[0][0];
+        worst = worst.max(err.abs() / t.std_mm[0]);
+    }
+    println!("worst single-cause error / term = {worst}");
+    assert!(worst <= 1.0 + 1e-3, "single-cause error / term = {worst}");
+    assert!(worst > 0.2, "the causes matter: {worst}");
+}
