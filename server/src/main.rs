@@ -1,4 +1,4 @@
-fn main() {
-    eprintln!("server: not built yet");
-    std::process::exit(2);
+//! The calibration station (`cargo run --release -p server -- --help`).
+fn main() -> std::process::ExitCode {
+    server::main_entry()
 }

@@ -1,0 +1,524 @@
+//! REST API and SSE: `service-contract.md` plus ARCHITECTURE.md's "REST API beyond".
+
+use std::convert::Infallible;
+use std::time::Duration;
+
+use axum::Json;
+use axum::extract::{Path, Request, State};
+use axum::http::{Method, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use calib_solver::{ImuLayout, Plan};
+use futures::{Stream, StreamExt};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::AppState;
+use crate::error::{ApiError, ErrorBody, JsonBody};
+use crate::run::{Progress, RunState};
+use crate::storage;
+
+// ---------------------------------------------------------------------------------
+// Bodies
+
+/// `POST /api/runs` body: every field optional (the spec's default plan and timing).
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateRun {
+    pub label: Option<String>,
+    #[schema(value_type = Option<Object>)]
+    pub plan: Option<Plan>,
+    #[schema(value_type = Option<Object>)]
+    pub imu: Option<ImuLayout>,
+    /// IMU warm-up before the first position, s of the sample clock (default: the
+    /// station's `--warmup-s`).
+    pub warmup_s: Option<f64>,
+}
+
+/// `POST /api/plan/predict` body.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PredictRequest {
+    #[schema(value_type = Option<Object>)]
+    pub plan: Option<Plan>,
+    #[schema(value_type = Option<Object>)]
+    pub imu: Option<ImuLayout>,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ProgressView {
+    pub fraction: f64,
+    pub step: String,
+    pub eta_s: Option<f64>,
+    pub step_index: Option<i64>,
+    pub steps_total: i64,
+}
+
+/// `GET /api/runs/{id}`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RunView {
+    pub id: String,
+    pub label: Option<String>,
+    /// `pending`, `running`, `solving`, `completed`, `failed`, `aborted`, `interrupted`.
+    pub state: String,
+    pub progress: ProgressView,
+    pub error: Option<String>,
+    pub created_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+    #[schema(value_type = Object)]
+    pub plan: serde_json::Value,
+    #[schema(value_type = Object)]
+    pub imu: serde_json::Value,
+    pub warmup_s: f64,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RunSummary {
+    pub id: String,
+    pub label: Option<String>,
+    pub state: String,
+    pub created_at: String,
+    pub finished_at: Option<String>,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StepView {
+    pub index: i64,
+    /// 1-based plan position.
+    pub position: i64,
+    pub gamma_deg: f64,
+    pub beta_deg: f64,
+    /// `static` or `rotation`.
+    pub kind: String,
+    pub azimuth_deg: Option<f64>,
+    /// `pending`, `running` or `done`.
+    pub state: String,
+    pub first_index: Option<i64>,
+    pub last_index: Option<i64>,
+    pub samples: i64,
+    pub lost: i64,
+}
+
+impl From<storage::StepRow> for StepView {
+    fn from(s: storage::StepRow) -> Self {
+        StepView {
+            index: s.index,
+            position: s.position,
+            gamma_deg: s.gamma_deg,
+            beta_deg: s.beta_deg,
+            kind: s.kind,
+            azimuth_deg: s.azimuth_deg,
+            state: s.state,
+            first_index: s.first_index,
+            last_index: s.last_index,
+            samples: s.samples,
+            lost: s.lost,
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------
+// Auth
+
+/// Mutating requests need `Authorization: Bearer <token>` when `--api-token` is set.
+pub async fn require_token(
+    State(state): State<AppState>,
+    req: Request,
+    next: Next,
+) -> Result<Response, ApiError> {
+    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    if let (true, Some(token)) = (mutating, state.config.api_token.as_deref()) {
+        let given = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .map(str::trim);
+        if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
+            return Err(ApiError::Unauthorized);
+        }
+    }
+    Ok(next.run(req).await)
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+// ---------------------------------------------------------------------------------
+// Handlers
+
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive")))]
+pub async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ok"}))
+}
+
+#[utoipa::path(get, path = "/api/station",
+    responses((status = 200, description = "devices, connection, counters", body = Object)))]
+pub async fn station(State(state): State<AppState>) -> Json<serde_json::Value> {
+    let active = state.runs.active_id().await;
+    let mut v = state.devices.view(active.is_none()).await;
+    v["active_run"] = active.map_or(serde_json::Value::Null, |id| id.to_string().into());
+    Json(v)
+}
+
+#[utoipa::path(get, path = "/api/runs",
+    responses((status = 200, description = "runs, newest first", body = [RunSummary])))]
+pub async fn list_runs(State(state): State<AppState>) -> Result<Json<Vec<RunSummary>>, ApiError> {
+    let rows = storage::runs(&state.pool).await?;
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows {
+        let live = state.runs.progress(r.id).await;
+        out.push(RunSummary {
+            id: r.id.to_string(),
+            label: r.label,
+            state: live.map_or(r.state, |p| p.state.as_str().to_string()),
+            created_at: r.created_at,
+            finished_at: r.finished_at,
+        });
+    }
+    Ok(Json(out))
+}
+
+#[utoipa::path(post, path = "/api/runs", request_body = CreateRun,
+    responses(
+        (status = 201, description = "run started", body = RunView),
+        (status = 401, description = "token missing or wrong", body = ErrorBody),
+        (status = 409, description = "another run is active", body = ErrorBody),
+        (status = 422, description = "invalid request (field named)", body = ErrorBody)))]
+pub async fn create_run(
+    State(state): State<AppState>,
+    JsonBody(req): JsonBody<CreateRun>,
+) -> Result<(StatusCode, Json<RunView>), ApiError> {
+    let id = crate::run::start(&state, req).await?;
+    Ok((StatusCode::CREATED, Json(run_view(&state, id).await?)))
+}
+
+fn parse_id(id: &str) -> Result<i64, ApiError> {
+    id.parse::<i64>()
+        .map_err(|_| ApiError::NotFound(format!("run {id:?}")))
+}
+
+/// The run's body: the stored row, with live progress while it is active.
+pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
+    let row = storage::run(&state.pool, id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
+    let live = state.runs.progress(id).await;
+    let (run_state, error, progress) = match live {
+        Some(p) => (
+            p.state.as_str().to_string(),
+            p.error.clone(),
+            progress_view(&p),
+        ),
+        None => {
+            let steps = storage::steps(&state.pool, id).await?;
+            let total = steps.len() as i64;
+            let done = steps.iter().filter(|s| s.state == "done").count() as i64;
+            let first_open = steps.iter().find(|s| s.state != "done").map(|s| s.index);
+            let fraction = if row.state == "completed" {
+                1.0
+            } else if total > 0 {
+                done as f64 / total as f64
+            } else {
+                0.0
+            };
+            let step = match row.state.as_str() {
+                "completed" => "completed".to_string(),
+                "pending" => "pending".to_string(),
+                s => match first_open {
+                    Some(i) => format!("{s} at step {}/{total}", i + 1),
+                    None => s.to_string(),
+                },
+            };
+            (
+                row.state.clone(),
+                row.error.clone(),
+                ProgressView {
+                    fraction,
+                    step,
+                    eta_s: None,
+                    step_index: first_open,
+                    steps_total: total,
+                },
+            )
+        }
+    };
+    Ok(RunView {
+        id: row.id.to_string(),
+        label: row.label,
+        state: run_state,
+        progress,
+        error,
+        created_at: row.created_at,
+        started_at: row.started_at,
+        finished_at: row.finished_at,
+        plan: serde_json::from_str(&row.plan_json).unwrap_or(serde_json::Value::Null),
+        imu: serde_json::from_str(&row.imu_json).unwrap_or(serde_json::Value::Null),
+        warmup_s: row.warmup_s,
+    })
+}
+
+fn progress_view(p: &Progress) -> ProgressView {
+    ProgressView {
+        fraction: p.fraction,
+        step: p.step.clone(),
+        eta_s: p.eta_s,
+        step_index: p.step_index,
+        steps_total: p.steps_total,
+    }
+}
+
+#[utoipa::path(get, path = "/api/runs/{id}", params(("id" = String, Path)),
+    responses((status = 200, body = RunView), (status = 404, body = ErrorBody)))]
+pub async fn get_run(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<RunView>, ApiError> {
+    Ok(Json(run_view(&state, parse_id(&id)?).await?))
+}
+
+#[utoipa::path(get, path = "/api/runs/{id}/steps", params(("id" = String, Path)),
+    responses((status = 200, body = [StepView]), (status = 404, body = ErrorBody)))]
+pub async fn get_steps(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Vec<StepView>>, ApiError> {
+    let id = parse_id(&id)?;
+    ensure_run(&state, id).await?;
+    let steps = storage::steps(&state.pool, id).await?;
+    Ok(Json(steps.into_iter().map(StepView::from).collect()))
+}
+
+#[utoipa::path(get, path = "/api/runs/{id}/log", params(("id" = String, Path)),
+    responses((status = 200, description = "the run's events", body = Object), (status = 404, body = ErrorBody)))]
+pub async fn get_log(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<Vec<storage::EventRow>>, ApiError> {
+    let id = parse_id(&id)?;
+    ensure_run(&state, id).await?;
+    Ok(Json(storage::events(&state.pool, id).await?))
+}
+
+async fn ensure_run(state: &AppState, id: i64) -> Result<storage::RunRow, ApiError> {
+    storage::run(&state.pool, id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))
+}
+
+#[utoipa::path(get, path = "/api/runs/{id}/result", params(("id" = String, Path)),
+    responses((status = 200, description = "the calibration", body = Object),
+        (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
+pub async fn get_result(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    let row = ensure_run(&state, id).await?;
+    let live = state.runs.progress(id).await;
+    let run_state = live.map_or(row.state.clone(), |p| p.state.as_str().to_string());
+    if run_state != "completed" {
+        return Err(ApiError::Conflict(format!(
+            "run {id} is {run_state}; its result exists once it is completed"
+        )));
+    }
+    let json = storage::result_json(&state.pool, id)
+        .await?
+        .ok_or_else(|| {
+            ApiError::Internal(anyhow::anyhow!("run {id} completed without a result"))
+        })?;
+    Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
+}
+
+#[utoipa::path(post, path = "/api/runs/{id}/abort", params(("id" = String, Path)),
+    responses((status = 200, body = RunView), (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, description = "not active", body = ErrorBody)))]
+pub async fn abort_run(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<RunView>, ApiError> {
+    let id = parse_id(&id)?;
+    ensure_run(&state, id).await?;
+    state.runs.abort(id).await?;
+    Ok(Json(run_view(&state, id).await?))
+}
+
+#[utoipa::path(post, path = "/api/runs/{id}/resume", params(("id" = String, Path)),
+    responses((status = 200, body = RunView), (status = 401, body = ErrorBody),
+        (status = 404, body = ErrorBody), (status = 409, description = "not resumable or another run active", body = ErrorBody)))]
+pub async fn resume_run(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Json<RunView>, ApiError> {
+    let id = parse_id(&id)?;
+    crate::run::resume(&state, id).await?;
+    Ok(Json(run_view(&state, id).await?))
+}
+
+#[utoipa::path(get, path = "/api/runs/{id}/samples.csv", params(("id" = String, Path)),
+    responses((status = 200, description = "run,step,index,ax,ay,az,gx,gy,gz,temp_c", content_type = "text/csv"),
+        (status = 404, body = ErrorBody)))]
+pub async fn samples_csv(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    ensure_run(&state, id).await?;
+    let header_line = futures::stream::once(async {
+        Ok::<_, std::io::Error>(bytes::Bytes::from_static(
+            b"run,step,index,ax,ay,az,gx,gy,gz,temp_c\n",
+        ))
+    });
+    // Rows are grouped into chunks of ~256 to keep the per-chunk overhead low.
+    let rows = storage::samples(&state.pool, id).chunks(256).map(|chunk| {
+        use std::fmt::Write;
+        let mut s = String::with_capacity(chunk.len() * 120);
+        for r in chunk {
+            let r = r.map_err(std::io::Error::other)?;
+            let step = r.step.map(|v| v.to_string()).unwrap_or_default();
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{},{}",
+                r.run_id, step, r.idx, r.ax, r.ay, r.az, r.gx, r.gy, r.gz, r.temp_c
+            );
+        }
+        Ok(bytes::Bytes::from(s))
+    });
+    let body = axum::body::Body::from_stream(header_line.chain(rows));
+    Ok((
+        [
+            (header::CONTENT_TYPE, "text/csv; charset=utf-8".to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"run-{id}-samples.csv\""),
+            ),
+        ],
+        body,
+    )
+        .into_response())
+}
+
+#[utoipa::path(post, path = "/api/plan/predict", request_body = PredictRequest,
+    responses((status = 200, description = "predicted uncertainty", body = Object),
+        (status = 422, description = "invalid or blind plan", body = ErrorBody)))]
+pub async fn predict(
+    State(state): State<AppState>,
+    JsonBody(req): JsonBody<PredictRequest>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let plan = req.plan.unwrap_or_default();
+    let imu = req.imu.unwrap_or_default();
+    Ok(Json(crate::run::predict(&state, &plan, &imu)?))
+}
+
+// ---------------------------------------------------------------------------------
+// SSE
+
+/// Least time between two `progress` events without a step change.
+const PROGRESS_EVERY: Duration = Duration::from_millis(200);
+
+#[utoipa::path(get, path = "/api/runs/{id}/events", params(("id" = String, Path)),
+    responses((status = 200, description = "SSE: `progress` events, then `end`", content_type = "text/event-stream"),
+        (status = 404, body = ErrorBody)))]
+pub async fn run_events(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Sse<impl Stream<Item = Result<Event, Infallible>>>, ApiError> {
+    let id = parse_id(&id)?;
+    ensure_run(&state, id).await?;
+    let rx = state.runs.subscribe(id).await;
+    let shutdown = state.shutdown.clone();
+    let stream = futures::stream::unfold(
+        SseState {
+            state: state.clone(),
+            id,
+            rx,
+            last_step: None,
+            last_sent: None,
+            done: false,
+        },
+        next_event,
+    )
+    .take_until(async move { shutdown.cancelled().await });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10))))
+}
+
+struct SseState {
+    state: AppState,
+    id: i64,
+    rx: Option<tokio::sync::watch::Receiver<Progress>>,
+    last_step: Option<(Option<i64>, RunState)>,
+    last_sent: Option<tokio::time::Instant>,
+    done: bool,
+}
+
+async fn next_event(mut s: SseState) -> Option<(Result<Event, Infallible>, SseState)> {
+    if s.done {
+        return None;
+    }
+    loop {
+        let Some(rx) = s.rx.as_mut() else {
+            // Not active (finished, or never started): the final body, once.
+            s.done = true;
+            return Some((Ok(end_event(&s.state, s.id).await), s));
+        };
+        let p = rx.borrow_and_update().clone();
+        if p.state.is_terminal() {
+            s.done = true;
+            // The run task writes its final state before it publishes it.
+            return Some((Ok(end_event(&s.state, s.id).await), s));
+        }
+        let key = (p.step_index, p.state);
+        let changed = s.last_step != Some(key);
+        let due = s.last_sent.is_none_or(|t| t.elapsed() >= PROGRESS_EVERY);
+        if changed || due {
+            s.last_step = Some(key);
+            s.last_sent = Some(tokio::time::Instant::now());
+            let ev = progress_event(&s.state, s.id, &p).await;
+            return Some((Ok(ev), s));
+        }
+        // Wait for the next change, or until another progress event is due.
+        let wait =
+            PROGRESS_EVERY.saturating_sub(s.last_sent.map_or(Duration::ZERO, |t| t.elapsed()));
+        tokio::select! {
+            r = rx.changed() => {
+                if r.is_err() {
+                    // The run task is gone: whatever it left is final.
+                    s.rx = None;
+                }
+            }
+            _ = tokio::time::sleep(wait) => {}
+        }
+    }
+}
+
+async fn progress_event(state: &AppState, id: i64, p: &Progress) -> Event {
+    let mut body = match run_view(state, id).await {
+        Ok(v) => serde_json::to_value(v).unwrap_or_default(),
+        Err(_) => serde_json::json!({"id": id.to_string()}),
+    };
+    body["state"] = p.state.as_str().into();
+    body["progress"] = serde_json::to_value(progress_view(p)).unwrap_or_default();
+    body["live"] = state.devices.live_json();
+    body["counters"] = serde_json::to_value(state.devices.imu_counters()).unwrap_or_default();
+    Event::default()
+        .event("progress")
+        .json_data(body)
+        .unwrap_or_default()
+}
+
+async fn end_event(state: &AppState, id: i64) -> Event {
+    let body = match run_view(state, id).await {
+        Ok(v) => serde_json::to_value(v).unwrap_or_default(),
+        Err(e) => serde_json::json!({"id": id.to_string(), "error": e.to_string()}),
+    };
+    Event::default()
+        .event("end")
+        .json_data(body)
+        .unwrap_or_default()
+}

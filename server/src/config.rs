@@ -1,0 +1,258 @@
+//! The station's settings: one `clap` parser, every flag also an `STATION_*` variable.
+//!
+//! The first eight flags are `service-contract.md`'s; the rest are the station's own.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use calib_solver::predict::NoiseModel;
+use calib_solver::uncertainty::TypeBInputs;
+use clap::Parser;
+use table_driver::imu::{GyroWords, ImuFormat};
+use table_driver::sim::Speed;
+use table_driver::transport::DeviceSpec;
+
+/// Turntable calibration station: drives the table, logs the IMU, solves the lever arms.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "server", version, about)]
+pub struct Config {
+    /// HTTP address to serve the API and the page on.
+    #[arg(long, env = "STATION_LISTEN", default_value = "127.0.0.1:8080")]
+    pub listen: SocketAddr,
+
+    /// Database URL (created and migrated on start).
+    #[arg(long, env = "STATION_DB", default_value = "sqlite://data/station.db")]
+    pub db: String,
+
+    /// Table controller: `sim`, or `serial:PATH` with optional `?baud=N`.
+    #[arg(long, env = "STATION_TABLE", default_value = "sim")]
+    pub table: DeviceSpec,
+
+    /// IMU: `sim`, or `serial:PATH` with optional `?baud=N`.
+    #[arg(long, env = "STATION_IMU", default_value = "sim")]
+    pub imu: DeviceSpec,
+
+    /// IMU wire format: `kvh1750a` or `vnimu`.
+    #[arg(long, env = "STATION_IMU_FORMAT", default_value = "kvh1750a")]
+    pub imu_format: ImuFormat,
+
+    /// The IMU's output rate in Hz: the sample clock.
+    #[arg(long, env = "STATION_IMU_RATE", default_value_t = 1000.0, value_parser = positive_f64)]
+    pub imu_rate: f64,
+
+    /// KVH gyro words: `delta` (rad per sample) or `rate` (rad/s).
+    #[arg(long, env = "STATION_IMU_GYRO", default_value = "delta")]
+    pub imu_gyro: GyroWords,
+
+    /// When set, every mutating request needs `Authorization: Bearer <token>`.
+    #[arg(long, env = "STATION_API_TOKEN")]
+    pub api_token: Option<String>,
+
+    // ---- the station's own settings ----
+    /// Built-in simulator speed: `max` (as fast as the station consumes) or a factor
+    /// of real time (e.g. `1` = real time, `20` = twenty times faster).
+    #[arg(long, env = "STATION_SIM_SPEED", default_value = "max")]
+    pub sim_speed: Speed,
+
+    /// Built-in simulator description (TOML, `table-driver` SimConfig); default: a
+    /// tactical-grade unit on a slightly tilted table.
+    #[arg(long, env = "STATION_SIM_CONFIG")]
+    pub sim_config: Option<PathBuf>,
+
+    /// Baud rate of `--table serial:PATH` when the spec names none.
+    #[arg(long, env = "STATION_TABLE_BAUD", default_value_t = 115_200)]
+    pub table_baud: u32,
+
+    /// Baud rate of `--imu serial:PATH` when the spec names none.
+    #[arg(long, env = "STATION_IMU_BAUD", default_value_t = 921_600)]
+    pub imu_baud: u32,
+
+    /// IMU warm-up before the first position, seconds of the sample clock (a run's
+    /// request may set its own `warmup_s`).
+    #[arg(long, env = "STATION_WARMUP_S", default_value_t = 0.0, value_parser = non_negative_f64)]
+    pub warmup_s: f64,
+
+    /// Positioning speed of every axis, deg/s.
+    #[arg(long, env = "STATION_MOVE_DPS", default_value_t = 30.0, value_parser = positive_f64)]
+    pub move_dps: f64,
+
+    /// Acceleration used to reach and leave the rotation rate, deg/s².
+    #[arg(long, env = "STATION_RATE_ACCEL_DPS2", default_value_t = 30.0, value_parser = positive_f64)]
+    pub rate_accel_dps2: f64,
+
+    /// Longest wait, wall-clock seconds, for the table to report in position / at rate
+    /// (on top of the motion's own duration).
+    #[arg(long, env = "STATION_MOTION_TIMEOUT_S", default_value_t = 60.0, value_parser = positive_f64)]
+    pub motion_timeout_s: f64,
+
+    /// Longest IMU silence, wall-clock seconds, tolerated during a run.
+    #[arg(long, env = "STATION_IMU_TIMEOUT_S", default_value_t = 3.0, value_parser = positive_f64)]
+    pub imu_timeout_s: f64,
+
+    /// Type B: table angle accuracy of the middle and inner axes, arcsec.
+    #[arg(long, env = "STATION_TYPEB_TABLE_ANGLE_ARCSEC", default_value_t = TypeBInputs::default().table_angle_arcsec, value_parser = non_negative_f64)]
+    pub typeb_table_angle_arcsec: f64,
+
+    /// Type B: outer-axis rate accuracy, ppm.
+    #[arg(long, env = "STATION_TYPEB_RATE_PPM", default_value_t = TypeBInputs::default().rate_ppm, value_parser = non_negative_f64)]
+    pub typeb_rate_ppm: f64,
+
+    /// Type B: sensitive-axis misalignment, mrad.
+    #[arg(long, env = "STATION_TYPEB_MISALIGNMENT_MRAD", default_value_t = TypeBInputs::default().misalignment_mrad, value_parser = non_negative_f64)]
+    pub typeb_misalignment_mrad: f64,
+
+    /// Type B: accelerometer scale-factor uncertainty, ppm.
+    #[arg(long, env = "STATION_TYPEB_SCALE_FACTOR_PPM", default_value_t = TypeBInputs::default().scale_factor_ppm, value_parser = non_negative_f64)]
+    pub typeb_scale_factor_ppm: f64,
+
+    /// Type B: distance by which the middle/inner axes may miss the outer axis, mm.
+    #[arg(long, env = "STATION_TYPEB_AXIS_INTERSECTION_MM", default_value_t = TypeBInputs::default().axis_intersection_mm, value_parser = non_negative_f64)]
+    pub typeb_axis_intersection_mm: f64,
+
+    /// Type B: uncertainty of a revolution window's boundary, samples.
+    #[arg(long, env = "STATION_TYPEB_GATING_SAMPLES", default_value_t = TypeBInputs::default().gating_samples, value_parser = non_negative_f64)]
+    pub typeb_gating_samples: f64,
+
+    /// Type B: IMU sample-clock accuracy, ppm.
+    #[arg(long, env = "STATION_TYPEB_IMU_CLOCK_PPM", default_value_t = TypeBInputs::default().imu_clock_ppm, value_parser = non_negative_f64)]
+    pub typeb_imu_clock_ppm: f64,
+
+    /// Type B (prediction only): lever-arm magnitude assumed for ρ-proportional terms, mm.
+    #[arg(long, env = "STATION_TYPEB_EXPECTED_ARM_MM", default_value_t = TypeBInputs::default().expected_arm_mm, value_parser = non_negative_f64)]
+    pub typeb_expected_arm_mm: f64,
+
+    /// Noise model for plan prediction: accelerometer white-noise density, µg/√Hz.
+    #[arg(long, env = "STATION_NOISE_DENSITY_UG_RTHZ", default_value_t = NoiseModel::default().noise_density_ug_rthz, value_parser = non_negative_f64)]
+    pub noise_density_ug_rthz: f64,
+
+    /// Noise model for plan prediction: accelerometer bias random walk, µg/√s.
+    #[arg(long, env = "STATION_NOISE_BIAS_WALK_UG_RTS", default_value_t = NoiseModel::default().bias_random_walk_ug_rts, value_parser = non_negative_f64)]
+    pub noise_bias_walk_ug_rts: f64,
+
+    /// Largest accepted request body, bytes.
+    #[arg(long, env = "STATION_BODY_LIMIT", default_value_t = 64 * 1024)]
+    pub body_limit: usize,
+}
+
+fn positive_f64(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(v),
+        _ => Err(format!("expected a positive number, got {s:?}")),
+    }
+}
+
+fn non_negative_f64(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v >= 0.0 => Ok(v),
+        _ => Err(format!("expected a non-negative number, got {s:?}")),
+    }
+}
+
+impl Config {
+    /// The Type B inputs of the uncertainty budget.
+    pub fn type_b(&self) -> TypeBInputs {
+        TypeBInputs {
+            table_angle_arcsec: self.typeb_table_angle_arcsec,
+            rate_ppm: self.typeb_rate_ppm,
+            misalignment_mrad: self.typeb_misalignment_mrad,
+            scale_factor_ppm: self.typeb_scale_factor_ppm,
+            axis_intersection_mm: self.typeb_axis_intersection_mm,
+            gating_samples: self.typeb_gating_samples,
+            imu_clock_ppm: self.typeb_imu_clock_ppm,
+            expected_arm_mm: self.typeb_expected_arm_mm,
+        }
+    }
+
+    /// The IMU noise model used by plan prediction (at the station's sample rate).
+    pub fn noise(&self) -> NoiseModel {
+        NoiseModel {
+            rate_hz: self.imu_rate,
+            noise_density_ug_rthz: self.noise_density_ug_rthz,
+            bias_random_walk_ug_rts: self.noise_bias_walk_ug_rts,
+        }
+    }
+
+    /// The defaults, as if started with no flags and no environment (for tests).
+    pub fn defaults() -> Config {
+        Config::parse_from_env_free(["server"])
+    }
+
+    /// Parses `args` ignoring the `STATION_*` environment (for tests).
+    pub fn parse_from_env_free<I, T>(args: I) -> Config
+    where
+        I: IntoIterator<Item = T>,
+        T: Into<std::ffi::OsString> + Clone,
+    {
+        use clap::{CommandFactory, FromArgMatches};
+        let mut cmd = Config::command();
+        let ids: Vec<String> = cmd
+            .get_arguments()
+            .map(|a| a.get_id().to_string())
+            .collect();
+        for id in ids {
+            cmd = cmd.mut_arg(id, |a| a.env(None::<&str>));
+        }
+        let m = cmd.get_matches_from(args);
+        Config::from_arg_matches(&m).expect("station flags")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_contract() {
+        let c = Config::defaults();
+        assert_eq!(c.listen.to_string(), "127.0.0.1:8080");
+        assert_eq!(c.db, "sqlite://data/station.db");
+        assert_eq!(c.table, DeviceSpec::Sim);
+        assert_eq!(c.imu, DeviceSpec::Sim);
+        assert_eq!(c.imu_format, ImuFormat::Kvh1750a);
+        assert_eq!(c.imu_rate, 1000.0);
+        assert_eq!(c.imu_gyro, GyroWords::Delta);
+        assert_eq!(c.api_token, None);
+        assert_eq!(c.sim_speed, Speed::Max);
+    }
+
+    #[test]
+    fn every_flag_has_a_station_env_var() {
+        use clap::CommandFactory;
+        for a in Config::command().get_arguments() {
+            let id = a.get_id().as_str();
+            if id == "help" || id == "version" {
+                continue;
+            }
+            let env = a
+                .get_env()
+                .unwrap_or_else(|| panic!("--{id} has no env var"));
+            let expected = format!("STATION_{}", id.to_uppercase());
+            assert_eq!(env.to_str(), Some(expected.as_str()), "--{id}");
+        }
+    }
+
+    #[test]
+    fn bad_values_are_rejected_naming_the_flag() {
+        let e = Config::command_for_test()
+            .try_get_matches_from(["server", "--imu-rate", "-3"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--imu-rate"), "{e}");
+        let e = Config::command_for_test()
+            .try_get_matches_from(["server", "--imu-format", "xyz"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--imu-format"), "{e}");
+        let c =
+            Config::parse_from_env_free(["server", "--sim-speed", "20", "--imu-format", "vnimu"]);
+        assert_eq!(c.sim_speed, Speed::Factor(20.0));
+        assert_eq!(c.imu_format, ImuFormat::Vnimu);
+    }
+
+    impl Config {
+        fn command_for_test() -> clap::Command {
+            use clap::CommandFactory;
+            Config::command()
+        }
+    }
+}

@@ -1,0 +1,368 @@
+//! The station's two devices: the table client and the IMU pump task.
+//!
+//! One task owns each device. The table client task belongs to `table-driver`; the
+//! station holds its [`TableHandle`]. The IMU pump task owns the reader's sample
+//! channel: it keeps live statistics for the page and forwards every sample, awaiting
+//! the channel (never dropping), to the active run. With no run attached it consumes
+//! and discards; a built-in simulator at "max" speed is then paced to real time, so an
+//! idle station does not spin the simulator at full CPU.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, bail};
+use table_driver::imu::reader::{ImuReader, LastSample, spawn_reader};
+use table_driver::imu::{ImuConfig, ImuCounters, ImuCountersSnapshot, Sample};
+use table_driver::table::{AxisSel, TableHandle};
+use table_driver::transport::DeviceSpec;
+use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+use crate::config::Config;
+use table_driver::sim::Speed;
+
+/// What the built-in simulator exposes to tests: its truth and its fault injection.
+pub struct SimSide {
+    pub truth: table_driver::sim::SimTruth,
+    pub faults: table_driver::sim::FaultHandle,
+    pub monitor: table_driver::sim::SimMonitor,
+    pub tasks: table_driver::sim::SimTasks,
+}
+
+/// Mean of the most recent samples, for the page.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct LiveView {
+    pub index: u64,
+    pub accel_mps2: [f64; 3],
+    pub gyro_radps: [f64; 3],
+    pub temperature_c: f64,
+}
+
+type Sink = Option<mpsc::Sender<Sample>>;
+
+/// Cloneable handles to the devices.
+#[derive(Clone)]
+pub struct Devices {
+    pub simulated: bool,
+    pub table_spec: String,
+    pub imu_spec: String,
+    pub imu_config: ImuConfig,
+    pub table: TableHandle,
+    pub imu_counters: Arc<ImuCounters>,
+    last_decoded: watch::Receiver<Option<LastSample>>,
+    live: Arc<Mutex<Option<LiveView>>>,
+    sink: Arc<watch::Sender<Sink>>,
+}
+
+impl Devices {
+    /// Opens both devices (or the built-in simulator), identifies the table and starts
+    /// the IMU pump. An unreachable device is an error naming it.
+    pub async fn connect(
+        config: &Config,
+        sim: Option<table_driver::sim::SimConfig>,
+        shutdown: CancellationToken,
+    ) -> anyhow::Result<(Devices, Option<SimSide>, Vec<JoinHandle<()>>)> {
+        let imu_config = ImuConfig {
+            format: config.imu_format,
+            rate_hz: config.imu_rate,
+            gyro: config.imu_gyro,
+        };
+        imu_config
+            .validate()
+            .map_err(|e| anyhow::anyhow!("--imu-rate/--imu-format/--imu-gyro: {e}"))?;
+        let table_sim = config.table.is_sim();
+        let imu_sim = config.imu.is_sim();
+        if table_sim != imu_sim {
+            bail!(
+                "--table {} and --imu {}: the built-in simulator is one table with its IMU; \
+                 use `sim` for both or serial devices for both",
+                config.table,
+                config.imu
+            );
+        }
+        let mut background = Vec::new();
+        let (table_io, imu_io, sim_side): (BoxIo, BoxIo, _) = if table_sim {
+            let (t, i, side) = spawn_sim(config, sim, imu_config)?;
+            (t, i, Some(side))
+        } else {
+            let tio = open("--table", &config.table, config.table_baud)?;
+            let iio = open("--imu", &config.imu, config.imu_baud)?;
+            (tio, iio, None)
+        };
+        let (table, table_task) = table_driver::table::spawn(table_io);
+        background.push(tokio::spawn(async move {
+            let _ = table_task.await;
+        }));
+        let reader = spawn_reader(imu_io, imu_config, 4096);
+        let identity = tokio::time::timeout(Duration::from_secs(5), table.identify())
+            .await
+            .map_err(|_| {
+                anyhow::anyhow!(
+                    "table controller at {}: no answer to *IDN? within 5 s",
+                    config.table
+                )
+            })?
+            .with_context(|| format!("table controller at {}: *IDN?", config.table))?;
+        tracing::info!(%identity, "table controller connected");
+
+        let (sink_tx, sink_rx) = watch::channel(None);
+        let live = Arc::new(Mutex::new(None));
+        let ImuReader {
+            samples,
+            counters,
+            last_sample,
+            ..
+        } = reader;
+        let pace = (table_sim && config.sim_speed == Speed::Max).then_some(config.imu_rate);
+        background.push(tokio::spawn(pump(
+            samples,
+            sink_rx,
+            live.clone(),
+            pace,
+            shutdown,
+        )));
+        Ok((
+            Devices {
+                simulated: table_sim,
+                table_spec: config.table.to_string(),
+                imu_spec: config.imu.to_string(),
+                imu_config,
+                table,
+                imu_counters: counters,
+                last_decoded: last_sample,
+                live,
+                sink: Arc::new(sink_tx),
+            },
+            sim_side,
+            background,
+        ))
+    }
+
+    /// Sends every following sample to `tx` (the active run).
+    pub fn attach(&self, tx: mpsc::Sender<Sample>) {
+        self.sink.send_replace(Some(tx));
+    }
+
+    pub fn detach(&self) {
+        self.sink.send_replace(None);
+    }
+
+    /// Index of the newest sample the IMU reader has decoded (it may still be queued
+    /// on its way to the run): the sample clock "now" as far as the station can tell.
+    pub fn last_decoded_index(&self) -> Option<u64> {
+        self.last_decoded.borrow().map(|l| l.index)
+    }
+
+    pub fn imu_counters(&self) -> ImuCountersSnapshot {
+        self.imu_counters.snapshot()
+    }
+
+    pub fn live(&self) -> Option<LiveView> {
+        *self.live.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    pub fn live_json(&self) -> serde_json::Value {
+        serde_json::to_value(self.live()).unwrap_or_default()
+    }
+
+    /// STOP ALL (ABORT if that fails), for shutdown.
+    pub async fn table_stop_all(&self) -> anyhow::Result<()> {
+        match tokio::time::timeout(Duration::from_secs(3), self.table.stop(AxisSel::All)).await {
+            Ok(Ok(())) => Ok(()),
+            _ => {
+                tokio::time::timeout(Duration::from_secs(3), self.table.abort())
+                    .await
+                    .context("ABORT: no reply")??;
+                Ok(())
+            }
+        }
+    }
+
+    /// `GET /api/station` body (without `active_run`). When `refresh` is set the table
+    /// is queried first (briefly); otherwise its last known state is shown.
+    pub async fn view(&self, refresh: bool) -> serde_json::Value {
+        if refresh && self.table.is_connected() {
+            let _ = tokio::time::timeout(Duration::from_millis(500), self.table.refresh()).await;
+        }
+        let snap = self.table.snapshot();
+        let axes: Vec<serde_json::Value> = snap
+            .axes
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                let st = a.status;
+                serde_json::json!({
+                    "axis": i + 1,
+                    "angle_deg": a.angle_deg,
+                    "rate_dps": a.rate_dps,
+                    "status": st.map(|s| s.bits()),
+                    "mode": a.mode.map(|m| m.as_str()),
+                    "enabled": st.map(|s| s.enabled()),
+                    "in_position": st.map(|s| s.in_position()),
+                    "at_rate": st.map(|s| s.at_rate()),
+                    "moving": st.map(|s| s.moving()),
+                    "fault": st.map(|s| s.fault()),
+                })
+            })
+            .collect();
+        let counters = self.imu_counters();
+        let live = self.live();
+        serde_json::json!({
+            "simulated": self.simulated,
+            "active_run": null,
+            "table": {
+                "spec": self.table_spec,
+                "connected": self.table.is_connected(),
+                "identity": snap.identity.as_ref().map(|i| i.to_string()),
+                "error": snap.last_error,
+                "axes": axes,
+            },
+            "imu": {
+                "spec": self.imu_spec,
+                "connected": !counters.disconnected,
+                "format": self.imu_config.format.as_str(),
+                "rate_hz": self.imu_config.rate_hz,
+                "gyro": self.imu_config.gyro.as_str(),
+                "last_index": live.map(|l| l.index),
+                "live": live,
+                "counters": counters,
+            },
+        })
+    }
+}
+
+/// A device's byte stream, whatever carries it.
+pub trait Io: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static {}
+impl<T: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static> Io for T {}
+type BoxIo = Box<dyn Io>;
+
+fn open(flag: &str, spec: &DeviceSpec, default_baud: u32) -> anyhow::Result<BoxIo> {
+    match spec {
+        DeviceSpec::Serial { path, baud } => {
+            let io = table_driver::transport::open_serial(path, baud.unwrap_or(default_baud))
+                .with_context(|| format!("{flag} {spec}"))?;
+            Ok(Box::new(io))
+        }
+        DeviceSpec::Sim => bail!("{flag} sim: not a serial device"),
+    }
+}
+
+/// Starts the built-in simulator with the station's IMU settings and speed.
+fn spawn_sim(
+    config: &Config,
+    sim: Option<table_driver::sim::SimConfig>,
+    imu_config: ImuConfig,
+) -> anyhow::Result<(BoxIo, BoxIo, SimSide)> {
+    let mut cfg = match (sim, &config.sim_config) {
+        (Some(c), _) => c,
+        (None, Some(path)) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("--sim-config {}", path.display()))?;
+            table_driver::sim::SimConfig::from_toml(&text)
+                .map_err(|e| anyhow::anyhow!("--sim-config {}: {e}", path.display()))?
+        }
+        (None, None) => table_driver::sim::SimConfig::default(),
+    };
+    cfg.format = imu_config.format;
+    cfg.rate_hz = imu_config.rate_hz;
+    cfg.gyro = imu_config.gyro;
+    cfg.speed = config.sim_speed;
+    let h = table_driver::sim::spawn_in_process(cfg)
+        .map_err(|e| anyhow::anyhow!("built-in simulator: {e}"))?;
+    Ok((
+        Box::new(h.table_io),
+        Box::new(h.imu_io),
+        SimSide {
+            truth: h.truth,
+            faults: h.faults,
+            monitor: h.monitor,
+            tasks: h.tasks,
+        },
+    ))
+}
+
+/// Live means are published this often.
+const LIVE_EVERY: Duration = Duration::from_millis(100);
+
+async fn pump(
+    mut samples: mpsc::Receiver<Sample>,
+    mut sink: watch::Receiver<Sink>,
+    live: Arc<Mutex<Option<LiveView>>>,
+    pace_hz: Option<f64>,
+    shutdown: CancellationToken,
+) {
+    let mut current: Sink = None;
+    let mut sums = LiveSums::default();
+    let mut last_publish = Instant::now();
+    // (wall time, sample index) at which the idle pacing started.
+    let mut idle_since: Option<(Instant, u64)> = None;
+    loop {
+        let s = tokio::select! {
+            s = samples.recv() => s,
+            _ = shutdown.cancelled() => return,
+        };
+        let Some(s) = s else {
+            tracing::warn!("IMU link closed: no more samples");
+            return;
+        };
+        sums.add(&s);
+        if last_publish.elapsed() >= LIVE_EVERY {
+            let v = sums.take(s.index);
+            *live.lock().unwrap_or_else(|e| e.into_inner()) = Some(v);
+            last_publish = Instant::now();
+        }
+        if sink.has_changed().unwrap_or(false) {
+            current = sink.borrow_and_update().clone();
+        }
+        if let Some(tx) = &current {
+            idle_since = None;
+            if tx.send(s).await.is_err() {
+                current = None;
+            }
+            continue;
+        }
+        if let Some(rate_hz) = pace_hz {
+            let (t0, i0) = *idle_since.get_or_insert((Instant::now(), s.index));
+            let ahead = (s.index.saturating_sub(i0)) as f64 / rate_hz - t0.elapsed().as_secs_f64();
+            if ahead > 0.02 {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs_f64(ahead)) => {}
+                    _ = sink.changed() => { current = sink.borrow_and_update().clone(); }
+                    _ = shutdown.cancelled() => return,
+                }
+            }
+        }
+    }
+}
+
+#[derive(Default)]
+struct LiveSums {
+    n: u64,
+    accel: [f64; 3],
+    gyro: [f64; 3],
+    temp: f64,
+}
+
+impl LiveSums {
+    fn add(&mut self, s: &Sample) {
+        self.n += 1;
+        for c in 0..3 {
+            self.accel[c] += s.accel_mps2[c];
+            self.gyro[c] += s.gyro_radps[c];
+        }
+        self.temp += s.temperature_c;
+    }
+
+    fn take(&mut self, index: u64) -> LiveView {
+        let n = self.n.max(1) as f64;
+        let v = LiveView {
+            index,
+            accel_mps2: self.accel.map(|a| a / n),
+            gyro_radps: self.gyro.map(|g| g / n),
+            temperature_c: self.temp / n,
+        };
+        *self = LiveSums::default();
+        v
+    }
+}

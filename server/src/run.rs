@@ -1,0 +1,1026 @@
+//! Runs: the manager (one active run per station) and the procedure task.
+//!
+//! The procedure (calibration-method.md "The procedure"), one task per run, every
+//! window on the IMU sample clock (index ÷ rate): optional warm-up → per position: γ on
+//! the inner axis and β on the middle axis, in position → per azimuth α_n: move the
+//! outer axis, in position, discard `settle_s`, record `static_dwell_s` into a
+//! `StaticAccumulator` → outer axis to RATE, at rate, discard `settle_s`, gate exact
+//! whole revolutions (`RotationGate`) → stop, back to POS → … → solve → completed.
+//!
+//! While it waits for the table the task keeps consuming (and logging) samples: the
+//! simulator at "max" speed is paced by that consumption. Any device error, timeout,
+//! fault or IMU silence ends the run `failed` after a controlled stop (ABORT if the stop
+//! fails); an abort request ends it `aborted`; a station shutdown `interrupted`.
+
+use std::future::Future;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use calib_solver::geometry::TableGeometry;
+use calib_solver::{ImuLayout, Plan, RotationGate, RotationStats, StaticAccumulator, StaticStats};
+use serde::{Deserialize, Serialize};
+use table_driver::imu::Sample;
+use table_driver::table::{Axis, AxisSel, Mode, TableError, TableHandle};
+use tokio::sync::{Mutex, mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+use crate::AppState;
+use crate::api::CreateRun;
+use crate::error::ApiError;
+use crate::storage::{self, NewRun, StepDone, StepRow, Write};
+
+/// The run states of `service-contract.md`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RunState {
+    Pending,
+    Running,
+    Solving,
+    Completed,
+    Failed,
+    Aborted,
+    Interrupted,
+}
+
+impl RunState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunState::Pending => "pending",
+            RunState::Running => "running",
+            RunState::Solving => "solving",
+            RunState::Completed => "completed",
+            RunState::Failed => "failed",
+            RunState::Aborted => "aborted",
+            RunState::Interrupted => "interrupted",
+        }
+    }
+
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            RunState::Completed | RunState::Failed | RunState::Aborted | RunState::Interrupted
+        )
+    }
+}
+
+/// Live progress of the active run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Progress {
+    pub state: RunState,
+    pub fraction: f64,
+    /// `position 3/5, azimuth 4/8`, `position 3/5, rotation`, `warm-up`, `solving`…
+    pub step: String,
+    pub step_index: Option<i64>,
+    pub steps_total: i64,
+    pub eta_s: Option<f64>,
+    pub error: Option<String>,
+}
+
+/// A finished step's statistics as persisted (so a resume reuses them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum StepStats {
+    Static(StaticStats),
+    Rotation(RotationStats),
+}
+
+// ---------------------------------------------------------------------------------
+// The manager
+
+struct Active {
+    id: i64,
+    abort: CancellationToken,
+    progress: watch::Receiver<Progress>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+/// The station's one active run, if any.
+#[derive(Clone, Default)]
+pub struct RunManager {
+    inner: Arc<Mutex<Option<Active>>>,
+}
+
+impl RunManager {
+    pub async fn active_id(&self) -> Option<i64> {
+        let g = self.inner.lock().await;
+        g.as_ref().filter(|a| !a.task.is_finished()).map(|a| a.id)
+    }
+
+    /// Live progress of run `id` while it is the active one.
+    pub async fn progress(&self, id: i64) -> Option<Progress> {
+        let g = self.inner.lock().await;
+        g.as_ref()
+            .filter(|a| a.id == id)
+            .map(|a| a.progress.borrow().clone())
+    }
+
+    pub async fn subscribe(&self, id: i64) -> Option<watch::Receiver<Progress>> {
+        let g = self.inner.lock().await;
+        g.as_ref()
+            .filter(|a| a.id == id)
+            .map(|a| a.progress.clone())
+    }
+
+    /// Asks run `id` to stop and waits (up to a minute) until it has.
+    pub async fn abort(&self, id: i64) -> Result<(), ApiError> {
+        let rx = {
+            let g = self.inner.lock().await;
+            match g.as_ref() {
+                Some(a) if a.id == id && !a.progress.borrow().state.is_terminal() => {
+                    a.abort.cancel();
+                    a.progress.clone()
+                }
+                _ => return Err(ApiError::Conflict(format!("run {id} is not active"))),
+            }
+        };
+        wait_terminal(rx, Duration::from_secs(60)).await;
+        Ok(())
+    }
+
+    /// Waits until no run is active (used at shutdown).
+    pub async fn wait_idle(&self, timeout: Duration) {
+        let rx = {
+            let g = self.inner.lock().await;
+            g.as_ref().map(|a| a.progress.clone())
+        };
+        if let Some(rx) = rx {
+            wait_terminal(rx, timeout).await;
+        }
+    }
+}
+
+async fn wait_terminal(mut rx: watch::Receiver<Progress>, timeout: Duration) {
+    let _ = tokio::time::timeout(timeout, rx.wait_for(|p| p.state.is_terminal())).await;
+}
+
+// ---------------------------------------------------------------------------------
+// Starting and resuming
+
+/// The table geometry the station uses (the spec's default).
+fn geometry() -> TableGeometry {
+    TableGeometry::default()
+}
+
+/// Checks a plan and layout as `POST /api/runs` does: ranges (naming the field), the
+/// sample clock, and observability (naming the accelerometer and direction).
+pub fn validate(state: &AppState, plan: &Plan, imu: &ImuLayout) -> Result<(), ApiError> {
+    plan.validate()
+        .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
+    imu.validate()
+        .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
+    let rate_hz = state.config.imu_rate;
+    if calib_solver::plan::window_samples(plan.static_dwell_s, rate_hz) == 0 {
+        return Err(ApiError::invalid(
+            "plan.static_dwell_s",
+            format!("plan.static_dwell_s is shorter than one sample at {rate_hz} Hz"),
+        ));
+    }
+    if rate_hz * 360.0 / plan.rate_dps < 4.0 {
+        return Err(ApiError::invalid(
+            "plan.rate_dps",
+            format!("plan.rate_dps gives fewer than 4 samples per revolution at {rate_hz} Hz"),
+        ));
+    }
+    calib_solver::observability::check(plan, imu, &geometry()).map_err(|e| ApiError::Invalid {
+        field: Some("plan.positions".into()),
+        message: format!("the plan is rank-deficient: {e}"),
+    })?;
+    Ok(())
+}
+
+fn plan_steps(plan: &Plan) -> Vec<StepRow> {
+    let mut steps = Vec::new();
+    for (k, p) in plan.positions.iter().enumerate() {
+        let mut push = |kind: &str, az: Option<f64>| {
+            steps.push(StepRow {
+                index: steps.len() as i64,
+                position: k as i64 + 1,
+                gamma_deg: p.gamma_deg,
+                beta_deg: p.beta_deg,
+                kind: kind.into(),
+                azimuth_deg: az,
+                state: "pending".into(),
+                first_index: None,
+                last_index: None,
+                samples: 0,
+                lost: 0,
+                stats_json: None,
+            })
+        };
+        for n in 0..plan.azimuths {
+            push("static", Some(plan.azimuth_deg(n)));
+        }
+        push("rotation", None);
+    }
+    steps
+}
+
+/// `POST /api/runs`: validates, records the run and starts its task.
+pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
+    let plan = req.plan.unwrap_or_default();
+    let imu = req.imu.unwrap_or_default();
+    let warmup_s = req.warmup_s.unwrap_or(state.config.warmup_s);
+    if !(warmup_s.is_finite() && (0.0..=7200.0).contains(&warmup_s)) {
+        return Err(ApiError::invalid(
+            "warmup_s",
+            "warmup_s must be ≥ 0 and ≤ 7200",
+        ));
+    }
+    if let Some(l) = &req.label
+        && l.chars().count() > 200
+    {
+        return Err(ApiError::invalid(
+            "label",
+            "label must be at most 200 characters",
+        ));
+    }
+    validate(state, &plan, &imu)?;
+    let mut slot = state.runs.inner.lock().await;
+    if let Some(a) = slot.as_ref()
+        && !a.task.is_finished()
+    {
+        return Err(ApiError::Conflict(format!(
+            "run {} is active on this station; abort it or wait for it to end",
+            a.id
+        )));
+    }
+    let station = serde_json::json!({
+        "table": state.config.table,
+        "imu": state.config.imu,
+        "imu_format": state.config.imu_format,
+        "imu_rate_hz": state.config.imu_rate,
+        "imu_gyro": state.config.imu_gyro,
+        "geometry": geometry(),
+    });
+    let steps = plan_steps(&plan);
+    let id = storage::insert_run(
+        &state.pool,
+        &NewRun {
+            label: req.label.clone(),
+            plan_json: serde_json::to_string(&plan).map_err(anyhow::Error::from)?,
+            imu_json: serde_json::to_string(&imu).map_err(anyhow::Error::from)?,
+            station_json: station.to_string(),
+            warmup_s,
+            steps: steps.clone(),
+        },
+    )
+    .await?;
+    let spec = RunSpec {
+        id,
+        plan,
+        imu,
+        warmup_s,
+        steps,
+    };
+    *slot = Some(spawn(state, spec, RunState::Pending));
+    Ok(id)
+}
+
+/// `POST /api/runs/{id}/resume`: continues an interrupted (or failed) run from its
+/// first incomplete step, reusing the completed ones.
+pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
+    let mut slot = state.runs.inner.lock().await;
+    if let Some(a) = slot.as_ref()
+        && !a.task.is_finished()
+    {
+        return Err(ApiError::Conflict(format!(
+            "run {} is active on this station",
+            a.id
+        )));
+    }
+    let row = storage::run(&state.pool, id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
+    if row.state != "interrupted" && row.state != "failed" {
+        return Err(ApiError::Conflict(format!(
+            "run {id} is {}; only an interrupted or failed run can be resumed",
+            row.state
+        )));
+    }
+    let plan: Plan = serde_json::from_str(&row.plan_json).map_err(anyhow::Error::from)?;
+    let imu: ImuLayout = serde_json::from_str(&row.imu_json).map_err(anyhow::Error::from)?;
+    let steps = storage::steps(&state.pool, id).await?;
+    let spec = RunSpec {
+        id,
+        plan,
+        imu,
+        warmup_s: 0.0,
+        steps,
+    };
+    *slot = Some(spawn(state, spec, RunState::Running));
+    Ok(())
+}
+
+struct RunSpec {
+    id: i64,
+    plan: Plan,
+    imu: ImuLayout,
+    warmup_s: f64,
+    steps: Vec<StepRow>,
+}
+
+fn spawn(state: &AppState, spec: RunSpec, initial: RunState) -> Active {
+    let abort = CancellationToken::new();
+    let steps_total = spec.steps.len() as i64;
+    let (progress_tx, progress_rx) = watch::channel(Progress {
+        state: initial,
+        fraction: 0.0,
+        step: "starting".into(),
+        step_index: None,
+        steps_total,
+        eta_s: None,
+        error: None,
+    });
+    let (sample_tx, sample_rx) = mpsc::channel(8192);
+    state.devices.attach(sample_tx);
+    let id = spec.id;
+    let task = {
+        let state = state.clone();
+        let abort = abort.clone();
+        tokio::spawn(async move {
+            let mut run = Procedure::new(state.clone(), spec, abort, progress_tx, sample_rx);
+            run.execute().await;
+            state.devices.detach();
+        })
+    };
+    Active {
+        id,
+        abort,
+        progress: progress_rx,
+        task,
+    }
+}
+
+// ---------------------------------------------------------------------------------
+// The procedure task
+
+/// Why the procedure stopped before the end.
+#[derive(Debug, thiserror::Error)]
+enum Stop {
+    #[error("aborted by request")]
+    Aborted,
+    #[error("the station is shutting down")]
+    Shutdown,
+    #[error("table: {what}: {source}")]
+    Table {
+        what: String,
+        #[source]
+        source: TableError,
+    },
+    #[error("IMU: no sample for {0:.1} s")]
+    ImuSilent(f64),
+    #[error("IMU: the link closed (device disconnected)")]
+    ImuClosed,
+    #[error("window: {0}")]
+    Gating(#[from] calib_solver::GatingError),
+    #[error("storage: {0}")]
+    Storage(#[from] storage::StorageError),
+    #[error("solve: {0}")]
+    Solve(String),
+}
+
+struct Procedure {
+    state: AppState,
+    id: i64,
+    plan: Plan,
+    imu: ImuLayout,
+    geometry: TableGeometry,
+    warmup_s: f64,
+    steps: Vec<StepRow>,
+    rate_hz: f64,
+    table: TableHandle,
+    abort: CancellationToken,
+    progress: watch::Sender<Progress>,
+    samples: mpsc::Receiver<Sample>,
+    /// Samples waiting to go to the writer, all of step `batch_step`.
+    batch: Vec<Sample>,
+    batch_step: Option<i64>,
+    /// Step the incoming samples belong to.
+    current_step: Option<i64>,
+    last_index: Option<u64>,
+    logged: u64,
+    started: Instant,
+    last_progress: Instant,
+    /// Sample-clock seconds of the whole plan and of the steps done, for `fraction`.
+    plan_s: f64,
+    done_s: f64,
+}
+
+const BATCH: usize = 1000;
+
+impl Procedure {
+    fn new(
+        state: AppState,
+        spec: RunSpec,
+        abort: CancellationToken,
+        progress: watch::Sender<Progress>,
+        samples: mpsc::Receiver<Sample>,
+    ) -> Self {
+        let rate_hz = state.config.imu_rate;
+        let table = state.devices.table.clone();
+        let mut p = Procedure {
+            id: spec.id,
+            geometry: geometry(),
+            warmup_s: spec.warmup_s,
+            rate_hz,
+            table,
+            abort,
+            progress,
+            samples,
+            batch: Vec::with_capacity(BATCH),
+            batch_step: None,
+            current_step: None,
+            last_index: None,
+            logged: 0,
+            started: Instant::now(),
+            last_progress: Instant::now(),
+            plan_s: 0.0,
+            done_s: 0.0,
+            plan: spec.plan,
+            imu: spec.imu,
+            steps: spec.steps,
+            state,
+        };
+        p.plan_s = p.warmup_s + p.steps.iter().map(|s| p.step_s(s)).sum::<f64>();
+        p.done_s = p
+            .steps
+            .iter()
+            .filter(|s| s.state == "done")
+            .map(|s| p.step_s(s))
+            .sum();
+        p
+    }
+
+    /// Nominal sample-clock duration of a step (recording windows only).
+    fn step_s(&self, s: &StepRow) -> f64 {
+        match s.kind.as_str() {
+            "static" => self.plan.settle_s + self.plan.static_dwell_s,
+            _ => self.plan.settle_s + self.plan.revolution_s() * f64::from(self.plan.revolutions),
+        }
+    }
+
+    async fn execute(&mut self) {
+        let outcome = self.procedure().await;
+        let (state, error) = match &outcome {
+            Ok(()) => (RunState::Completed, None),
+            Err(Stop::Aborted) => (RunState::Aborted, None),
+            Err(Stop::Shutdown) => (RunState::Interrupted, Some(Stop::Shutdown.to_string())),
+            Err(e) => (RunState::Failed, Some(e.to_string())),
+        };
+        if !matches!(outcome, Ok(())) {
+            if let Some(e) = &error {
+                tracing::warn!(run = self.id, "run ends {}: {e}", state.as_str());
+            }
+            self.event(
+                "stop",
+                format!(
+                    "{}{}",
+                    state.as_str(),
+                    error
+                        .as_deref()
+                        .map(|e| format!(": {e}"))
+                        .unwrap_or_default()
+                ),
+            )
+            .await;
+            self.safe_stop().await;
+        }
+        // Samples first, then the final state, then tell the watchers.
+        let _ = self.flush_batch().await;
+        let _ = self
+            .state
+            .writer
+            .send(Write::State {
+                run_id: self.id,
+                state: state.as_str().into(),
+                error: error.clone(),
+                started: false,
+                finished: true,
+            })
+            .await;
+        if let Err(e) = self.state.writer.flush().await {
+            tracing::error!(run = self.id, error = %e, "could not persist the run's end");
+        }
+        tracing::info!(
+            run = self.id,
+            samples = self.logged,
+            "run {}",
+            state.as_str()
+        );
+        self.progress.send_modify(|p| {
+            p.state = state;
+            p.error = error;
+            p.eta_s = Some(0.0);
+            if state == RunState::Completed {
+                p.fraction = 1.0;
+                p.step = "completed".into();
+            }
+        });
+    }
+
+    async fn procedure(&mut self) -> Result<(), Stop> {
+        self.set_state(RunState::Running, true).await?;
+        self.event("start", format!("run {} started", self.id))
+            .await;
+        self.prepare_table().await?;
+        if self.warmup_s > 0.0 {
+            self.warm_up().await?;
+        }
+        let mut position: Option<i64> = None;
+        let pending: Vec<StepRow> = self
+            .steps
+            .iter()
+            .filter(|s| s.state != "done")
+            .cloned()
+            .collect();
+        for step in pending {
+            if position != Some(step.position) {
+                self.go_to_position(&step).await?;
+                position = Some(step.position);
+            }
+            self.current_step = Some(step.index);
+            self.state
+                .writer
+                .send(Write::StepRunning {
+                    run_id: self.id,
+                    index: step.index,
+                })
+                .await?;
+            self.publish(true);
+            let stats = match step.kind.as_str() {
+                "static" => StepStats::Static(self.static_step(&step).await?),
+                _ => StepStats::Rotation(self.rotation_step(&step).await?),
+            };
+            self.finish_step(&step, stats).await?;
+        }
+        self.current_step = None;
+        self.solve().await
+    }
+
+    // ---- table ----
+
+    /// Awaits a table command while consuming (and logging) IMU samples.
+    async fn table_op<T>(
+        &mut self,
+        what: impl Into<String>,
+        fut: impl Future<Output = Result<T, TableError>>,
+    ) -> Result<T, Stop> {
+        tokio::pin!(fut);
+        loop {
+            tokio::select! {
+                biased;
+                _ = self.abort.cancelled() => return Err(Stop::Aborted),
+                _ = self.state.shutdown.cancelled() => return Err(Stop::Shutdown),
+                r = &mut fut => {
+                    return r.map_err(|source| Stop::Table { what: what.into(), source });
+                }
+                s = next_sample(&mut self.samples, self.state.config.imu_timeout_s) => {
+                    let s = s?;
+                    self.log(s).await?;
+                }
+            }
+        }
+    }
+
+    fn motion_timeout(&self, distance_deg: f64) -> Duration {
+        Duration::from_secs_f64(
+            self.state.config.motion_timeout_s + distance_deg.abs() / self.state.config.move_dps,
+        )
+    }
+
+    fn controller_axis(n: u8) -> Axis {
+        Axis::from_number(n).unwrap_or(Axis::Outer)
+    }
+
+    fn outer(&self) -> Axis {
+        Self::controller_axis(self.geometry.outer.controller_axis)
+    }
+
+    async fn prepare_table(&mut self) -> Result<(), Stop> {
+        let t = self.table.clone();
+        self.table_op("enable all axes", t.enable(AxisSel::All))
+            .await?;
+        let outer = self.outer();
+        self.wait_stopped(outer).await?;
+        for axis in Axis::ALL {
+            let t = self.table.clone();
+            self.table_op(
+                format!("MODE {} POS", axis.number()),
+                t.set_mode(axis, Mode::Pos),
+            )
+            .await?;
+        }
+        Ok(())
+    }
+
+    /// Moves a controller axis in position mode and waits until it is in position.
+    async fn move_axis(&mut self, axis: Axis, deg: f64) -> Result<(), Stop> {
+        let t = self.table.clone();
+        let vel = self.state.config.move_dps;
+        let timeout = self.motion_timeout(360.0);
+        self.table_op(
+            format!("move axis {} to {deg:.3}°", axis.number()),
+            t.move_to(axis, deg, Some(vel), timeout),
+        )
+        .await?;
+        Ok(())
+    }
+
+    async fn go_to_position(&mut self, step: &StepRow) -> Result<(), Stop> {
+        self.event(
+            "position",
+            format!(
+                "position {}: γ = {}°, β = {}°",
+                step.position, step.gamma_deg, step.beta_deg
+            ),
+        )
+        .await;
+        self.current_step = Some(step.index);
+        self.publish_label(format!(
+            "position {}/{}, moving",
+            step.position,
+            self.plan.positions.len()
+        ));
+        let az = step.azimuth_deg.unwrap_or(0.0);
+        let c = self
+            .geometry
+            .controller_deg(az, step.beta_deg, step.gamma_deg);
+        let inner = Self::controller_axis(self.geometry.inner.controller_axis);
+        let middle = Self::controller_axis(self.geometry.middle.controller_axis);
+        self.move_axis(inner, c[inner.index()]).await?;
+        self.move_axis(middle, c[middle.index()]).await?;
+        Ok(())
+    }
+
+    /// STOP on one axis, then waits until it is at rest, consuming samples.
+    async fn wait_stopped(&mut self, axis: Axis) -> Result<(), Stop> {
+        let t = self.table.clone();
+        let timeout = self.motion_timeout(0.0);
+        self.table_op(
+            format!("stop axis {}", axis.number()),
+            t.stop_and_wait(axis, timeout),
+        )
+        .await
+    }
+
+    /// Controlled stop of every axis after a failure; ABORT if that fails.
+    async fn safe_stop(&mut self) {
+        let t = self.table.clone();
+        let stop = tokio::time::timeout(Duration::from_secs(5), t.stop(AxisSel::All));
+        let r = self.drain_while(stop).await;
+        match r {
+            Ok(Ok(())) => {
+                self.event("table", "table stopped (STOP ALL)".to_string())
+                    .await
+            }
+            other => {
+                let why = match other {
+                    Ok(Err(e)) => e.to_string(),
+                    _ => "no reply within 5 s".into(),
+                };
+                tracing::warn!(run = self.id, "STOP ALL failed ({why}); sending ABORT");
+                let t = self.table.clone();
+                let abort = tokio::time::timeout(Duration::from_secs(5), t.abort());
+                let r = self.drain_while(abort).await;
+                let msg = match r {
+                    Ok(Ok(())) => format!("STOP ALL failed ({why}); ABORT sent"),
+                    Ok(Err(e)) => format!("STOP ALL failed ({why}); ABORT failed too: {e}"),
+                    Err(_) => format!("STOP ALL failed ({why}); ABORT got no reply"),
+                };
+                self.event("table", msg).await;
+            }
+        }
+    }
+
+    /// Awaits `fut` while logging whatever samples still arrive (errors ignored).
+    async fn drain_while<F: Future>(&mut self, fut: F) -> F::Output {
+        tokio::pin!(fut);
+        let mut imu_ok = true;
+        loop {
+            tokio::select! {
+                biased;
+                r = &mut fut => return r,
+                s = self.samples.recv(), if imu_ok => match s {
+                    Some(s) => { let _ = self.log(s).await; }
+                    None => imu_ok = false,
+                },
+            }
+        }
+    }
+
+    // ---- samples ----
+
+    async fn log(&mut self, s: Sample) -> Result<(), Stop> {
+        if self.batch_step != self.current_step && !self.batch.is_empty() {
+            self.flush_batch().await?;
+        }
+        self.batch_step = self.current_step;
+        self.batch.push(s);
+        self.last_index = Some(s.index);
+        self.logged += 1;
+        if self.batch.len() >= BATCH {
+            self.flush_batch().await?;
+        }
+        Ok(())
+    }
+
+    async fn flush_batch(&mut self) -> Result<(), Stop> {
+        if self.batch.is_empty() {
+            return Ok(());
+        }
+        let samples = std::mem::replace(&mut self.batch, Vec::with_capacity(BATCH));
+        self.state
+            .writer
+            .send(Write::Samples {
+                run_id: self.id,
+                step: self.batch_step,
+                samples,
+            })
+            .await?;
+        Ok(())
+    }
+
+    /// The next sample, logged; fails on IMU silence, a closed link, abort or shutdown.
+    async fn sample(&mut self) -> Result<Sample, Stop> {
+        let s = tokio::select! {
+            biased;
+            _ = self.abort.cancelled() => return Err(Stop::Aborted),
+            _ = self.state.shutdown.cancelled() => return Err(Stop::Shutdown),
+            s = next_sample(&mut self.samples, self.state.config.imu_timeout_s) => s?,
+        };
+        self.log(s).await?;
+        Ok(s)
+    }
+
+    /// Consumes samples up to and including sample index `last`.
+    async fn discard_until(&mut self, last: u64) -> Result<(), Stop> {
+        while self.last_index.is_none_or(|i| i < last) {
+            self.sample().await?;
+            self.tick();
+        }
+        Ok(())
+    }
+
+    /// First index of a window that starts `settle_s` after "now". Now is the newest
+    /// sample decoded when the table reported in position / at rate, not the last one
+    /// this task consumed: samples still queued towards the run were taken earlier.
+    fn window_start(&self) -> u64 {
+        let settle = calib_solver::plan::window_samples(self.plan.settle_s, self.rate_hz);
+        let now = self.last_index.max(self.state.devices.last_decoded_index());
+        now.map_or(0, |i| i + 1) + settle
+    }
+
+    async fn warm_up(&mut self) -> Result<(), Stop> {
+        self.current_step = None;
+        self.publish_label("warm-up".into());
+        self.event("warm-up", format!("warm-up {} s", self.warmup_s))
+            .await;
+        let n = calib_solver::plan::window_samples(self.warmup_s, self.rate_hz);
+        let until = self.last_index.map_or(0, |i| i + 1) + n;
+        self.discard_until(until.saturating_sub(1)).await?;
+        self.done_s += self.warmup_s;
+        Ok(())
+    }
+
+    async fn static_step(&mut self, step: &StepRow) -> Result<StaticStats, Stop> {
+        let az = step.azimuth_deg.unwrap_or(0.0);
+        let c = self
+            .geometry
+            .controller_deg(az, step.beta_deg, step.gamma_deg);
+        let outer = self.outer();
+        self.move_axis(outer, c[outer.index()].rem_euclid(360.0))
+            .await?;
+        let first = self.window_start();
+        let n = calib_solver::plan::window_samples(self.plan.static_dwell_s, self.rate_hz);
+        let mut acc = StaticAccumulator::new(first, n, self.rate_hz)?;
+        self.discard_until(first.saturating_sub(1)).await?;
+        while !acc.is_done() {
+            let s = self.sample().await?;
+            if s.index >= first {
+                acc.push(s.index, &s.accel_mps2)?;
+            }
+            self.tick_within(step, (s.index.saturating_sub(first)) as f64 / n as f64);
+        }
+        Ok(acc.finish()?)
+    }
+
+    async fn rotation_step(&mut self, step: &StepRow) -> Result<RotationStats, Stop> {
+        let (axis_n, rate) = self.geometry.outer_rate_command(self.plan.rate_dps);
+        let outer = Self::controller_axis(axis_n);
+        let t = self.table.clone();
+        self.table_op("MODE outer RATE", t.set_mode(outer, Mode::Rate))
+            .await?;
+        let t = self.table.clone();
+        let acc = self.state.config.rate_accel_dps2;
+        let timeout =
+            Duration::from_secs_f64(self.state.config.motion_timeout_s + rate.abs() / acc);
+        self.table_op(
+            format!("spin axis {} at {rate} °/s", outer.number()),
+            t.spin(outer, rate, Some(acc), timeout),
+        )
+        .await?;
+        let first = self.window_start();
+        let mut gate = RotationGate::new(
+            first,
+            self.rate_hz,
+            self.plan.rate_dps,
+            self.plan.revolutions,
+        )?;
+        self.discard_until(first.saturating_sub(1)).await?;
+        let span = (gate.last_index() - first + 1) as f64;
+        while !gate.is_done() {
+            let s = self.sample().await?;
+            if s.index >= first {
+                gate.push(s.index, &s.accel_mps2)?;
+            }
+            self.tick_within(step, (s.index.saturating_sub(first)) as f64 / span);
+        }
+        let stats = gate.finish()?;
+        self.wait_stopped(outer).await?;
+        let t = self.table.clone();
+        self.table_op("MODE outer POS", t.set_mode(outer, Mode::Pos))
+            .await?;
+        Ok(stats)
+    }
+
+    async fn finish_step(&mut self, step: &StepRow, stats: StepStats) -> Result<(), Stop> {
+        self.flush_batch().await?;
+        let (first, last, count, lost) = match &stats {
+            StepStats::Static(s) => (s.first_index, s.last_index, s.count, s.lost),
+            StepStats::Rotation(r) => (r.start_index, r.last_index, r.count, r.lost),
+        };
+        let json = serde_json::to_string(&stats).map_err(|e| Stop::Solve(e.to_string()))?;
+        self.state
+            .writer
+            .send(Write::StepDone {
+                run_id: self.id,
+                step: StepDone {
+                    index: step.index,
+                    first_index: first as i64,
+                    last_index: last as i64,
+                    samples: count as i64,
+                    lost: lost as i64,
+                    stats_json: json.clone(),
+                },
+            })
+            .await?;
+        if let Some(s) = self.steps.iter_mut().find(|s| s.index == step.index) {
+            s.state = "done".into();
+            s.stats_json = Some(json);
+            s.first_index = Some(first as i64);
+            s.last_index = Some(last as i64);
+            s.samples = count as i64;
+            s.lost = lost as i64;
+        }
+        self.done_s += self.step_s(step);
+        self.publish(true);
+        Ok(())
+    }
+
+    // ---- solve ----
+
+    async fn solve(&mut self) -> Result<(), Stop> {
+        self.flush_batch().await?;
+        self.set_state(RunState::Solving, false).await?;
+        self.publish_label("solving".into());
+        let mut stats = Vec::with_capacity(self.steps.len());
+        for s in &self.steps {
+            let json = s
+                .stats_json
+                .as_deref()
+                .ok_or_else(|| Stop::Solve(format!("step {} has no statistics", s.index)))?;
+            let st: StepStats = serde_json::from_str(json)
+                .map_err(|e| Stop::Solve(format!("step {}: {e}", s.index)))?;
+            stats.push((s.clone(), st));
+        }
+        let result =
+            crate::solve::solve(&self.state, &self.plan, &self.imu, &self.geometry, &stats)
+                .map_err(Stop::Solve)?;
+        self.state
+            .writer
+            .send(Write::Result {
+                run_id: self.id,
+                result_json: result.to_string(),
+            })
+            .await?;
+        self.event("solved", "lever arms solved".to_string()).await;
+        Ok(())
+    }
+
+    // ---- bookkeeping ----
+
+    async fn set_state(&mut self, state: RunState, started: bool) -> Result<(), Stop> {
+        self.state
+            .writer
+            .send(Write::State {
+                run_id: self.id,
+                state: state.as_str().into(),
+                error: None,
+                started,
+                finished: false,
+            })
+            .await?;
+        self.progress.send_modify(|p| p.state = state);
+        Ok(())
+    }
+
+    async fn event(&mut self, kind: &str, message: String) {
+        tracing::info!(run = self.id, kind, "{message}");
+        let _ = self
+            .state
+            .writer
+            .send(Write::Event {
+                run_id: self.id,
+                kind: kind.into(),
+                message,
+            })
+            .await;
+    }
+
+    fn label(&self, step: &StepRow) -> String {
+        let positions = self.plan.positions.len();
+        match (step.kind.as_str(), step.azimuth_deg) {
+            ("static", Some(az)) => {
+                let n = (az / 360.0 * f64::from(self.plan.azimuths)).round() as u32 + 1;
+                format!(
+                    "position {}/{positions}, azimuth {n}/{}",
+                    step.position, self.plan.azimuths
+                )
+            }
+            _ => format!("position {}/{positions}, rotation", step.position),
+        }
+    }
+
+    fn publish_label(&mut self, label: String) {
+        let step_index = self.current_step;
+        self.progress.send_modify(|p| {
+            p.step = label;
+            p.step_index = step_index;
+        });
+    }
+
+    /// Publishes progress now (`force`) or at most every 100 ms.
+    fn publish(&mut self, force: bool) {
+        self.publish_with(force, 0.0);
+    }
+
+    fn tick(&mut self) {
+        self.publish_with(false, 0.0);
+    }
+
+    fn tick_within(&mut self, _step: &StepRow, within: f64) {
+        self.publish_with(false, within.clamp(0.0, 1.0));
+    }
+
+    fn publish_with(&mut self, force: bool, within: f64) {
+        if !force && self.last_progress.elapsed() < Duration::from_millis(100) {
+            return;
+        }
+        self.last_progress = Instant::now();
+        let current = self
+            .current_step
+            .and_then(|i| self.steps.iter().find(|s| s.index == i).cloned());
+        let mut done_s = self.done_s;
+        let label = match &current {
+            Some(s) => {
+                if s.state != "done" {
+                    done_s += within * self.step_s(s);
+                }
+                self.label(s)
+            }
+            None => self.progress.borrow().step.clone(),
+        };
+        let fraction = if self.plan_s > 0.0 {
+            (done_s / self.plan_s).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let elapsed = self.started.elapsed().as_secs_f64();
+        let eta_s = (fraction > 0.01).then(|| elapsed * (1.0 - fraction) / fraction);
+        let step_index = self.current_step;
+        self.progress.send_modify(|p| {
+            p.fraction = fraction;
+            p.step = label;
+            p.step_index = step_index;
+            p.eta_s = eta_s;
+        });
+    }
+}
+
+async fn next_sample(rx: &mut mpsc::Receiver<Sample>, timeout_s: f64) -> Result<Sample, Stop> {
+    match tokio::time::timeout(Duration::from_secs_f64(timeout_s), rx.recv()).await {
+        Ok(Some(s)) => Ok(s),
+        Ok(None) => Err(Stop::ImuClosed),
+        Err(_) => Err(Stop::ImuSilent(timeout_s)),
+    }
+}
+
+/// `POST /api/plan/predict`: observability and predicted uncertainty of a plan.
+pub fn predict(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+) -> Result<serde_json::Value, ApiError> {
+    validate(state, plan, imu)?;
+    crate::solve::predict(state, plan, imu, &geometry()).map_err(|e| ApiError::invalid("plan", e))
+}

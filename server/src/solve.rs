@@ -1,0 +1,64 @@
+//! The bridge to `calib-solver`: the run's persisted step statistics → `solve`, and
+//! plan prediction with the station's noise model and Type B inputs.
+
+use calib_solver::geometry::TableGeometry;
+use calib_solver::{ImuLayout, Plan, PositionData, SolveInput, StaticStats};
+
+use crate::AppState;
+use crate::run::StepStats;
+use crate::storage::StepRow;
+
+/// Solves the lever arms from the finished steps; the JSON is the result body.
+pub fn solve(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+    geometry: &TableGeometry,
+    steps: &[(StepRow, StepStats)],
+) -> Result<serde_json::Value, String> {
+    let mut positions = Vec::with_capacity(plan.positions.len());
+    for k in 1..=plan.positions.len() as i64 {
+        let mut statics: Vec<(f64, StaticStats)> = Vec::new();
+        let mut rotation = None;
+        for (row, stats) in steps.iter().filter(|(r, _)| r.position == k) {
+            match stats {
+                StepStats::Static(s) => statics.push((row.azimuth_deg.unwrap_or(0.0), s.clone())),
+                StepStats::Rotation(r) => rotation = Some(r.clone()),
+            }
+        }
+        statics.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let rotation = rotation.ok_or_else(|| format!("position {k} has no rotation step"))?;
+        positions.push(PositionData {
+            statics: statics.into_iter().map(|(_, s)| s).collect(),
+            rotation,
+        });
+    }
+    let input = SolveInput {
+        plan: plan.clone(),
+        imu: imu.clone(),
+        geometry: *geometry,
+        noise: state.config.noise(),
+        type_b: state.config.type_b(),
+        positions,
+    };
+    let cal = calib_solver::solve(&input).map_err(|e| e.to_string())?;
+    serde_json::to_value(cal).map_err(|e| e.to_string())
+}
+
+/// `POST /api/plan/predict` body for a valid, observable plan.
+pub fn predict(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+    geometry: &TableGeometry,
+) -> Result<serde_json::Value, String> {
+    let p = calib_solver::predict::predict(
+        plan,
+        imu,
+        geometry,
+        &state.config.noise(),
+        &state.config.type_b(),
+    )
+    .map_err(|e| e.to_string())?;
+    serde_json::to_value(p).map_err(|e| e.to_string())
+}
