@@ -18,11 +18,23 @@ pub struct Pty {
     link: Option<PathBuf>,
 }
 
+fn set_cloexec(port: &SerialStream) -> Result<(), PtyError> {
+    use nix::fcntl::{FcntlArg, FdFlag, fcntl};
+    use std::os::fd::{AsRawFd, BorrowedFd};
+    // SAFETY: the fd belongs to `port`, which outlives this call.
+    let fd = unsafe { BorrowedFd::borrow_raw(port.as_raw_fd()) };
+    fcntl(fd, FcntlArg::F_SETFD(FdFlag::FD_CLOEXEC))
+        .map(|_| ())
+        .map_err(|e| PtyError::Cloexec(e.into()))
+}
+
 /// Creating a pty (or its symlink) failed.
 #[derive(Debug, thiserror::Error)]
 pub enum PtyError {
     #[error("cannot create a pseudo-terminal: {0}")]
     Open(#[from] tokio_serial::Error),
+    #[error("cannot set close-on-exec on a pseudo-terminal: {0}")]
+    Cloexec(std::io::Error),
     #[error("pseudo-terminal has no slave path")]
     NoPath,
     #[error("cannot symlink {link} -> {target}: {source}")]
@@ -39,6 +51,11 @@ impl Pty {
     /// existing symlink there is replaced; any other file is an error).
     pub fn open(link: Option<&Path>) -> Result<Pty, PtyError> {
         let (master, slave) = SerialStream::pair()?;
+        // serialport opens the pair without O_CLOEXEC: a child process (a station
+        // spawning anything) would inherit the master and keep the line alive after we
+        // close it.
+        set_cloexec(&master)?;
+        set_cloexec(&slave)?;
         let path = PathBuf::from(tokio_serial::SerialPort::name(&slave).ok_or(PtyError::NoPath)?);
         let link = match link {
             None => None,
@@ -90,4 +107,80 @@ impl Drop for Pty {
             let _ = std::fs::remove_file(l);
         }
     }
+}
+
+/// A simulator served over two ptys (see [`spawn_on_ptys`]). Dropping it stops the
+/// simulator and closes the masters: a station on the slaves reads EIO.
+#[derive(Debug)]
+pub struct PtySim {
+    /// Slave path of the table controller line.
+    pub table_path: PathBuf,
+    /// Slave path of the IMU line.
+    pub imu_path: PathBuf,
+    pub truth: super::SimTruth,
+    pub faults: super::FaultHandle,
+    pub monitor: super::SimMonitor,
+    pub imu_config: crate::imu::ImuConfig,
+    tasks: super::SimTasks,
+    _ptys: (Pty, Pty),
+}
+
+impl PtySim {
+    /// Stops the simulator now (the masters close once the tasks are dropped).
+    pub fn abort(&self) {
+        self.tasks.abort();
+    }
+}
+
+impl Drop for PtySim {
+    fn drop(&mut self) {
+        self.tasks.abort();
+    }
+}
+
+/// Starts a simulator on two new ptys (table, IMU), optionally symlinked at the given
+/// paths. Must be called inside a tokio runtime.
+pub fn spawn_on_ptys(
+    cfg: super::SimConfig,
+    table_link: Option<&Path>,
+    imu_link: Option<&Path>,
+) -> Result<PtySim, SpawnError> {
+    let sim = super::Simulator::new(cfg)?;
+    let mut table_pty = Pty::open(table_link)?;
+    let mut imu_pty = Pty::open(imu_link)?;
+    let truth = sim.truth().clone();
+    let faults = sim.faults();
+    let monitor = sim.monitor();
+    let imu_config = sim.config().imu_config();
+    let (imu_loop, server) = sim.into_parts();
+    let imu_master = imu_pty.take_master();
+    let table_master = table_pty.take_master();
+    let imu = tokio::spawn(async move {
+        if let Err(e) = imu_loop.run(imu_master).await {
+            tracing::warn!(error = %e, "sim IMU pty write failed; IMU stream stopped");
+        }
+    });
+    let table = tokio::spawn(async move {
+        let end = server.serve(table_master).await;
+        tracing::info!(?end, "sim table pty link ended");
+    });
+    Ok(PtySim {
+        table_path: table_pty.path().to_path_buf(),
+        imu_path: imu_pty.path().to_path_buf(),
+        truth,
+        faults,
+        monitor,
+        imu_config,
+        tasks: super::SimTasks { imu, table },
+        _ptys: (table_pty, imu_pty),
+    })
+}
+
+/// Starting the pty simulator failed.
+#[derive(Debug, thiserror::Error)]
+pub enum SpawnError {
+    #[error(transparent)]
+    Config(#[from] super::SimConfigError),
+    #[error(transparent)]
+    Pty(#[from] PtyError),
 }

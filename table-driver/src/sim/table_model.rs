@@ -417,17 +417,17 @@ impl TableModel {
             a.vel = v1;
             a.acc = (v1 - v0) / dt;
             match a.motion {
-                Motion::Move { target, .. } => {
-                    if (target - a.pos).abs() < 1e-9 && a.vel.abs() < 1e-7 {
-                        if i == 0 {
-                            a.true_pos += k * (target - a.pos);
-                        }
-                        a.pos = target;
-                        a.vel = 0.0;
-                        if a.homing {
-                            a.homing = false;
-                            a.homed = true;
-                        }
+                Motion::Move { target, .. }
+                    if (target - a.pos).abs() < 1e-9 && a.vel.abs() < 1e-7 =>
+                {
+                    if i == 0 {
+                        a.true_pos += k * (target - a.pos);
+                    }
+                    a.pos = target;
+                    a.vel = 0.0;
+                    if a.homing {
+                        a.homing = false;
+                        a.homed = true;
                     }
                 }
                 Motion::Brake { .. } if a.vel == 0.0 => {
@@ -610,7 +610,7 @@ impl TableModel {
                     _ => deg.abs() <= self.cfg.tilt_limit_deg,
                 };
                 let vel = vel_dps.unwrap_or(self.cfg.default_vel_dps[i]);
-                if !in_range || !(vel > 0.0 && vel <= self.cfg.max_rate_dps[i]) {
+                if !(in_range && vel > 0.0 && vel <= self.cfg.max_rate_dps[i]) {
                     return ErrorCode::OutOfRange.reply();
                 }
                 let target = match axis {
