@@ -23,10 +23,21 @@
 //! scatter (ν = revolutions − 1), and the bias random walk of the [`NoiseModel`] over the
 //! actual window timeline (the windows are at different times, so the scatter alone
 //! misses it). These are propagated through the fixed least-squares coefficients
-//! (weights from the noise model). Type B terms ([`TypeBInputs`]): table angle, rate,
-//! sensitive axis, axis intersection, revolution gating — each a list of causes
-//! propagated through the same solution and listed in the budget. ν_eff by
-//! Welch–Satterthwaite; the coverage factor is t_{95.45 %}(ν_eff), 2 for large ν_eff.
+//! (weights from the noise model). If the revolution means show a bias walk
+//! significantly stronger than the model's (lag structure of the per-revolution means,
+//! pooled over positions and accelerometers), the data's estimate replaces it as a Type A
+//! term. Type B terms ([`TypeBInputs`]): table angle (including its effect through the
+//! estimated sensitive vector), rate, sensitive axis, axis intersection, revolution
+//! gating — each a list of causes propagated to first order through the same solution and
+//! listed in the budget; couplings through blind components use `expected_arm_mm`.
+//! ν_eff by Welch–Satterthwaite; the coverage factor is t_{95.45 %}(ν_eff), 2 for large
+//! ν_eff. Validated by Monte Carlo (`tests/monte_carlo.rs`) and by injecting each Type B
+//! cause into synthetic runs (`tests/synthetic.rs`).
+//!
+//! Unobservable components (a plan that does not span 3-D for an accelerometer, such as
+//! the single-axis preset) are reported with `observable: false`, a minimum-norm value
+//! and `null` standard/expanded uncertainty; [`observability::check`] refuses such plans
+//! before a run, naming the accelerometer and the blind direction.
 //!
 //! # Feeding samples
 //! The server discards `window_samples(settle_s, rate_hz)` samples, feeds exactly

@@ -226,11 +226,11 @@ fn check_input(inp: &SolveInput) -> Result<(), SolveError> {
                 r.rate_dps,
             ));
         }
-        if r.revolutions.is_empty() {
+        if r.revolutions.len() != plan.revolutions as usize {
             return Err(mismatch(
                 format!("positions[{k}].rotation.revolutions"),
                 plan.revolutions,
-                0,
+                r.revolutions.len(),
             ));
         }
         for (n, s) in p.statics.iter().enumerate() {
@@ -323,7 +323,8 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
         .collect();
 
     // Bias random walk: the noise model's, unless the revolution means show a
-    // significantly stronger one (pooled over positions and accelerometers: one IMU);
+    // significantly (2 standard errors; ~3 % false alarms, conservative) stronger one (pooled over positions and
+    // accelerometers: one IMU);
     // then the data's estimate, as a Type A term. Its power is limited (the long lags
     // carry the information), so the stated noise model should be honest.
     let q2_hat: Vec<f64> = (0..n_acc)

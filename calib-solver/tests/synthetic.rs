@@ -370,6 +370,14 @@ fn mismatched_input_is_refused() {
             .to_string()
             .contains("positions[1].rotation.rate_dps")
     );
+    let mut bad = input.clone();
+    bad.positions[0].rotation.revolutions.pop();
+    assert!(
+        solve(&bad)
+            .unwrap_err()
+            .to_string()
+            .contains("positions[0].rotation.revolutions: expected 2, got 1")
+    );
     let mut bad = input;
     bad.plan.rate_dps = -1.0;
     assert!(
