@@ -323,9 +323,9 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
         .collect();
 
     // Bias random walk: the noise model's, unless the revolution means show a
-    // significantly (2 standard errors; ~3 % false alarms, conservative) stronger one (pooled over positions and
-    // accelerometers: one IMU);
-    // then the data's estimate, as a Type A term. Its power is limited (the long lags
+    // significantly stronger one (by 2 standard errors; ~3 % false alarms, which only
+    // widen the interval), pooled over positions and accelerometers (one IMU). Then the
+    // data's estimate is used, as a Type A term. Its power is limited (the long lags
     // carry the information), so the stated noise model should be honest.
     let q2_hat: Vec<f64> = (0..n_acc)
         .flat_map(|i| {
