@@ -254,7 +254,7 @@ mod tests {
         assert_eq!(c.table.inner_offset_deg, -0.01);
         assert_eq!(c.imu.accelerometers[1].rho0_mm, [-5.0, 35.0, 3.0]);
         assert_eq!(c.imu.accelerometers[0].noise_density_ug_per_sqrt_hz, 0.0);
-        let bad = Args::parse_from(["table-sim", "--rate-hz", "-1"]);
+        let bad = Args::parse_from(["table-sim", "--rate-hz", "0"]);
         assert!(build_config(&bad).unwrap_err().contains("rate_hz"));
     }
 }

@@ -500,6 +500,11 @@ impl Simulator {
         &self.cfg
     }
 
+    /// Answers one command line directly (no link), as if the station had sent it.
+    pub fn command(&self, line: &str) -> crate::table::codec::Reply {
+        self.shared.table().handle_text(line)
+    }
+
     /// Splits into the IMU loop (owns the clock) and the controller server.
     pub fn into_parts(self) -> (ImuLoop, TableServer) {
         let rng = StdRng::seed_from_u64(self.cfg.seed ^ 0x5EED_FA17_0000_0001);
@@ -630,8 +635,8 @@ impl ImuLoop {
             let batch = match factor {
                 // ~5 ms of wall time per batch.
                 Some(f) => ((rate * f * 0.005).ceil() as usize).clamp(1, 4096),
-                // ~10 ms of simulated time per batch, at most 64 frames.
-                None => ((rate / 100.0).ceil() as usize).clamp(1, 64),
+                // ~50 ms of simulated time per batch, at most 256 frames.
+                None => ((rate / 20.0).ceil() as usize).clamp(1, 256),
             };
             buf.clear();
             self.generate(batch, &mut buf);
