@@ -245,7 +245,12 @@ pub fn predict(
         let vs = vec![var_static + var_rot + drift; k_n];
         let design = Design::new(ws, vs);
         let var_c = vec![var_static + drift; k_n];
-        let se_fit = crate::static_fit::estimate_sensitive_vector(&axes, &vec![0.0; k_n], &var_c);
+        let se_fit = crate::static_fit::estimate_sensitive_vector(
+            &axes,
+            &vec![0.0; k_n],
+            &var_c,
+            type_b.gravity_mps2,
+        );
         let terms = type_b_terms(
             &design,
             &TypeBContext {
@@ -254,6 +259,8 @@ pub fn predict(
                 omega_radps: omega,
                 se: e,
                 se_fit: se_fit.as_ref(),
+                scale_from_gravity: type_b.gravity_std_mps2 / type_b.gravity_mps2
+                    <= type_b.scale_factor_ppm * 1e-6,
                 rho0: rho_assumed,
                 residuals: &vec![0.0; k_n],
                 harmonic_mps2: &vec![0.0; k_n],

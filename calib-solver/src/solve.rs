@@ -398,16 +398,20 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 if v > 0.0 { v } else { 1.0 }
             })
             .collect();
-        let est = estimate_sensitive_vector(&spin, &c, &se_vars);
+        let est = estimate_sensitive_vector(&spin, &c, &se_vars, inp.type_b.gravity_mps2);
+        let scale_from_gravity = inp.type_b.gravity_std_mps2 / inp.type_b.gravity_mps2
+            <= inp.type_b.scale_factor_ppm * 1e-6;
         let (se, bias) = match &est {
-            Some(fit) => (fit.se, Some(fit.bias)),
+            Some(fit) if scale_from_gravity => (fit.se, Some(fit.bias)),
+            Some(fit) => (fit.se.normalize(), Some(fit.bias)),
             None => (e, None),
         };
         sensitive_axes.push(SensitiveAxis {
             index: i + 1,
             estimated: est.is_some(),
             vector: se.into(),
-            scale_error_ppm: (se.norm() - 1.0) * 1e6,
+            scale_error_ppm: est.as_ref().map_or(0.0, |f| (f.se.norm() - 1.0) * 1e6),
+            scale_from_gravity: est.is_some() && scale_from_gravity,
             misalignment_mrad: se.normalize().dot(&e).clamp(-1.0, 1.0).acos() * 1e3,
             bias_mps2: bias,
         });
@@ -515,6 +519,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 omega_radps: omega,
                 se,
                 se_fit: est.as_ref(),
+                scale_from_gravity,
                 // Blind components are unknown, not zero: couplings through them (e.g. a
                 // misalignment times an unseen arm) are evaluated at the expected arm.
                 rho0: rho0 + design.null_proj * Vector3::repeat(inp.type_b.expected_arm_mm * 1e-3),

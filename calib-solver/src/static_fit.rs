@@ -165,8 +165,10 @@ pub struct SensitiveAxis {
     pub estimated: bool,
     /// s·e used in W.
     pub vector: [f64; 3],
-    /// |s·e| − 1, ppm.
+    /// |s·e| − 1 of the estimate, ppm (0 for a nominal axis).
     pub scale_error_ppm: f64,
+    /// Whether that scale is used (else only the direction, at nominal scale).
+    pub scale_from_gravity: bool,
     /// Angle between s·e and the nominal axis, mrad.
     pub misalignment_mrad: f64,
     pub bias_mps2: Option<f64>,
@@ -182,12 +184,13 @@ pub struct SensitiveFit {
     pub gain: Vec<Vector3<f64>>,
 }
 
-/// Least squares c_k = g·(ω̂_k, se) + bias over positions; None when the gravity
+/// Least squares c_k = g·(ω̂_k, se) + bias over positions (g the local gravity); None when the gravity
 /// directions with the bias column do not have full rank (condition > 1e4).
 pub(crate) fn estimate_sensitive_vector(
     spin_axes: &[Vector3<f64>],
     constants: &[f64],
     vars: &[f64],
+    gravity_mps2: f64,
 ) -> Option<SensitiveFit> {
     let k = spin_axes.len();
     if k < 4 {
@@ -195,7 +198,7 @@ pub(crate) fn estimate_sensitive_vector(
     }
     let x = DMatrix::from_fn(k, 4, |r, c| {
         if c < 3 {
-            G * spin_axes[r][c] / vars[r].sqrt()
+            gravity_mps2 * spin_axes[r][c] / vars[r].sqrt()
         } else {
             1.0 / vars[r].sqrt()
         }

@@ -20,8 +20,15 @@ pub struct TypeBInputs {
     /// Sensitive-axis misalignment, mrad, used only when the plan's static gravity
     /// directions cannot estimate the sensitive vector (fewer than 4 independent ones).
     pub misalignment_mrad: f64,
-    /// Scale-factor uncertainty, ppm, used together with `misalignment_mrad`.
+    /// Scale-factor uncertainty of the accelerometers, ppm: used when the scale is not
+    /// taken from the static gravity readings (see `gravity_std_mps2`).
     pub scale_factor_ppm: f64,
+    /// Local gravity, m/s², and its standard uncertainty. The static readings measure
+    /// s·g, so the scale s follows from them only as well as g is known: it is used when
+    /// gravity_std/g < scale_factor_ppm (enter the local value to benefit), otherwise
+    /// only the direction of s·e is taken from gravity and the scale stays nominal.
+    pub gravity_mps2: f64,
+    pub gravity_std_mps2: f64,
     /// Distance by which the middle/inner axes may miss the outer axis, mm (each
     /// horizontal direction of the outer gimbal).
     pub axis_intersection_mm: f64,
@@ -42,6 +49,8 @@ impl Default for TypeBInputs {
             rate_ppm: 20.0,
             misalignment_mrad: 1.0,
             scale_factor_ppm: 500.0,
+            gravity_mps2: crate::geometry::G,
+            gravity_std_mps2: 0.01,
             axis_intersection_mm: 0.02,
             gating_samples: 0.5,
             imu_clock_ppm: 50.0,
@@ -58,6 +67,8 @@ impl TypeBInputs {
             rate_ppm: 0.0,
             misalignment_mrad: 0.0,
             scale_factor_ppm: 0.0,
+            gravity_mps2: crate::geometry::G,
+            gravity_std_mps2: 0.0,
             axis_intersection_mm: 0.0,
             gating_samples: 0.0,
             imu_clock_ppm: 0.0,
@@ -71,11 +82,18 @@ impl TypeBInputs {
             ("type_b.rate_ppm", self.rate_ppm),
             ("type_b.misalignment_mrad", self.misalignment_mrad),
             ("type_b.scale_factor_ppm", self.scale_factor_ppm),
+            ("type_b.gravity_std_mps2", self.gravity_std_mps2),
             ("type_b.axis_intersection_mm", self.axis_intersection_mm),
             ("type_b.gating_samples", self.gating_samples),
             ("type_b.imu_clock_ppm", self.imu_clock_ppm),
             ("type_b.expected_arm_mm", self.expected_arm_mm),
         ];
+        if !(self.gravity_mps2.is_finite() && (9.7..=9.9).contains(&self.gravity_mps2)) {
+            return Err(crate::plan::PlanError {
+                field: "type_b.gravity_mps2".into(),
+                message: "must be within 9.7..9.9".into(),
+            });
+        }
         for (f, v) in fields {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(crate::plan::PlanError {
@@ -219,6 +237,8 @@ pub struct TypeBContext<'a> {
     pub se: Vector3<f64>,
     /// The sensitive-vector fit (covariance, gain), or None when the axis is nominal.
     pub se_fit: Option<&'a crate::static_fit::SensitiveFit>,
+    /// With a fit: whether its scale is used (else only its direction, nominal scale).
+    pub scale_from_gravity: bool,
     pub rho0: Vector3<f64>,
     pub residuals: &'a [f64],
     /// First-harmonic amplitude of gravity at each position, m/s².
@@ -309,7 +329,11 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
             for i in 0..3 {
                 perturb(eig.eigenvectors.column(i) * eig.eigenvalues[i].max(0.0).sqrt());
             }
-            "sensitive axis (estimated from static gravity)"
+            if ctx.scale_from_gravity {
+                "sensitive axis (estimated from static gravity)"
+            } else {
+                "sensitive axis direction (estimated from static gravity)"
+            }
         }
         None => {
             let e = ctx.se.normalize();
@@ -333,6 +357,32 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
         shared: false,
         effects,
     });
+    // Scale of s·e: from gravity (uncertain as g is, common to all accelerometers) or
+    // nominal (the stated scale-factor uncertainty, per accelerometer).
+    let scale_perturb = |rel: f64| {
+        let dws: Vec<_> = ctx
+            .angles
+            .iter()
+            .zip(&design.ws)
+            .map(|(&(b, g), w)| w_of(b, g, &(ctx.se * (1.0 + rel))) - w)
+            .collect();
+        design.delta_for_w(&dws, &ctx.rho0, ctx.residuals)
+    };
+    if ctx.se_fit.is_some() {
+        if ctx.scale_from_gravity {
+            terms.push(TermEffects {
+                name: "scale from local gravity",
+                shared: true,
+                effects: vec![scale_perturb(tb.gravity_std_mps2 / tb.gravity_mps2)],
+            });
+        } else {
+            terms.push(TermEffects {
+                name: "scale factor (nominal)",
+                shared: false,
+                effects: vec![scale_perturb(tb.scale_factor_ppm * 1e-6)],
+            });
+        }
+    }
 
     // Axis intersection: an offset δ fixed in the outer gimbal moves the effective arm by
     // M_k·δ at position k (δd_k = W_k·M_k·δ).

@@ -19,6 +19,8 @@ fn short_plan() -> Plan {
 
 /// Noise-free data on the default plan recovers random ρ to 1e-9 m, with misaligned and
 /// scaled sensitive axes and biases (estimated from the static gravity directions).
+/// With the default (unknown) local gravity only the direction is estimated, and the
+/// nominal scale-factor term covers the scale error.
 #[test]
 fn exact_synthetic_recovery_default_plan() {
     let plan = short_plan();
@@ -39,7 +41,12 @@ fn exact_synthetic_recovery_default_plan() {
             truth.se[i] = (truth.se[i] + d) * (1.0 + r.random_range(-1e-3..1e-3));
             truth.bias_mps2[i] = r.random_range(-0.05..0.05);
         }
-        let input = run(&plan, &imu, &truth, TypeBInputs::default(), trial);
+        // Local gravity known (1e-5 m/s²): the scale, too, comes from the static data.
+        let type_b = TypeBInputs {
+            gravity_std_mps2: 1e-5,
+            ..TypeBInputs::default()
+        };
+        let input = run(&plan, &imu, &truth, type_b, trial);
         let cal = solve(&input).unwrap();
         for (i, a) in cal.accelerometers.iter().enumerate() {
             assert_eq!(a.observable, [true; 3]);
@@ -51,9 +58,35 @@ fn exact_synthetic_recovery_default_plan() {
                     i + 1
                 );
             }
-            assert!(cal.sensitive_axes[i].estimated);
+            assert!(cal.sensitive_axes[i].estimated && cal.sensitive_axes[i].scale_from_gravity);
             let se = Vector3::from(cal.sensitive_axes[i].vector);
             assert!((se - truth.se[i]).norm() < 1e-9);
+        }
+        // Unknown local gravity (default): only the direction comes from gravity; the
+        // scale stays nominal, so ρ0 comes out scaled by the true |s·e| and the nominal
+        // scale-factor term (500 ppm) is exactly that cause at 500 ppm.
+        let nominal_scale =
+            solve(&run(&plan, &imu, &truth, TypeBInputs::default(), trial)).unwrap();
+        for (i, a) in nominal_scale.accelerometers.iter().enumerate() {
+            assert!(!nominal_scale.sensitive_axes[i].scale_from_gravity);
+            let t = nominal_scale.budget[i]
+                .terms
+                .iter()
+                .find(|t| t.name == "scale factor (nominal)")
+                .unwrap();
+            let s = truth.se[i].norm();
+            for j in 0..3 {
+                let err = a.rho0_mm[j] - rho0[i][j];
+                assert!(
+                    (err - (s - 1.0) * rho0[i][j]).abs() < 1e-6,
+                    "{i} {j}: {err}"
+                );
+                assert!(
+                    (t.std_mm[j] - 5e-4 * a.rho0_mm[j].abs()).abs() < 1e-9,
+                    "{i} {j}: {}",
+                    t.std_mm[j]
+                );
+            }
         }
         // Consistent equations: every residual vanishes.
         for r in cal.residuals.iter().flat_map(|p| &p.accelerometers) {
