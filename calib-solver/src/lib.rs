@@ -15,7 +15,9 @@
 //! The sensitive vector s·e is estimated from the static constants, Â0_k = g(ω̂_k, se) +
 //! bias, whenever the plan's gravity directions span it (the default plan's five do);
 //! otherwise the nominal axis is used and a misalignment/scale Type B term is listed.
-//! Using the estimate removes the |ω|²|ρ|δ bias a mrad misalignment would leave.
+//! Using the estimate removes the |ω|²|ρ|δ bias a mrad misalignment would leave. Its
+//! scale is only as good as the local gravity: it is used when `gravity_std_mps2/g` is
+//! below the stated scale-factor uncertainty, otherwise only the direction is taken.
 //!
 //! # Uncertainty (GUM)
 //! Per position, var(Â − Â0) = var(Â0) + var(Â) + drift: var(Â0) from the azimuth means'
