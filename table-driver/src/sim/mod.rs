@@ -721,3 +721,78 @@ impl TableServer {
         end
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn speed_spellings() {
+        assert_eq!("max".parse(), Ok(Speed::Max));
+        assert_eq!("realtime".parse(), Ok(Speed::Factor(1.0)));
+        assert_eq!("10".parse(), Ok(Speed::Factor(10.0)));
+        assert_eq!("2.5x".parse(), Ok(Speed::Factor(2.5)));
+        for bad in ["0", "-1", "fast", "nan", "inf"] {
+            assert!(bad.parse::<Speed>().is_err(), "{bad}");
+        }
+        #[derive(Deserialize)]
+        struct S {
+            speed: Speed,
+        }
+        assert_eq!(
+            toml::from_str::<S>("speed = 20.0").unwrap().speed,
+            Speed::Factor(20.0)
+        );
+        assert_eq!(
+            toml::from_str::<S>("speed = \"max\"").unwrap().speed,
+            Speed::Max
+        );
+        assert!(toml::from_str::<S>("speed = -3.0").is_err());
+    }
+
+    #[test]
+    fn config_from_toml_partial_defaults_and_named_errors() {
+        let c = SimConfig::from_toml(
+            "seed = 4\nspeed = 50\nformat = \"vnimu\"\nrate_hz = 200\n[table]\ntilt_arcsec = 5.0\n",
+        )
+        .unwrap();
+        assert_eq!(c.seed, 4);
+        assert_eq!(c.speed, Speed::Factor(50.0));
+        assert_eq!(c.format, ImuFormat::Vnimu);
+        assert_eq!(c.rate_hz, 200.0);
+        assert_eq!(c.table.tilt_arcsec, 5.0);
+        assert_eq!(
+            c.table.inner_offset_deg,
+            TableConfig::default().inner_offset_deg
+        );
+        assert_eq!(c.imu, ImuSimConfig::default());
+
+        let e = SimConfig::from_toml("[table]\ntilt_arcsecs = 5.0\n").unwrap_err();
+        assert!(e.to_string().contains("tilt_arcsecs"), "{e}");
+        let e = SimConfig::from_toml("rate_hz = 0\n").unwrap_err();
+        assert!(e.to_string().starts_with("rate_hz"), "{e}");
+        let e = SimConfig::from_toml("[table]\nmax_rate_dps = [500, -1, 100]\n").unwrap_err();
+        assert!(e.to_string().starts_with("table.max_rate_dps"), "{e}");
+        let e = SimConfig::load(std::path::Path::new("/nonexistent/sim.toml")).unwrap_err();
+        assert!(e.to_string().contains("/nonexistent/sim.toml"), "{e}");
+        // The default round-trips through TOML.
+        let text = toml::to_string(&SimConfig::default()).unwrap();
+        assert_eq!(SimConfig::from_toml(&text).unwrap(), SimConfig::default());
+    }
+
+    #[test]
+    fn truth_reports_the_configured_imperfections() {
+        let sim = Simulator::new(SimConfig::default()).unwrap();
+        let t = sim.truth();
+        let cfg = SimConfig::default();
+        assert_eq!(t.table.tilt_arcsec, cfg.table.tilt_arcsec);
+        assert_eq!(t.table.rate_scale_error, cfg.table.rate_scale_error);
+        assert_eq!(t.rho0_mm()[0], cfg.imu.accelerometers[0].rho0_mm);
+        let json = serde_json::to_value(t).unwrap();
+        assert!(json["imu"]["accelerometers"][2]["rho0_mm"].is_array());
+        assert_eq!(
+            sim.command("*IDN?").to_string(),
+            "%SIMTABLE,3AX-SIM,0001,1.0"
+        );
+    }
+}
