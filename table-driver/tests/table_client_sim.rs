@@ -167,7 +167,11 @@ async fn fault_while_waiting_in_position_is_read_from_the_fifo() {
     assert!(t0.elapsed() < Duration::from_secs(2));
     tokio::time::sleep(Duration::from_millis(300)).await;
     assert!(r.monitor.with_table(|t| t.at_rest()));
-    assert!(r.table.snapshot().last_error.unwrap().contains("E-STOP"));
+    let snap = r.table.snapshot();
+    assert!(snap.last_error.unwrap().contains("E-STOP"));
+    assert_eq!(snap.last_fault, Some((23, "E-STOP".to_string())));
+    r.table.clear().await.unwrap();
+    assert_eq!(r.table.snapshot().last_fault, None);
 }
 
 #[tokio::test]

@@ -4,6 +4,8 @@
 //! The slave is put in raw mode and kept open by the simulator as well, so that the
 //! master does not read EIO between station connections; closing the master (dropping
 //! the [`Pty`] and the task serving it) makes the station read EIO: a disconnect.
+//! While no station reads the IMU pty its buffer fills and the simulated clock waits
+//! (at any speed): the world resumes when a reader appears, never loses a frame.
 
 use std::path::{Path, PathBuf};
 

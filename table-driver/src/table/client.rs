@@ -124,8 +124,10 @@ pub struct TableSnapshot {
     pub identity: Option<Identity>,
     /// Axes 1, 2, 3.
     pub axes: [AxisSnapshot; 3],
-    /// The last `!`/`#` reply or fault seen, as text.
+    /// The last `!`/`#` reply or failed wait, as text.
     pub last_error: Option<String>,
+    /// The last fault (`#` reply or `#` entry of the error FIFO) since `CLR`.
+    pub last_fault: Option<(u16, String)>,
 }
 
 impl Default for TableSnapshot {
@@ -135,6 +137,7 @@ impl Default for TableSnapshot {
             identity: None,
             axes: Default::default(),
             last_error: None,
+            last_fault: None,
         }
     }
 }
@@ -292,7 +295,12 @@ where
         for _ in 0..10 {
             match self.exchange(Command::QueryError).await {
                 Ok(Reply::Ok(d)) if d.starts_with("0,") || d == "0" => return Ok(()),
-                Ok(Reply::Ok(d)) => tracing::warn!(entry = %d, "table error FIFO"),
+                Ok(Reply::Ok(d)) => {
+                    tracing::warn!(entry = %d, "table error FIFO");
+                    if let Some(f) = parse_fault_entry(&d) {
+                        self.snapshot.send_modify(|s| s.last_fault = Some(f));
+                    }
+                }
                 Ok(other) => {
                     tracing::warn!(reply = %other, "table: ERR? itself failed");
                     return Ok(());
@@ -312,8 +320,16 @@ where
             Reply::Ok(d) => d,
             other => {
                 let text = other.to_string();
-                self.snapshot
-                    .send_modify(|s| s.last_error = Some(format!("{cmd}: {text}")));
+                let fault = match other {
+                    Reply::Fault { code, text } => Some((*code, text.clone())),
+                    _ => None,
+                };
+                self.snapshot.send_modify(|s| {
+                    s.last_error = Some(format!("{cmd}: {text}"));
+                    if fault.is_some() {
+                        s.last_fault = fault;
+                    }
+                });
                 return;
             }
         };
@@ -330,10 +346,20 @@ where
                 }
             }
             Command::SetMode(a, m) => s.axes[a.index()].mode = Some(*m),
-            Command::Clear => s.last_error = None,
+            Command::Clear => {
+                s.last_error = None;
+                s.last_fault = None;
+            }
             _ => {}
         });
     }
+}
+
+/// `<code>,<text>` of an `ERR?` entry, if it is a fault (code ≥ 20).
+fn parse_fault_entry(entry: &str) -> Option<(u16, String)> {
+    let (code, text) = entry.split_once(',')?;
+    let code: u16 = code.trim().parse().ok()?;
+    (code >= 20).then(|| (code, text.to_string()))
 }
 
 fn check_finite(what: &str, v: f64) -> Result<(), TableError> {
@@ -531,11 +557,12 @@ impl TableHandle {
         for e in &entries {
             tracing::warn!(entry = %e, "table error FIFO");
         }
-        let fault = entries.iter().find_map(|e| {
-            let (code, text) = e.split_once(',')?;
-            let code: u16 = code.parse().ok()?;
-            (code >= 20).then(|| (code, text.to_string()))
-        });
+        // The task may already have drained the entry after a `#` reply: fall back to the
+        // fault it recorded.
+        let fault = entries
+            .iter()
+            .find_map(|e| parse_fault_entry(e))
+            .or_else(|| self.snapshot().last_fault);
         let (code, text) = fault.unwrap_or_else(|| {
             if st.interlock_open() {
                 (
@@ -548,6 +575,10 @@ impl TableHandle {
                 (0, format!("FAULT BIT SET, STAT {st}"))
             }
         });
+        if code != 0 {
+            let f = (code, text.clone());
+            self.snapshot.send_modify(|s| s.last_fault = Some(f));
+        }
         TableError::Fault { code, text }
     }
 
