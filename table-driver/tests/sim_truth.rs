@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use table_driver::imu::reader::spawn_reader;
 use table_driver::imu::{GyroWords, Sample};
+use table_driver::sim::kinematics::platter_motion;
 use table_driver::sim::{SimConfig, spawn_in_process};
 use table_driver::table::{self, Axis, Mode};
 
@@ -73,7 +74,8 @@ async fn imu_output_at_a_fixed_pose_matches_the_closed_form() {
     t.set_mode(Axis::Outer, Mode::Rate).await.unwrap();
     t.spin(Axis::Outer, 90.0, None, long).await.unwrap();
     // Reference: the true state at one sample index, while the rate is constant.
-    let (t_ref, s_ref) = monitor.with_table(|m| (m.time_s(), m.gimbal_state()));
+    let (t_ref, s_ref, base) =
+        monitor.with_table(|m| (m.time_s(), m.gimbal_state(), m.base_attitude()));
     let n_ref = (t_ref * cfg.rate_hz).round() as u64;
     from.store(n_ref + 1, Ordering::SeqCst);
     let (kept, counters) = tokio::time::timeout(long, keep).await.unwrap().unwrap();
@@ -103,6 +105,26 @@ async fn imu_output_at_a_fixed_pose_matches_the_closed_form() {
         gamma.sin() * beta.sin(),
     ]
     .map(|c| w * c);
+
+    // In double precision, the simulator's own platter motion at the reference state.
+    let m = platter_motion(&s_ref, &base);
+    for k in 0..3 {
+        assert!(
+            (m.omega[k] - omega[k]).abs() < 1e-13,
+            "{:?} vs {omega:?}",
+            m.omega
+        );
+        assert!(m.omega_dot[k].abs() < 1e-13);
+    }
+    let r_bp = mat_mul(&mat_mul(&ry(s_ref.angle_rad[0]), &rz(beta)), &ry(gamma));
+    let g_p = mat_vec(&mat_t(&r_bp), g_b);
+    for k in 0..3 {
+        assert!(
+            (m.gravity[k] - g_p[k]).abs() < 1e-12,
+            "{:?} vs {g_p:?}",
+            m.gravity
+        );
+    }
 
     let mut worst_a: f64 = 0.0;
     let mut worst_g: f64 = 0.0;
