@@ -246,9 +246,10 @@ async fn stalled_controller_times_out_and_stop_is_attempted() {
         .await
         .unwrap_err();
     assert!(matches!(err, TableError::Timeout { .. }), "{err:?}");
-    // One reply timeout for RATE, then STOP ALL and ABORT also unanswered.
+    // One reply timeout (300 ms) for RATE, then STOP ALL and ABORT also unanswered,
+    // each after a resync wait of 250 ms.
     assert!(
-        t0.elapsed() < Duration::from_millis(1500),
+        t0.elapsed() < Duration::from_millis(2500),
         "{:?}",
         t0.elapsed()
     );
@@ -331,4 +332,22 @@ async fn bad_arguments_never_reach_the_line() {
         r.table.raw("JOG 1").await,
         Err(TableError::InvalidArgument(_))
     ));
+}
+
+#[tokio::test]
+async fn late_reply_never_answers_the_next_command() {
+    let r = rig(
+        SimConfig::default(),
+        ClientConfig {
+            reply_timeout: Duration::from_millis(150),
+            ..ClientConfig::default()
+        },
+    );
+    r.faults.delay_replies(Duration::from_millis(250));
+    let err = r.table.identify().await.unwrap_err();
+    assert!(matches!(err, TableError::Timeout { .. }), "{err:?}");
+    r.faults.delay_replies(Duration::ZERO);
+    // The late "%SIMTABLE,..." is discarded; POS? gets its own answer.
+    assert_eq!(r.table.position(Axis::Middle).await.unwrap(), 0.0);
+    assert_eq!(r.table.identify().await.unwrap().serial, "0001");
 }

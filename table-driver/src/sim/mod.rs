@@ -271,6 +271,7 @@ struct Shared {
     next_index: AtomicU64,
     stall_replies: AtomicBool,
     stalled: Mutex<Vec<String>>,
+    reply_delay_us: AtomicU64,
     imu_stopped: AtomicBool,
     /// Fraction of IMU frames to corrupt / drop, as f64 bits.
     corrupt_fraction: AtomicU64,
@@ -307,6 +308,12 @@ impl FaultHandle {
     /// controller). The swallowed lines are kept, see [`FaultHandle::stalled_commands`].
     pub fn stall_replies(&self, on: bool) {
         self.shared.stall_replies.store(on, Ordering::SeqCst);
+    }
+
+    /// Answers every command only after `delay` (a slow controller); zero to end.
+    pub fn delay_replies(&self, delay: Duration) {
+        let us = u64::try_from(delay.as_micros()).unwrap_or(u64::MAX);
+        self.shared.reply_delay_us.store(us, Ordering::SeqCst);
     }
 
     /// The command lines swallowed while stalled, oldest first.
@@ -462,6 +469,7 @@ impl Simulator {
             next_index: AtomicU64::new(0),
             stall_replies: AtomicBool::new(false),
             stalled: Mutex::new(Vec::new()),
+            reply_delay_us: AtomicU64::new(0),
             imu_stopped: AtomicBool::new(false),
             corrupt_fraction: AtomicU64::new(0f64.to_bits()),
             drop_fraction: AtomicU64::new(0f64.to_bits()),
@@ -710,6 +718,10 @@ impl TableServer {
                         }
                         let reply = self.shared.table().handle_line(line);
                         self.shared.commands.fetch_add(1, Ordering::Relaxed);
+                        let delay = self.shared.reply_delay_us.load(Ordering::SeqCst);
+                        if delay > 0 {
+                            tokio::time::sleep(Duration::from_micros(delay)).await;
+                        }
                         if let Err(e) = framed.send(reply).await {
                             break LinkEnd::Error(e.kind());
                         }

@@ -12,8 +12,9 @@
 //! - Every `POS?`/`VEL?`/`STAT?`/`MODE?`/`*IDN?` answer updates a [`TableSnapshot`]
 //!   (`watch`), read cheaply with [`TableHandle::snapshot`].
 //!
-//! The protocol has no request ids: a reply that arrives after its request timed out is
-//! discarded (with a warning) if it arrives before the next command is sent.
+//! The protocol has no request ids: after a reply timeout the next command waits until
+//! the line has been quiet for 250 ms (at most one reply timeout), discarding and logging
+//! any late reply, so that a reply up to 250 ms late never answers the wrong command.
 
 use std::fmt;
 use std::sync::Arc;
@@ -184,6 +185,7 @@ where
         framed: Framed::new(io, ClientCodec::new()),
         cfg: cfg.clone(),
         snapshot: snap_tx.clone(),
+        desynced: false,
     };
     let join = tokio::spawn(task.run(rx));
     (
@@ -203,7 +205,13 @@ struct ClientTask<T> {
     framed: Framed<T, ClientCodec>,
     cfg: Arc<ClientConfig>,
     snapshot: Arc<watch::Sender<TableSnapshot>>,
+    /// A reply timed out: a late one may still arrive and must not answer the next.
+    desynced: bool,
 }
+
+/// Quiet time that ends the discarding of late replies after a reply timeout (at most
+/// the reply timeout; the whole resync is bounded by the reply timeout too).
+const RESYNC_QUIET: Duration = Duration::from_millis(250);
 
 impl<T> ClientTask<T>
 where
@@ -253,6 +261,32 @@ where
     /// Sends one command and reads its reply.
     async fn exchange(&mut self, cmd: Command) -> Result<Reply, TableError> {
         let t = self.cfg.reply_timeout;
+        if self.desynced {
+            // Discard late replies until the line has been quiet for a moment.
+            let quiet = RESYNC_QUIET.min(t);
+            let give_up = tokio::time::Instant::now() + t;
+            loop {
+                if tokio::time::Instant::now() >= give_up {
+                    tracing::warn!("table client: line never went quiet; sending anyway");
+                    break;
+                }
+                match tokio::time::timeout(quiet, self.framed.next()).await {
+                    Err(_) => break,
+                    Ok(Some(Ok(line))) => {
+                        tracing::warn!(?line, "table client: discarding a late reply");
+                    }
+                    Ok(Some(Err(e))) => {
+                        tracing::warn!(error = %e, "table line read error: disconnected");
+                        return Err(TableError::Disconnected);
+                    }
+                    Ok(None) => {
+                        tracing::warn!("table line closed (EOF): disconnected");
+                        return Err(TableError::Disconnected);
+                    }
+                }
+            }
+            self.desynced = false;
+        }
         match tokio::time::timeout(t, self.framed.send(cmd)).await {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
@@ -282,6 +316,7 @@ where
             }
             Err(_) => {
                 tracing::warn!(%cmd, ?t, "table: no reply");
+                self.desynced = true;
                 Err(TableError::Timeout {
                     what: format!("reply to {cmd}"),
                     after: t,
