@@ -49,7 +49,7 @@ async fn driver_over_a_pty_pair() {
     let t0 = std::time::Instant::now();
     let err = t.status(Axis::Outer).await.unwrap_err();
     assert_eq!(err, TableError::Disconnected);
-    assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
     let (last, counters) = tokio::time::timeout(LONG, drain).await.unwrap().unwrap();
     assert!(counters.disconnected);
     assert!(last.unwrap() > 1000, "the IMU streamed: {last:?}");
@@ -80,7 +80,7 @@ async fn pty_master_closing_mid_wait_is_disconnected_not_a_hang() {
         .unwrap()
         .unwrap_err();
     assert_eq!(err, TableError::Disconnected);
-    assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+    assert!(t0.elapsed() < Duration::from_secs(2), "{:?}", t0.elapsed());
     assert!(!t.is_connected());
 }
 

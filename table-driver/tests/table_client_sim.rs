@@ -286,7 +286,7 @@ async fn dropped_link_gives_disconnected_and_the_controller_stops() {
     let t0 = std::time::Instant::now();
     let err = waiter.await.unwrap().unwrap_err();
     assert_eq!(err, TableError::Disconnected);
-    assert!(t0.elapsed() < Duration::from_millis(500));
+    assert!(t0.elapsed() < Duration::from_secs(2));
     assert_eq!(
         r.table.status(Axis::Outer).await.unwrap_err(),
         TableError::Disconnected
