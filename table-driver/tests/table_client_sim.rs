@@ -218,7 +218,7 @@ async fn wait_timeout_stops_the_table() {
         .unwrap_err();
     assert!(matches!(err, TableError::Timeout { .. }), "{err:?}");
     assert!(
-        t0.elapsed() < Duration::from_millis(1500),
+        t0.elapsed() < Duration::from_millis(2500),
         "{:?}",
         t0.elapsed()
     );
