@@ -53,6 +53,8 @@ pub struct ProgressView {
     pub eta_s: Option<f64>,
     pub step_index: Option<i64>,
     pub steps_total: i64,
+    /// Samples this run has received so far (live runs only).
+    pub samples: Option<u64>,
 }
 
 /// `GET /api/runs/{id}`.
@@ -72,6 +74,9 @@ pub struct RunView {
     #[schema(value_type = Object)]
     pub imu: serde_json::Value,
     pub warmup_s: f64,
+    /// Samples logged to the database for this run (every attempt); null while the
+    /// run is active (see `progress.samples`).
+    pub samples_logged: Option<i64>,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -210,6 +215,13 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
     let live = state.runs.progress(id).await;
+    // While the run is active its writes are still in flight: count what is on disk
+    // only once it has ended.
+    let samples_logged = if live.as_ref().is_some_and(|p| !p.state.is_terminal()) {
+        None
+    } else {
+        Some(storage::sample_count(&state.pool, id).await?)
+    };
     let (run_state, error, progress) = match live {
         Some(p) => (
             p.state.as_str().to_string(),
@@ -245,6 +257,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
                     eta_s: None,
                     step_index: first_open,
                     steps_total: total,
+                    samples: None,
                 },
             )
         }
@@ -261,6 +274,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         plan: serde_json::from_str(&row.plan_json).unwrap_or(serde_json::Value::Null),
         imu: serde_json::from_str(&row.imu_json).unwrap_or(serde_json::Value::Null),
         warmup_s: row.warmup_s,
+        samples_logged,
     })
 }
 
@@ -271,6 +285,7 @@ fn progress_view(p: &Progress) -> ProgressView {
         eta_s: p.eta_s,
         step_index: p.step_index,
         steps_total: p.steps_total,
+        samples: Some(p.samples),
     }
 }
 

@@ -160,6 +160,7 @@ impl Config {
             gating_samples: self.typeb_gating_samples,
             imu_clock_ppm: self.typeb_imu_clock_ppm,
             expected_arm_mm: self.typeb_expected_arm_mm,
+            ..TypeBInputs::default()
         }
     }
 

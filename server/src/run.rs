@@ -74,6 +74,8 @@ pub struct Progress {
     pub steps_total: i64,
     pub eta_s: Option<f64>,
     pub error: Option<String>,
+    /// Samples logged by this run so far (this attempt, for a resumed run).
+    pub samples: u64,
 }
 
 /// A finished step's statistics as persisted (so a resume reuses them).
@@ -330,6 +332,7 @@ fn spawn(state: &AppState, spec: RunSpec, initial: RunState) -> Active {
         steps_total,
         eta_s: None,
         error: None,
+        samples: 0,
     });
     let (sample_tx, sample_rx) = mpsc::channel(8192);
     state.devices.attach(sample_tx);
@@ -507,7 +510,9 @@ impl Procedure {
             "run {}",
             state.as_str()
         );
+        let logged = self.logged;
         self.progress.send_modify(|p| {
+            p.samples = logged;
             p.state = state;
             p.error = error;
             p.eta_s = Some(0.0);
@@ -864,6 +869,9 @@ impl Procedure {
                 },
             })
             .await?;
+        // A finished step is on disk before the next one starts (a crash loses at most
+        // the step in progress; resume reuses this one).
+        self.state.writer.flush().await?;
         if let Some(s) = self.steps.iter_mut().find(|s| s.index == step.index) {
             s.state = "done".into();
             s.stats_json = Some(json);
@@ -998,7 +1006,9 @@ impl Procedure {
         let elapsed = self.started.elapsed().as_secs_f64();
         let eta_s = (fraction > 0.01).then(|| elapsed * (1.0 - fraction) / fraction);
         let step_index = self.current_step;
+        let logged = self.logged;
         self.progress.send_modify(|p| {
+            p.samples = logged;
             p.fraction = fraction;
             p.step = label;
             p.step_index = step_index;

@@ -1,1 +1,284 @@
-//! Shared helpers for the station's end-to-end tests.
+//! Shared helpers for the station's end-to-end tests: start a station (in process on
+//! the built-in simulator, or as a process), talk HTTP to it, wait for run states, and
+//! compare a result with the simulator's truth.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use serde_json::{Value, json};
+use server::{Config, Station};
+use table_driver::sim::{FaultHandle, SimConfig, SimMonitor, SimTruth};
+use tokio::sync::oneshot;
+
+/// The short plan of the issue: 3 s dwell, 1 s settle, 12 revolutions at 180 °/s,
+/// the default five positions and eight azimuths.
+pub fn short_plan() -> Value {
+    json!({
+        "static_dwell_s": 3,
+        "settle_s": 1,
+        "rate_dps": 180,
+        "revolutions": 12
+    })
+}
+
+/// A station running in this process on the built-in simulator, served on a real
+/// loopback socket.
+pub struct InProcess {
+    pub base: String,
+    pub http: reqwest::Client,
+    pub truth: SimTruth,
+    pub faults: FaultHandle,
+    pub monitor: SimMonitor,
+    pub token: Option<String>,
+    stop: Option<oneshot::Sender<()>>,
+    served: Option<tokio::task::JoinHandle<()>>,
+    station: Option<Station>,
+    _dir: tempfile::TempDir,
+}
+
+impl InProcess {
+    /// Starts a station with a fresh database; `extra` are more command-line flags.
+    pub async fn start(extra: &[&str]) -> Result<InProcess> {
+        Self::start_with(extra, SimConfig::default()).await
+    }
+
+    pub async fn start_with(extra: &[&str], sim: SimConfig) -> Result<InProcess> {
+        let dir = tempfile::tempdir()?;
+        let db = format!("sqlite://{}/station.db", dir.path().display());
+        let mut args = vec!["server", "--db", &db, "--listen", "127.0.0.1:0"];
+        args.extend_from_slice(extra);
+        let config = Config::parse_from_env_free(args);
+        let token = config.api_token.clone();
+        let station = Station::start_with(config, Some(sim)).await?;
+        let side = station.sim.as_ref().context("built-in simulator")?;
+        let (truth, faults, monitor) = (
+            side.truth.clone(),
+            side.faults.clone(),
+            side.monitor.clone(),
+        );
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let base = format!("http://{}", listener.local_addr()?);
+        let (tx, rx) = oneshot::channel::<()>();
+        let state = station.state.clone();
+        let served = tokio::spawn(async move {
+            let _ = server::serve(listener, state, async {
+                let _ = rx.await;
+            })
+            .await;
+        });
+        Ok(InProcess {
+            base,
+            http: reqwest::Client::new(),
+            truth,
+            faults,
+            monitor,
+            token,
+            stop: Some(tx),
+            served: Some(served),
+            station: Some(station),
+            _dir: dir,
+        })
+    }
+
+    pub fn api(&self) -> Api {
+        Api {
+            base: self.base.clone(),
+            http: self.http.clone(),
+            token: self.token.clone(),
+        }
+    }
+
+    /// Graceful shutdown: the HTTP server, the run (table left stopped), the writer.
+    pub async fn shutdown(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(s) = self.served.take() {
+            let _ = tokio::time::timeout(Duration::from_secs(20), s).await;
+        }
+        if let Some(st) = self.station.take() {
+            st.stop().await;
+        }
+    }
+}
+
+/// A small HTTP client of the station's API.
+#[derive(Clone)]
+pub struct Api {
+    pub base: String,
+    pub http: reqwest::Client,
+    pub token: Option<String>,
+}
+
+impl Api {
+    pub fn new(base: impl Into<String>) -> Api {
+        Api {
+            base: base.into(),
+            http: reqwest::Client::new(),
+            token: None,
+        }
+    }
+
+    pub async fn get(&self, path: &str) -> Result<(u16, Value)> {
+        let r = self.http.get(format!("{}{path}", self.base)).send().await?;
+        let status = r.status().as_u16();
+        let text = r.text().await?;
+        let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
+        Ok((status, v))
+    }
+
+    pub async fn get_text(&self, path: &str) -> Result<(u16, String)> {
+        let r = self.http.get(format!("{}{path}", self.base)).send().await?;
+        Ok((r.status().as_u16(), r.text().await?))
+    }
+
+    pub async fn post(&self, path: &str, body: Option<&Value>) -> Result<(u16, Value)> {
+        let mut req = self.http.post(format!("{}{path}", self.base));
+        if let Some(t) = &self.token {
+            req = req.bearer_auth(t);
+        }
+        if let Some(b) = body {
+            req = req.json(b);
+        }
+        let r = req.send().await?;
+        let status = r.status().as_u16();
+        let text = r.text().await?;
+        let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
+        Ok((status, v))
+    }
+
+    /// Starts a run, expecting 201; returns its id.
+    pub async fn start_run(&self, body: &Value) -> Result<String> {
+        let (status, v) = self.post("/api/runs", Some(body)).await?;
+        if status != 201 {
+            bail!("POST /api/runs: {status} {v}");
+        }
+        Ok(v["id"].as_str().context("id")?.to_string())
+    }
+
+    pub async fn run(&self, id: &str) -> Result<Value> {
+        let (status, v) = self.get(&format!("/api/runs/{id}")).await?;
+        if status != 200 {
+            bail!("GET /api/runs/{id}: {status} {v}");
+        }
+        Ok(v)
+    }
+
+    /// Polls the run until `pred` holds (or `timeout` passes).
+    pub async fn wait_run(
+        &self,
+        id: &str,
+        timeout: Duration,
+        pred: impl Fn(&Value) -> bool,
+    ) -> Result<Value> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let v = self.run(id).await?;
+            if pred(&v) {
+                return Ok(v);
+            }
+            if Instant::now() > deadline {
+                bail!("run {id}: condition not reached within {timeout:?}; last {v}");
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    /// Waits for a terminal state and returns the run body.
+    pub async fn wait_end(&self, id: &str, timeout: Duration) -> Result<Value> {
+        self.wait_run(id, timeout, |v| {
+            matches!(
+                v["state"].as_str(),
+                Some("completed" | "failed" | "aborted" | "interrupted")
+            )
+        })
+        .await
+    }
+}
+
+/// Asserts every component of every accelerometer's ρ0 is within its expanded
+/// uncertainty of the truth (and that the uncertainty is a real, small number).
+pub fn assert_within_uncertainty(result: &Value, truth_rho0_mm: &[[f64; 3]; 3]) {
+    let accs = result["accelerometers"].as_array().expect("accelerometers");
+    assert_eq!(accs.len(), 3, "{result}");
+    for a in accs {
+        let i = a["index"].as_u64().expect("index") as usize;
+        let truth = truth_rho0_mm[i - 1];
+        for c in 0..3 {
+            let got = a["rho0_mm"][c].as_f64().expect("rho0_mm");
+            let u = a["expanded_mm"][c].as_f64().expect("expanded_mm");
+            assert!(
+                u > 0.0 && u < 2.0,
+                "accelerometer {i} component {c}: expanded uncertainty {u} mm"
+            );
+            assert!(
+                (got - truth[c]).abs() <= u,
+                "accelerometer {i} component {c}: ρ0 = {got:.4} mm, truth {:.4} mm, U = {u:.4} mm",
+                truth[c]
+            );
+        }
+    }
+}
+
+/// Counts the data rows of a samples.csv body (checking its header).
+pub fn csv_rows(csv: &str) -> usize {
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("run,step,index,ax,ay,az,gx,gy,gz,temp_c"),
+        "CSV header"
+    );
+    lines.filter(|l| !l.is_empty()).count()
+}
+
+/// A child process killed when dropped.
+pub struct Proc(pub Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Spawns the station binary with `args`; waits for its "station ready" log line and
+/// returns the process with its base URL.
+pub fn spawn_station(exe: &str, args: &[&str]) -> Result<(Proc, String)> {
+    let mut child = Command::new(exe)
+        .args(args)
+        .env("RUST_LOG", "info")
+        .env("NO_COLOR", "1")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .with_context(|| format!("spawning {exe}"))?;
+    let stderr = child.stderr.take().context("stderr")?;
+    let proc = Proc(child);
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut sent = false;
+        for line in BufReader::new(stderr).lines() {
+            let Ok(line) = line else { break };
+            if !sent && let Some(i) = line.find("http://") {
+                let url: String = line[i..]
+                    .chars()
+                    .take_while(|c| !c.is_whitespace())
+                    .collect();
+                let _ = tx.send(Ok(url.trim_end_matches('/').to_string()));
+                sent = true;
+            } else if !sent && line.starts_with("server: ") {
+                let _ = tx.send(Err(line.clone()));
+                sent = true;
+            }
+            eprintln!("[station] {line}");
+        }
+    });
+    match rx.recv_timeout(Duration::from_secs(60)) {
+        Ok(Ok(url)) => Ok((proc, url)),
+        Ok(Err(line)) => bail!("station failed to start: {line}"),
+        Err(_) => bail!("station did not report ready within 60 s"),
+    }
+}

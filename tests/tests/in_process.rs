@@ -1,0 +1,432 @@
+//! End to end in process: the station on its built-in simulator (duplex streams), over
+//! real HTTP on loopback.
+
+use std::time::{Duration, Instant};
+
+use futures::StreamExt;
+use serde_json::{Value, json};
+use station_tests::{InProcess, assert_within_uncertainty, csv_rows, short_plan};
+
+const RUN_TIMEOUT: Duration = Duration::from_secs(150);
+
+/// Reads an SSE stream until its `end` event; returns (progress events, end body).
+async fn read_sse(resp: reqwest::Response) -> (Vec<Value>, Option<Value>) {
+    let mut stream = resp.bytes_stream();
+    let mut buf = String::new();
+    let mut progress = Vec::new();
+    while let Some(chunk) = stream.next().await {
+        let Ok(chunk) = chunk else { break };
+        buf.push_str(&String::from_utf8_lossy(&chunk));
+        while let Some(i) = buf.find("\n\n") {
+            let block: String = buf.drain(..i + 2).collect();
+            let mut event = "message";
+            let mut data = String::new();
+            for line in block.lines() {
+                if let Some(e) = line.strip_prefix("event:") {
+                    event = if e.trim() == "end" {
+                        "end"
+                    } else if e.trim() == "progress" {
+                        "progress"
+                    } else {
+                        "other"
+                    };
+                } else if let Some(d) = line.strip_prefix("data:") {
+                    data.push_str(d.trim_start());
+                }
+            }
+            let Ok(v) = serde_json::from_str::<Value>(&data) else {
+                continue;
+            };
+            match event {
+                "progress" => progress.push(v),
+                "end" => return (progress, Some(v)),
+                _ => {}
+            }
+        }
+    }
+    (progress, None)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn short_plan_completes_within_uncertainty_with_live_events_and_csv() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+    let id = api
+        .start_run(&json!({"label": "unit 0042", "plan": short_plan()}))
+        .await
+        .unwrap();
+    let resp = api
+        .http
+        .get(format!("{}/api/runs/{id}/events", api.base))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    assert!(
+        resp.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/event-stream")
+    );
+    let (progress, end) = tokio::time::timeout(RUN_TIMEOUT, read_sse(resp))
+        .await
+        .expect("SSE stream ends with the run");
+    let end = end.expect("an `end` event");
+    assert_eq!(end["state"], "completed", "{end}");
+    assert!(!progress.is_empty(), "progress events");
+    let p = &progress[progress.len() / 2];
+    assert!(p["progress"]["fraction"].as_f64().is_some(), "{p}");
+    assert!(
+        p["live"]["accel_mps2"]
+            .as_array()
+            .is_some_and(|a| a.len() == 3),
+        "{p}"
+    );
+    assert!(p["counters"]["frames"].as_u64().is_some(), "{p}");
+    // Progress moves forward through the steps.
+    let steps_seen: std::collections::BTreeSet<i64> = progress
+        .iter()
+        .filter_map(|p| p["progress"]["step_index"].as_i64())
+        .collect();
+    assert!(
+        steps_seen.len() > 5,
+        "step changes are published: {steps_seen:?}"
+    );
+
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    assert_eq!(run["label"], "unit 0042");
+    assert_eq!(run["progress"]["fraction"], 1.0);
+    assert!(run["finished_at"].is_string());
+
+    let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_eq!(status, 200, "{result}");
+    assert_within_uncertainty(&result, &st.truth.rho0_mm());
+    for key in [
+        "budget",
+        "residuals",
+        "chi2",
+        "tilt",
+        "per_revolution",
+        "static_fit",
+    ] {
+        assert!(!result[key].is_null(), "result has {key}");
+    }
+    let a1 = &result["accelerometers"][0];
+    assert_eq!(a1["coverage_factor"].as_f64().map(|k| k >= 2.0), Some(true));
+    assert_eq!(a1["observable"], json!([true, true, true]));
+
+    let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+    let steps = steps.as_array().unwrap().clone();
+    assert_eq!(steps.len(), 5 * 9);
+    assert!(steps.iter().all(|s| s["state"] == "done"), "all steps done");
+    assert_eq!(steps[0]["kind"], "static");
+    assert_eq!(steps[8]["kind"], "rotation");
+    assert_eq!(steps[0]["samples"], 3000, "3 s dwell at 1000 Hz");
+    let windowed: i64 = steps.iter().map(|s| s["samples"].as_i64().unwrap()).sum();
+
+    let (status, csv) = api
+        .get_text(&format!("/api/runs/{id}/samples.csv"))
+        .await
+        .unwrap();
+    assert_eq!(status, 200);
+    let rows = csv_rows(&csv) as i64;
+    assert_eq!(
+        Some(rows),
+        run["samples_logged"].as_i64(),
+        "CSV rows = logged samples"
+    );
+    assert!(rows > windowed, "moves and settling are logged too");
+    let first = csv.lines().nth(1).unwrap();
+    assert!(first.starts_with(&format!("{id},")), "{first}");
+    assert_eq!(first.split(',').count(), 10);
+
+    let (_, list) = api.get("/api/runs").await.unwrap();
+    assert_eq!(list[0]["id"], id.as_str());
+    assert_eq!(list[0]["state"], "completed");
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn abort_mid_rotation_stops_the_table_and_keeps_samples() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step"]
+            .as_str()
+            .is_some_and(|s| s.contains("rotation"))
+    })
+    .await
+    .unwrap();
+    let (status, body) = api
+        .post(&format!("/api/runs/{id}/abort"), None)
+        .await
+        .unwrap();
+    assert_eq!(status, 200, "{body}");
+    assert_eq!(body["state"], "aborted", "{body}");
+    let run = api.run(&id).await.unwrap();
+    assert_eq!(run["state"], "aborted");
+    let logged = run["samples_logged"].as_i64().unwrap();
+    assert!(logged > 10_000, "samples kept: {logged}");
+    let (_, csv) = api
+        .get_text(&format!("/api/runs/{id}/samples.csv"))
+        .await
+        .unwrap();
+    assert_eq!(csv_rows(&csv) as i64, logged);
+    let (status, _) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_eq!(status, 409, "no result for an aborted run");
+    let (status, _) = api
+        .post(&format!("/api/runs/{id}/abort"), None)
+        .await
+        .unwrap();
+    assert_eq!(status, 409, "an ended run cannot be aborted again");
+    // The outer axis decelerates to rest (the idle station paces the simulator).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let rates = st.monitor.gimbal_state().rate_rads;
+        if rates.iter().all(|r| r.abs() < 1e-6) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "table still turning: {rates:?}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // The station takes a new run once this one has ended.
+    let (status, v) = api
+        .post("/api/runs", Some(&json!({"plan": short_plan()})))
+        .await
+        .unwrap();
+    assert_eq!(status, 201, "{v}");
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn table_link_dropped_mid_run_fails_keeps_samples_and_tries_to_stop() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 2)
+    })
+    .await
+    .unwrap();
+    st.faults.drop_table_link();
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "failed", "{run}");
+    let err = run["error"].as_str().unwrap_or_default();
+    assert!(err.contains("table"), "error names the table: {err}");
+    assert!(
+        run["samples_logged"].as_i64().unwrap() > 1000,
+        "samples kept"
+    );
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    let stop_attempt = log
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|e| e["kind"] == "table" && e["message"].as_str().unwrap().contains("STOP ALL"));
+    assert!(stop_attempt, "a table stop was attempted: {log}");
+    let (_, station) = api.get("/api/station").await.unwrap();
+    assert_eq!(station["table"]["connected"], false, "{station}");
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn imu_crc_garbage_is_counted_and_excluded() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+    st.faults.corrupt_imu_frames(0.01);
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    let (_, station) = api.get("/api/station").await.unwrap();
+    let crc = station["imu"]["counters"]["rejected_by_reason"]["crc"]
+        .as_u64()
+        .unwrap();
+    assert!(crc > 1000, "CRC failures counted: {station}");
+    let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+    let lost: i64 = steps
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s["lost"].as_i64().unwrap())
+        .sum();
+    assert!(lost > 0, "rejected frames leave gaps in the windows");
+    // Rejected frames are not logged: indices in the CSV never repeat and have gaps.
+    let (_, csv) = api
+        .get_text(&format!("/api/runs/{id}/samples.csv"))
+        .await
+        .unwrap();
+    let idx: Vec<u64> = csv
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
+        .collect();
+    assert!(
+        idx.windows(2).all(|w| w[1] > w[0]),
+        "sample indices increase"
+    );
+    assert!(
+        idx.windows(2).any(|w| w[1] > w[0] + 1),
+        "gaps where frames were rejected"
+    );
+    let (_, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_within_uncertainty(&result, &st.truth.rho0_mm());
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_are_validated_and_a_second_run_conflicts() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+
+    // The source's printed position table is blind for accelerometers 1 and 2.
+    let printed = json!({"plan": {"positions": [
+        {"gamma_deg": 0, "beta_deg": 0}, {"gamma_deg": 45, "beta_deg": 0},
+        {"gamma_deg": 45, "beta_deg": 45}, {"gamma_deg": -45, "beta_deg": 0},
+        {"gamma_deg": -45, "beta_deg": -45}]}});
+    let (status, v) = api.post("/api/runs", Some(&printed)).await.unwrap();
+    assert_eq!(status, 422, "{v}");
+    let msg = v["error"].as_str().unwrap();
+    assert!(
+        msg.contains("accelerometer 1") || msg.contains("accelerometer 2"),
+        "names the accelerometer: {msg}"
+    );
+    assert!(msg.contains("along ("), "names the direction: {msg}");
+    let (status, v) = api.post("/api/plan/predict", Some(&printed)).await.unwrap();
+    assert_eq!(status, 422, "{v}");
+
+    let (status, v) = api
+        .post("/api/plan/predict", Some(&json!({})))
+        .await
+        .unwrap();
+    assert_eq!(status, 200, "{v}");
+    assert_eq!(v["observable"], true);
+    assert!(
+        v["duration_s"].as_f64().unwrap() > 1000.0,
+        "default plan takes long: {v}"
+    );
+    assert_eq!(v["accelerometers"].as_array().unwrap().len(), 3);
+
+    // Out of range, wrong type, unknown field: 422 naming the field.
+    for (body, field) in [
+        (json!({"plan": {"rate_dps": -5}}), "plan.rate_dps"),
+        (json!({"plan": {"azimuths": "eight"}}), "plan.azimuths"),
+        (json!({"plan": {"revolutions": 1}}), "plan.revolutions"),
+        (
+            json!({"imu": {"accelerometers": [{"axis": [2, 0, 0]}]}}),
+            "imu.accelerometers[0].axis",
+        ),
+    ] {
+        let (status, v) = api.post("/api/runs", Some(&body)).await.unwrap();
+        assert_eq!(status, 422, "{body}: {v}");
+        assert_eq!(v["field"], field, "{body}: {v}");
+        assert!(v["error"].as_str().unwrap().contains(field), "{v}");
+    }
+    let (status, v) = api
+        .post("/api/runs", Some(&json!({"plan": {"rpm": 3}})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("rpm"), "{v}");
+    // Malformed JSON: 400 saying so.
+    let r = api
+        .http
+        .post(format!("{}/api/runs", api.base))
+        .header("content-type", "application/json")
+        .body("{\"plan\": {")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 400);
+    let v: Value = r.json().await.unwrap();
+    assert!(
+        v["error"].as_str().unwrap().contains("malformed JSON"),
+        "{v}"
+    );
+    // Oversized body.
+    let big = format!("{{\"label\": \"{}\"}}", "x".repeat(200_000));
+    let r = api
+        .http
+        .post(format!("{}/api/runs", api.base))
+        .header("content-type", "application/json")
+        .body(big)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 413);
+
+    // One active run per station.
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let (status, v) = api
+        .post("/api/runs", Some(&json!({"plan": short_plan()})))
+        .await
+        .unwrap();
+    assert_eq!(status, 409, "{v}");
+    let (_, station) = api.get("/api/station").await.unwrap();
+    assert_eq!(station["active_run"], id.as_str());
+    assert_eq!(station["simulated"], true);
+    let (status, _) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_eq!(status, 409, "no result before completion");
+    let (status, _) = api
+        .post(&format!("/api/runs/{id}/resume"), None)
+        .await
+        .unwrap();
+    assert_eq!(status, 409, "an active run cannot be resumed");
+    let (status, _) = api
+        .post(&format!("/api/runs/{id}/abort"), None)
+        .await
+        .unwrap();
+    assert_eq!(status, 200);
+    let (status, _) = api.get("/api/runs/999").await.unwrap();
+    assert_eq!(status, 404);
+
+    // Page, health and OpenAPI.
+    let r = api.http.get(format!("{}/", api.base)).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(
+        r.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/html")
+    );
+    let (status, h) = api.get("/healthz").await.unwrap();
+    assert_eq!((status, h), (200, json!({"status": "ok"})));
+    let (status, doc) = api.get("/api/openapi.json").await.unwrap();
+    assert_eq!(status, 200);
+    assert!(doc["paths"]["/api/runs/{id}/result"].is_object(), "{doc}");
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn api_token_is_required_on_mutating_requests() {
+    let mut st = InProcess::start(&["--api-token", "s3cret"]).await.unwrap();
+    st.token = None;
+    let anon = st.api();
+    let (status, v) = anon.post("/api/runs", Some(&json!({}))).await.unwrap();
+    assert_eq!(status, 401, "{v}");
+    let mut wrong = st.api();
+    wrong.token = Some("guess".into());
+    let (status, _) = wrong
+        .post("/api/plan/predict", Some(&json!({})))
+        .await
+        .unwrap();
+    assert_eq!(status, 401);
+    let (status, _) = anon.get("/api/runs").await.unwrap();
+    assert_eq!(status, 200, "reads need no token");
+    let mut ok = st.api();
+    ok.token = Some("s3cret".into());
+    let id = ok.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let (status, _) = anon
+        .post(&format!("/api/runs/{id}/abort"), None)
+        .await
+        .unwrap();
+    assert_eq!(status, 401);
+    let (status, v) = ok
+        .post(&format!("/api/runs/{id}/abort"), None)
+        .await
+        .unwrap();
+    assert_eq!(status, 200, "{v}");
+    assert_eq!(v["state"], "aborted");
+    st.shutdown().await;
+}

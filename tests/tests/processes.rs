@@ -1,0 +1,162 @@
+//! End to end with the station as a process: over real pseudo-terminals to a simulator
+//! process, and killed (SIGKILL) mid-run then restarted and resumed.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use serde_json::json;
+use station_tests::{Api, Proc, assert_within_uncertainty, csv_rows, short_plan, spawn_station};
+
+const STATION: &str = env!("CARGO_BIN_EXE_station");
+const PTY_SIM: &str = env!("CARGO_BIN_EXE_pty-sim");
+const RUN_TIMEOUT: Duration = Duration::from_secs(150);
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn short_plan_over_real_ptys_completes_within_uncertainty() {
+    let mut sim = Command::new(PTY_SIM)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let out = sim.stdout.take().unwrap();
+    let sim = Proc(sim);
+    let mut lines = BufReader::new(out).lines();
+    let mut get = |key: &str| {
+        let l = lines.next().unwrap().unwrap();
+        l.strip_prefix(&format!("{key}="))
+            .unwrap_or_else(|| panic!("{l}"))
+            .to_string()
+    };
+    let (table, imu, truth) = (get("TABLE"), get("IMU"), get("TRUTH"));
+    let truth: table_driver::sim::SimTruth = serde_json::from_str(&truth).unwrap();
+
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let table = format!("serial:{table}?baud=115200");
+    let imu = format!("serial:{imu}");
+    let (station, base) = spawn_station(
+        STATION,
+        &[
+            "--listen",
+            "127.0.0.1:0",
+            "--db",
+            &db,
+            "--table",
+            &table,
+            "--imu",
+            &imu,
+        ],
+    )
+    .unwrap();
+    let api = Api::new(base);
+    let (_, st) = api.get("/api/station").await.unwrap();
+    assert_eq!(st["simulated"], false, "{st}");
+    assert_eq!(st["table"]["connected"], true, "{st}");
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_eq!(status, 200);
+    assert_within_uncertainty(&result, &truth.rho0_mm());
+    let (_, csv) = api
+        .get_text(&format!("/api/runs/{id}/samples.csv"))
+        .await
+        .unwrap();
+    assert_eq!(Some(csv_rows(&csv) as i64), run["samples_logged"].as_i64());
+    drop(station);
+    drop(sim);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let args = ["--listen", "127.0.0.1:0", "--db", &db];
+    let (mut station, base) = spawn_station(STATION, &args).unwrap();
+    let api = Api::new(base);
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    // Into the second position: the first position's nine steps are done.
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step_index"]
+            .as_i64()
+            .is_some_and(|i| i >= 11)
+    })
+    .await
+    .unwrap();
+    station.0.kill().unwrap(); // SIGKILL: no chance to clean up
+    station.0.wait().unwrap();
+    drop(station);
+
+    let (station, base) = spawn_station(STATION, &args).unwrap();
+    let api = Api::new(base);
+    let run = api.run(&id).await.unwrap();
+    assert_eq!(run["state"], "interrupted", "{run}");
+    let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+    let done_before = steps
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["state"] == "done")
+        .count();
+    assert!(
+        done_before >= 9,
+        "completed steps survived the kill: {done_before}"
+    );
+    let logged_before = run["samples_logged"].as_i64().unwrap();
+    assert!(logged_before > 0);
+
+    let (status, v) = api
+        .post(&format!("/api/runs/{id}/resume"), None)
+        .await
+        .unwrap();
+    assert_eq!(status, 200, "{v}");
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    let (_, steps2) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+    let steps2 = steps2.as_array().unwrap();
+    assert!(steps2.iter().all(|s| s["state"] == "done"));
+    // The steps completed before the kill were reused, not measured again.
+    for (a, b) in steps.as_array().unwrap().iter().zip(steps2) {
+        if a["state"] == "done" {
+            assert_eq!(a, b, "step reused unchanged");
+        }
+    }
+    assert!(run["samples_logged"].as_i64().unwrap() > logged_before);
+    let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_eq!(status, 200, "{result}");
+    let truth = table_driver::sim::Simulator::new(table_driver::sim::SimConfig::default())
+        .unwrap()
+        .truth()
+        .clone();
+    assert_within_uncertainty(&result, &truth.rho0_mm());
+    drop(station);
+}
+
+#[test]
+fn bad_flags_and_unreachable_devices_exit_non_zero_with_a_message() {
+    let out = Command::new(STATION)
+        .args(["--imu-format", "xyz"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--imu-format"), "{err}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let out = Command::new(STATION)
+        .args(["--listen", "127.0.0.1:0", "--db", &db])
+        .args([
+            "--table",
+            "serial:/dev/does-not-exist",
+            "--imu",
+            "serial:/dev/nor-this",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("/dev/does-not-exist"), "{err}");
+}
