@@ -1,0 +1,270 @@
+//! The technician's page in a real browser: headless Chromium (the system's, driven over
+//! the DevTools protocol) against a station on the built-in simulator. The page loads,
+//! a short run is started from the form, progress advances live, the result table shows
+//! nine values with their uncertainties (the same numbers the API returns), and a
+//! screenshot is saved to `tests/artifacts/browser-result.png`. Any JavaScript
+//! exception, console error or failed request the page produces fails the test.
+
+mod browser_cdp;
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail, ensure};
+use browser_cdp::Chromium;
+use station_tests::InProcess;
+
+const WIDTH: u32 = 1366;
+const HEIGHT: u32 = 900;
+
+fn artifact(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("artifacts")
+        .join(name)
+}
+
+/// What the test reads off the page while the run goes on.
+const PAGE_STATE: &str = r#"(() => {
+  const cells = [...document.querySelectorAll('#result-table [data-testid="rho-value"]')];
+  return {
+    hash: location.hash,
+    fraction: Number(document.querySelector('#progress').value),
+    pct: document.querySelector('#progress-pct').textContent,
+    state: document.querySelector('#run-state').dataset.state || '',
+    current_step: (document.querySelector('#steps [aria-current="step"]') || {}).textContent || '',
+    live_points: document.querySelector('#live-counters dd') ? 1 : 0,
+    cells: cells.map(c => ({ value: c.dataset.value, expanded: c.dataset.expanded, text: c.textContent })),
+    errors: document.querySelector('#errors').textContent,
+    run_error: document.querySelector('#run-error').hidden ? '' : document.querySelector('#run-error').textContent,
+  };
+})()"#;
+
+fn fail_on_page_errors(b: &Chromium, when: &str) -> Result<()> {
+    if !b.errors.is_empty() {
+        let list: Vec<String> = b
+            .errors
+            .iter()
+            .map(|e| format!("  {}: {}", e.kind, e.text))
+            .collect();
+        bail!("the page reported errors {when}:\n{}", list.join("\n"));
+    }
+    Ok(())
+}
+
+#[test]
+fn technician_runs_a_short_calibration_from_the_page() -> Result<()> {
+    // Fails (not skips) when Chromium is missing, saying how to install it.
+    browser_cdp::chromium_path()?;
+    let rt = tokio::runtime::Runtime::new()?;
+    let station = rt.block_on(InProcess::start(&[]))?;
+    let outcome = drive(&station, &rt);
+    rt.block_on(station.shutdown());
+    outcome
+}
+
+fn drive(station: &InProcess, rt: &tokio::runtime::Runtime) -> Result<()> {
+    let mut b = Chromium::launch(WIDTH, HEIGHT)?;
+    let res = drive_page(&mut b, station, rt);
+    if res.is_err() {
+        // A picture of the failure helps more than the message alone.
+        let _ = b.screenshot(&artifact("browser-failure.png"));
+        eprintln!("chromium stderr (tail):\n{}", b.stderr_tail());
+    }
+    res
+}
+
+fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) -> Result<()> {
+    let base = format!("{}/", station.base);
+    b.navigate(&base)?;
+    b.wait_for(
+        "the page's script to start",
+        "document.body && document.body.dataset.ready === 'true'",
+        Duration::from_secs(20),
+    )?;
+    b.wait_for(
+        "the station panel to show the table's axes",
+        "document.querySelectorAll('#axes-table tbody tr[data-axis]').length === 3",
+        Duration::from_secs(20),
+    )?;
+    let identity = b.eval("document.querySelector('#table-identity').textContent")?;
+    ensure!(
+        identity.as_str().is_some_and(|s| !s.is_empty() && s != "—"),
+        "the station panel shows no table identity: {identity}"
+    );
+    let imu = b.eval("document.querySelector('#imu-format').textContent")?;
+    ensure!(
+        imu.as_str().is_some_and(|s| s.contains("kvh1750a")),
+        "the station panel shows the IMU format: {imu}"
+    );
+
+    // The form starts on the default plan: five positions, every component predicted.
+    ensure!(
+        b.eval("document.querySelector('#plan-preset').value")? == "default",
+        "default preset selected"
+    );
+    ensure!(
+        b.eval("document.querySelectorAll('#positions-body tr').length")? == 5,
+        "the default plan has five positions"
+    );
+    let default_duration = b
+        .wait_for(
+            "the default plan's predicted duration",
+            "document.querySelectorAll('#prediction-values td[data-expanded]').length === 9 && document.querySelector('#predicted-duration').textContent",
+            Duration::from_secs(20),
+        )?
+        .to_string();
+
+    // A short run: 2 s dwell, 1 s settle, 8 revolutions at 180 °/s.
+    b.type_into("#run-label", "browser test unit")?;
+    b.type_into("#dwell-s", "2")?;
+    b.type_into("#settle-s", "1")?;
+    b.type_into("#revolutions", "8")?;
+    b.type_into("#rate-dps", "180")?;
+    let short_duration = b
+        .wait_for(
+            "the prediction for the short plan",
+            &format!(
+                "(() => {{ const d = document.querySelector('#predicted-duration').textContent; \
+                   const ok = [...document.querySelectorAll('#prediction-values td[data-expanded]')].filter(td => Number(td.dataset.expanded) > 0).length === 9; \
+                   return ok && d !== {default_duration} && !d.startsWith('—') ? d : ''; }})()"
+            ),
+            Duration::from_secs(20),
+        )?
+        .to_string();
+    eprintln!("predicted duration: default plan {default_duration}, short plan {short_duration}");
+    fail_on_page_errors(b, "while filling the form")?;
+
+    b.click("#start-run")?;
+    let hash = b.wait_for(
+        "the page to open the new run",
+        "location.hash.startsWith('#/runs/') ? location.hash : ''",
+        Duration::from_secs(20),
+    )?;
+    let id = hash
+        .as_str()
+        .unwrap_or("")
+        .trim_start_matches("#/runs/")
+        .to_string();
+    ensure!(!id.is_empty(), "no run id in {hash}");
+
+    // Progress must be seen advancing on the page while the run is live.
+    let deadline = Instant::now() + Duration::from_secs(240);
+    let mut fractions: Vec<f64> = Vec::new();
+    let mut current_steps = 0usize;
+    let final_state = loop {
+        let s = b.eval(PAGE_STATE)?;
+        let state = s["state"].as_str().unwrap_or("").to_string();
+        let f = s["fraction"].as_f64().unwrap_or(f64::NAN);
+        if matches!(state.as_str(), "running" | "pending" | "solving")
+            && f.is_finite()
+            && f > 0.0
+            && f < 1.0
+        {
+            if fractions.last() != Some(&f) {
+                fractions.push(f);
+            }
+            if !s["current_step"].as_str().unwrap_or("").is_empty() {
+                current_steps += 1;
+            }
+        }
+        let cells = s["cells"].as_array().map_or(0, Vec::len);
+        if state == "completed" && cells == 9 {
+            break s;
+        }
+        if matches!(state.as_str(), "failed" | "aborted" | "interrupted") {
+            bail!("the run ended {state}: {}", s["run_error"]);
+        }
+        if Instant::now() > deadline {
+            bail!("no result on the page after 240 s; last page state {s}");
+        }
+        fail_on_page_errors(b, "during the run")?;
+        b.pump(Duration::from_millis(40))?;
+    };
+    ensure!(
+        fractions.len() >= 2,
+        "progress was not seen advancing live: fractions seen while running {fractions:?}"
+    );
+    ensure!(
+        fractions.windows(2).all(|w| w[1] >= w[0]),
+        "progress went backwards on the page: {fractions:?}"
+    );
+    ensure!(
+        current_steps > 0,
+        "the step list never marked a current step"
+    );
+    eprintln!(
+        "progress seen on the page: {} values, {fractions:.3?}",
+        fractions.len()
+    );
+
+    // Nine values with their expanded uncertainties, as numbers, matching the API.
+    let (status, result) = rt.block_on(station.api().get(&format!("/api/runs/{id}/result")))?;
+    ensure!(status == 200, "GET result: {status} {result}");
+    let cells = final_state["cells"].as_array().context("cells")?;
+    for (n, c) in cells.iter().enumerate() {
+        let (a, j) = (n / 3, n % 3);
+        let value: f64 = c["value"]
+            .as_str()
+            .unwrap_or("")
+            .parse()
+            .with_context(|| format!("cell {n} value: {c}"))?;
+        let expanded: f64 = c["expanded"]
+            .as_str()
+            .unwrap_or("")
+            .parse()
+            .with_context(|| format!("cell {n} uncertainty: {c}"))?;
+        let text = c["text"].as_str().unwrap_or("");
+        ensure!(
+            value.is_finite() && expanded.is_finite() && expanded > 0.0,
+            "cell {n}: {c}"
+        );
+        ensure!(
+            text.contains('±') && text.chars().any(|ch| ch.is_ascii_digit()),
+            "cell {n} shows no number ± uncertainty: {text:?}"
+        );
+        let api_value = result["accelerometers"][a]["rho_mm"][j]
+            .as_f64()
+            .context("rho_mm")?;
+        let api_u = result["accelerometers"][a]["expanded_mm"][j]
+            .as_f64()
+            .context("expanded_mm")?;
+        ensure!(
+            (value - api_value).abs() <= 1e-9 * api_value.abs().max(1.0)
+                && (expanded - api_u).abs() <= 1e-9 * api_u.max(1.0),
+            "cell {n} shows {value} ± {expanded}, the API says {api_value} ± {api_u}"
+        );
+    }
+    let budget_rows = b.eval("document.querySelectorAll('#budget tbody tr').length")?;
+    ensure!(
+        budget_rows.as_u64().unwrap_or(0) > 0,
+        "no uncertainty budget shown"
+    );
+    for canvas in ["#per-rev-plot", "#static-fit-plot", "#live-plot"] {
+        let drawn = b.eval(&format!(
+            "!!document.querySelector('{canvas}') && !!document.querySelector('{canvas}')._plotSpec"
+        ))?;
+        ensure!(drawn == true, "{canvas} was not drawn");
+    }
+    let downloads = b.eval("[document.querySelector('#download-result').getAttribute('href'), document.querySelector('#download-samples').getAttribute('href')]")?;
+    ensure!(
+        downloads[0] == format!("/api/runs/{id}/result").as_str()
+            && downloads[1] == format!("/api/runs/{id}/samples.csv").as_str(),
+        "download links: {downloads}"
+    );
+    // The history lists the run as completed.
+    b.wait_for(
+        "the history to list the run as completed",
+        &format!(
+            "!!document.querySelector('#history-list li[data-run=\"{id}\"] .state-completed')"
+        ),
+        Duration::from_secs(15),
+    )?;
+
+    // Let plots settle, then keep the picture.
+    b.pump(Duration::from_millis(400))?;
+    b.screenshot(&artifact("browser-result.png"))?;
+    fail_on_page_errors(b, "by the end of the run")?;
+    let shown = b.eval("document.querySelector('#errors').textContent")?;
+    ensure!(shown == "", "the page shows errors: {shown}");
+    Ok(())
+}
