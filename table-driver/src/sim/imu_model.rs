@@ -464,7 +464,7 @@ mod tests {
             .unwrap_err();
         assert!(e.to_string().contains("axis"), "{e}");
         // Three accelerometers, no more, no fewer.
-        let two = text.rsplitn(2, "[[accelerometers]]").nth(1).unwrap();
+        let two = text.rsplit_once("[[accelerometers]]").unwrap().0;
         assert!(toml::from_str::<ImuSimConfig>(two).is_err());
     }
 }
