@@ -8,7 +8,7 @@ import "./js/errors.js";
 import { refreshHistory, startHistory } from "./js/history.js";
 import { initNewRun, refreshPrediction } from "./js/newrun.js";
 import { initRun, leaveRun, onRunChange, showRun } from "./js/run.js";
-import { onStation, startStation } from "./js/station.js";
+import { onStation, refreshStation, startStation } from "./js/station.js";
 
 const VIEWS = ["view-new", "view-run", "view-history"];
 let shownRun = null;
@@ -79,7 +79,10 @@ initNewRun((run) => {
   location.hash = `#/runs/${encodeURIComponent(run.id)}`;
 });
 initRun();
-onRunChange(refreshHistory);
+onRunChange(() => {
+  refreshHistory();
+  refreshStation();
+});
 startStation();
 startHistory();
 window.addEventListener("hashchange", () => {

@@ -32,7 +32,8 @@ const PAGE_STATE: &str = r#"(() => {
     pct: document.querySelector('#progress-pct').textContent,
     state: document.querySelector('#run-state').dataset.state || '',
     current_step: (document.querySelector('#steps [aria-current="step"]') || {}).textContent || '',
-    live_points: document.querySelector('#live-counters dd') ? 1 : 0,
+    live_points: (((document.querySelector('#live-plot')._plotSpec || {}).panels || [])[0] || { series: [{ points: [] }] }).series[0].points.length,
+    frames: (document.querySelector('#live-counters [data-counter="frames"]') || {}).textContent || '',
     cells: cells.map(c => ({ value: c.dataset.value, expanded: c.dataset.expanded, text: c.textContent })),
     errors: document.querySelector('#errors').textContent,
     run_error: document.querySelector('#run-error').hidden ? '' : document.querySelector('#run-error').textContent,
@@ -114,6 +115,43 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         )?
         .to_string();
 
+    // The source's single-axis experiment cannot see every lever-arm direction: the
+    // station refuses it and the page says why, next to the positions.
+    b.press_key("#plan-preset", "ArrowDown")?;
+    ensure!(
+        b.eval("document.querySelector('#plan-preset').value")? == "source",
+        "ArrowDown selects the source preset"
+    );
+    let refusal = b.wait_for(
+        "the blind plan's refusal next to the positions",
+        "(() => { const e = document.querySelector('#positions-error'); return !e.hidden && e.textContent; })()",
+        Duration::from_secs(20),
+    )?;
+    ensure!(
+        refusal
+            .as_str()
+            .is_some_and(|t| t.contains("cannot observe") && t.contains("accelerometer")),
+        "the refusal names the blind accelerometer and direction: {refusal}"
+    );
+    ensure!(
+        b.eval("document.querySelectorAll('#positions-body tr').length")? == 1,
+        "one position in the source preset"
+    );
+    // Chromium logs the refused request (422) itself; that one was provoked on purpose.
+    b.pump(Duration::from_millis(200))?;
+    b.forget_errors(|e| {
+        e.kind == "browser log error"
+            && e.text.contains("422")
+            && e.text.contains("/api/plan/predict")
+    });
+    b.press_key("#plan-preset", "ArrowUp")?;
+    b.wait_for(
+        "the default plan's prediction again",
+        "document.querySelector('#positions-error').hidden && document.querySelectorAll('#prediction-values td[data-expanded]').length === 9",
+        Duration::from_secs(20),
+    )?;
+    fail_on_page_errors(b, "while choosing presets")?;
+
     // A short run: 2 s dwell, 1 s settle, 8 revolutions at 180 °/s.
     b.type_into("#run-label", "browser test unit")?;
     b.type_into("#dwell-s", "2")?;
@@ -133,6 +171,7 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         .to_string();
     eprintln!("predicted duration: default plan {default_duration}, short plan {short_duration}");
     fail_on_page_errors(b, "while filling the form")?;
+    b.screenshot(&artifact("browser-form.png"))?;
 
     b.click("#start-run")?;
     let hash = b.wait_for(
@@ -151,6 +190,9 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
     let deadline = Instant::now() + Duration::from_secs(240);
     let mut fractions: Vec<f64> = Vec::new();
     let mut current_steps = 0usize;
+    let mut live_points = 0u64;
+    let mut frames_seen: Vec<String> = Vec::new();
+    let mut live_shot = false;
     let final_state = loop {
         let s = b.eval(PAGE_STATE)?;
         let state = s["state"].as_str().unwrap_or("").to_string();
@@ -165,6 +207,15 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
             }
             if !s["current_step"].as_str().unwrap_or("").is_empty() {
                 current_steps += 1;
+            }
+            live_points = live_points.max(s["live_points"].as_u64().unwrap_or(0));
+            let frames = s["frames"].as_str().unwrap_or("").to_string();
+            if !frames.is_empty() && frames_seen.last() != Some(&frames) {
+                frames_seen.push(frames);
+            }
+            if !live_shot && f > 0.3 {
+                b.screenshot(&artifact("browser-live.png"))?;
+                live_shot = true;
             }
         }
         let cells = s["cells"].as_array().map_or(0, Vec::len);
@@ -191,6 +242,14 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
     ensure!(
         current_steps > 0,
         "the step list never marked a current step"
+    );
+    ensure!(
+        live_points >= 2,
+        "the live accelerometer plot got {live_points} points"
+    );
+    ensure!(
+        frames_seen.len() >= 2,
+        "the live IMU frame counter did not advance: {frames_seen:?}"
     );
     eprintln!(
         "progress seen on the page: {} values, {fractions:.3?}",

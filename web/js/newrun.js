@@ -294,7 +294,7 @@ async function predictNow() {
       // A refused plan (blind or out of range) is an answer, not a page error.
       const message = e.message.replace(/ \(POST [^)]*\)$/, "");
       showFieldError(e.field || "plan.positions", `Refused: ${message}`);
-      predictionUnavailable(`The station refuses this plan: ${message}`);
+      predictionUnavailable(`No prediction: the station refuses this plan (the reason is shown next to the ${e.field && !e.field.startsWith("plan.positions") ? "field it names" : "positions"}).`);
     } else {
       predictionUnavailable(`Prediction unavailable: ${e.message}`, "bad");
       showError(e, "Predicting the plan's uncertainty");

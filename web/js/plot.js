@@ -22,7 +22,8 @@ function ticks(lo, hi, count) {
 function tickLabel(v, step) {
   const d = Math.max(0, Math.min(6, -Math.floor(Math.log10(step) + 1e-9)));
   const a = Math.abs(v);
-  if (a !== 0 && (a >= 1e5 || a < 1e-4)) return v.toExponential(1).replace("-", "−");
+  if (a !== 0 && a < 1e-4) return v.toExponential(1).replace("-", "−");
+  if (a >= 1e4 && step >= 1) return Math.round(v).toLocaleString("en-US").replace(/^-/, "−");
   return v.toFixed(d).replace(/^-/, "−");
 }
 
@@ -78,10 +79,10 @@ export function draw(canvas, spec) {
   const panels = spec.panels || [];
   const allX = panels.flatMap((p) => p.series.flatMap((s) => s.points.map((q) => q.x)));
   const hasData = allX.some(Number.isFinite);
-  const left = 64;
+  const left = 76;
   const right = 12;
   const top = spec.title ? 26 : 10;
-  const legendH = 20;
+  const legendH = panels.some((p) => p.series.some((s) => s.label)) ? 20 : 0;
   const bottom = 40 + legendH;
   const gap = 14;
   const plotW = cssW - left - right;
@@ -113,7 +114,7 @@ export function draw(canvas, spec) {
     );
     const [y0, y1] = panel.yRange || extent(ys);
     const sy = (y) => ptop + panelH - ((y - y0) / (y1 - y0)) * panelH;
-    const yt = ticks(y0, y1, Math.max(2, Math.floor(panelH / 40)));
+    const yt = ticks(y0, y1, Math.max(3, Math.floor(panelH / 36)));
 
     // Grid and y labels.
     ctx.strokeStyle = grid;
@@ -140,7 +141,7 @@ export function draw(canvas, spec) {
     ctx.strokeRect(left + 0.5, ptop + 0.5, plotW, panelH);
     if (panel.yLabel) {
       ctx.save();
-      ctx.translate(14, ptop + panelH / 2);
+      ctx.translate(12, ptop + panelH / 2);
       ctx.rotate(-Math.PI / 2);
       ctx.textAlign = "center";
       ctx.fillText(panel.yLabel, 0, 0);

@@ -129,7 +129,8 @@ function renderSteps() {
       return li;
     }),
   );
-  if (currentLi) list.scrollTop = Math.max(0, currentLi.offsetTop - list.offsetTop - list.clientHeight / 3);
+  // The list is the items' offset parent (position: relative): keep the current step in view.
+  if (currentLi) list.scrollTop = Math.max(0, currentLi.offsetTop - list.clientHeight / 3);
 }
 
 async function loadSteps() {
@@ -165,7 +166,7 @@ function drawLive() {
     empty: "Waiting for live samples…",
     panels: [0, 1, 2].map((i) => ({
       yLabel: `a${COMP[i]}, m/s²`,
-      series: [{ label: `accelerometer channel ${COMP[i]}`, color: COLORS[i], points: pts.map((p) => ({ x: p.x, y: p.a[i] })) }],
+      series: [{ color: COLORS[i], points: pts.map((p) => ({ x: p.x, y: p.a[i] })) }],
     })),
   });
 }
@@ -368,7 +369,7 @@ function perRevolutionSection(result) {
   const canvas = el("canvas", { id: "per-rev-plot", width: 900, height: 520, role: "img", "aria-label": "Per-revolution estimates of the lever-arm projection at each position" });
   const select = el(
     "select",
-    { id: "per-rev-accel" },
+    { id: "per-rev-accel", class: "inline-select" },
     accs.map((a) => el("option", { value: a.index }, `Accelerometer ${a.index}`)),
   );
   const redraw = () => {
@@ -425,7 +426,7 @@ function perRevolutionSection(result) {
     "div",
     {},
     el("p", { class: "hint" }, "Each point is the lever arm's projection (ρ0, Ŵ) measured from one revolution alone at that position; the dashed line is the final solution's projection."),
-    el("label", { for: "per-rev-accel" }, "Show "),
+    el("label", { for: "per-rev-accel", class: "inline-label" }, "Show"),
     select,
     canvas,
     scatter,
@@ -440,7 +441,7 @@ function staticFitSection(result) {
   const canvas = el("canvas", { id: "static-fit-plot", width: 900, height: 460, role: "img", "aria-label": "Static accelerometer readings against azimuth with the fitted sinusoid" });
   const select = el(
     "select",
-    { id: "static-fit-position" },
+    { id: "static-fit-position", class: "inline-select" },
     fits.map((f) => el("option", { value: f.position }, positionLabel(result, f.position))),
   );
   const redraw = () => {
@@ -501,7 +502,7 @@ function staticFitSection(result) {
     {},
     tilt,
     el("p", { class: "hint" }, "Points: the mean of each static azimuth window minus the fitted constant c (= Â0); line: the fitted first harmonic, whose amplitude comes from the table tilt. Error bars: the residual scatter about the fit."),
-    el("label", { for: "static-fit-position" }, "Position "),
+    el("label", { for: "static-fit-position", class: "inline-label" }, "Position"),
     select,
     canvas,
     el(

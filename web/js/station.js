@@ -7,6 +7,7 @@ import { $, el, fill, fmt, isNum } from "./dom.js";
 const POLL_MS = 1000;
 let last = null;
 let unreachable = false;
+let timer = 0;
 const listeners = [];
 
 /** Latest /api/station body (or null). */
@@ -34,7 +35,7 @@ function renderTable(t) {
     el(
       "tr",
       { dataset: { axis: a.axis } },
-      el("th", { scope: "row" }, `${a.axis}`, el("span", { class: "muted" }, [" ", ["", "α outer", "β middle", "γ inner"][a.axis] || ""])),
+      el("th", { scope: "row", title: ["", "outer axis, angle α", "middle axis, angle β", "inner axis (platter), angle γ"][a.axis] || "" }, `${a.axis} `, el("span", { class: "muted" }, ["", "α", "β", "γ"][a.axis] || "")),
       el("td", { class: "num", dataset: { testid: `axis-${a.axis}-angle` } }, isNum(a.angle_deg) ? `${fmt(a.angle_deg, 3)}°` : "—"),
       el("td", { class: "num" }, isNum(a.rate_dps) ? `${fmt(a.rate_dps, 2)} °/s` : "—"),
       el(
@@ -165,8 +166,15 @@ async function poll() {
     banner([`Cannot get the station's status: ${e.message}. Retrying every second.`]);
     $("#station-summary").textContent = "Station unreachable";
   } finally {
-    setTimeout(poll, document.hidden ? POLL_MS * 5 : POLL_MS);
+    clearTimeout(timer);
+    timer = setTimeout(poll, document.hidden ? POLL_MS * 5 : POLL_MS);
   }
+}
+
+/** Polls now (after a run starts or ends) instead of waiting for the next tick. */
+export function refreshStation() {
+  clearTimeout(timer);
+  poll();
 }
 
 export function startStation() {

@@ -394,6 +394,47 @@ impl Chromium {
         Ok(())
     }
 
+    /// Focuses `selector` and presses a named key (`ArrowDown`, `Enter`, `Tab`…) as a
+    /// keyboard would.
+    pub fn press_key(&mut self, selector: &str, key: &str) -> Result<()> {
+        let code = match key {
+            "ArrowDown" => 40,
+            "ArrowUp" => 38,
+            "Enter" => 13,
+            "Tab" => 9,
+            "Escape" => 27,
+            " " => 32,
+            other => bail!("press_key: no key code for {other:?}"),
+        };
+        let sel = serde_json::to_string(selector)?;
+        self.eval(&format!("(() => {{ const e = document.querySelector({sel}); if (!e) throw new Error('no ' + {sel}); e.focus(); return true; }})()"))?;
+        let text = if key == "Enter" {
+            "\r"
+        } else if key == " " {
+            " "
+        } else {
+            ""
+        };
+        let mut down =
+            json!({"type": "keyDown", "key": key, "code": key, "windowsVirtualKeyCode": code});
+        if !text.is_empty() {
+            down["text"] = text.into();
+        }
+        self.call("Input.dispatchKeyEvent", down)?;
+        self.call(
+            "Input.dispatchKeyEvent",
+            json!({"type": "keyUp", "key": key, "code": key, "windowsVirtualKeyCode": code}),
+        )?;
+        Ok(())
+    }
+
+    /// Forgets the recorded errors `expected` accepts (a 4xx the test provoked on purpose).
+    pub fn forget_errors(&mut self, expected: impl Fn(&PageError) -> bool) -> usize {
+        let before = self.errors.len();
+        self.errors.retain(|e| !expected(e));
+        before - self.errors.len()
+    }
+
     /// A PNG of the whole page (beyond the viewport), written to `path`.
     pub fn screenshot(&mut self, path: &Path) -> Result<()> {
         let size = self.eval(
