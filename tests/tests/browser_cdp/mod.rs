@@ -269,13 +269,13 @@ impl Chromium {
     fn wait_reply(&mut self, id: u64, method: &str) -> Result<Value> {
         let deadline = Instant::now() + Duration::from_secs(30);
         while Instant::now() < deadline {
-            if let Some(v) = self.read_one()? {
-                if v["id"].as_u64() == Some(id) {
-                    if let Some(err) = v.get("error") {
-                        bail!("{method} failed: {err}");
-                    }
-                    return Ok(v["result"].clone());
+            if let Some(v) = self.read_one()?
+                && v["id"].as_u64() == Some(id)
+            {
+                if let Some(err) = v.get("error") {
+                    bail!("{method} failed: {err}");
                 }
+                return Ok(v["result"].clone());
             }
         }
         bail!("{method}: no reply from Chromium within 30 s")
