@@ -8,7 +8,7 @@ import "./js/errors.js";
 import { refreshHistory, startHistory } from "./js/history.js";
 import { initNewRun, refreshPrediction } from "./js/newrun.js";
 import { initRun, leaveRun, onRunChange, showRun } from "./js/run.js";
-import { onStation, refreshStation, startStation } from "./js/station.js";
+import { onStation, refreshStation, startStation, station } from "./js/station.js";
 
 const VIEWS = ["view-new", "view-run", "view-history"];
 let shownRun = null;
@@ -20,6 +20,11 @@ function show(view) {
 }
 
 function route() {
+  routeView();
+  activeRunBanner(station());
+}
+
+function routeView() {
   const hash = location.hash || "#/new";
   const m = hash.match(/^#\/runs\/([^/]+)$/);
   if (m) {
@@ -51,16 +56,17 @@ function focusMain() {
 }
 
 // A banner pointing at the active run when the page shows something else.
-onStation((s) => {
+function activeRunBanner(s) {
   const b = $("#active-run-banner");
-  const id = s.active_run;
+  const id = s && s.active_run;
   if (id && shownRun !== String(id)) {
     b.replaceChildren(`Run ${id} is active on the station. `, Object.assign(document.createElement("a"), { href: `#/runs/${encodeURIComponent(id)}`, textContent: "Follow it live" }));
     b.hidden = false;
   } else {
     b.hidden = true;
   }
-});
+}
+onStation(activeRunBanner);
 
 onTokenNeeded(
   () =>

@@ -12,7 +12,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail, ensure};
 use browser_cdp::Chromium;
-use station_tests::InProcess;
+use serde_json::json;
+use station_tests::{Api, InProcess, short_plan, spawn_station};
 
 const WIDTH: u32 = 1366;
 const HEIGHT: u32 = 900;
@@ -323,6 +324,223 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
     b.pump(Duration::from_millis(400))?;
     b.screenshot(&artifact("browser-result.png"))?;
     fail_on_page_errors(b, "by the end of the run")?;
+    let shown = b.eval("document.querySelector('#errors').textContent")?;
+    ensure!(shown == "", "the page shows errors: {shown}");
+    Ok(())
+}
+
+#[test]
+fn technician_is_refused_a_second_run_and_aborts_with_confirmation() -> Result<()> {
+    browser_cdp::chromium_path()?;
+    let rt = tokio::runtime::Runtime::new()?;
+    // Real time, so the run is still going while the page is driven.
+    let station = rt.block_on(InProcess::start(&["--sim-speed", "1"]))?;
+    let outcome = (|| {
+        let mut b = Chromium::launch(WIDTH, HEIGHT)?;
+        let res = abort_from_page(&mut b, &station.base);
+        if res.is_err() {
+            let _ = b.screenshot(&artifact("browser-abort-failure.png"));
+        }
+        res
+    })();
+    rt.block_on(station.shutdown());
+    outcome
+}
+
+fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
+    b.navigate(&format!("{base}/"))?;
+    b.wait_for(
+        "the page's script to start",
+        "document.body && document.body.dataset.ready === 'true'",
+        Duration::from_secs(20),
+    )?;
+    b.wait_for(
+        "the default plan's prediction",
+        "document.querySelectorAll('#prediction-values td[data-expanded]').length === 9",
+        Duration::from_secs(20),
+    )?;
+    b.type_into("#run-label", "to be aborted")?;
+    b.press_key("#start-run", "Enter")?;
+    let hash = b.wait_for(
+        "the page to open the new run",
+        "location.hash.startsWith('#/runs/') ? location.hash : ''",
+        Duration::from_secs(20),
+    )?;
+    let id = hash
+        .as_str()
+        .unwrap_or("")
+        .trim_start_matches("#/runs/")
+        .to_string();
+    b.wait_for(
+        "the run to be running with its Abort button",
+        "document.querySelector('#run-state').dataset.state === 'running' && !document.querySelector('#abort-run').hidden",
+        Duration::from_secs(20),
+    )?;
+
+    // A second run is refused (409) and the page says so in words.
+    b.click("#nav-new")?;
+    b.wait_for(
+        "the form",
+        "!document.querySelector('#view-new').hidden",
+        Duration::from_secs(5),
+    )?;
+    b.click("#start-run")?;
+    let refusal = b.wait_for(
+        "the refusal of a second run",
+        "(() => { const e = document.querySelector('#form-error'); return !e.hidden && e.textContent; })()",
+        Duration::from_secs(20),
+    )?;
+    ensure!(
+        refusal
+            .as_str()
+            .is_some_and(|t| t.contains(&format!("run {id} is active"))),
+        "the form shows why a second run cannot start: {refusal}"
+    );
+    let banner = b.wait_for(
+        "the banner pointing at the active run",
+        "document.querySelector('#active-run-banner').hidden ? '' : document.querySelector('#active-run-banner').textContent",
+        Duration::from_secs(5),
+    )?;
+    ensure!(
+        banner
+            .as_str()
+            .is_some_and(|t| t.contains(&format!("Run {id} is active"))),
+        "the banner points at the active run: {banner}"
+    );
+    b.pump(Duration::from_millis(200))?;
+    b.forget_errors(|e| {
+        e.kind == "browser log error" && e.text.contains("409") && e.text.contains("/api/runs")
+    });
+
+    // Back to the run: Abort asks first; "Keep running" keeps it running.
+    b.click("#active-run-banner a")?;
+    b.wait_for(
+        "the run view",
+        "!document.querySelector('#view-run').hidden && !document.querySelector('#abort-run').hidden",
+        Duration::from_secs(10),
+    )?;
+    b.click("#abort-run")?;
+    b.wait_for(
+        "the confirmation dialog",
+        "document.querySelector('#abort-dialog').open",
+        Duration::from_secs(5),
+    )?;
+    b.click("#abort-cancel")?;
+    b.wait_for(
+        "the dialog to close",
+        "!document.querySelector('#abort-dialog').open",
+        Duration::from_secs(5),
+    )?;
+    b.pump(Duration::from_millis(500))?;
+    ensure!(
+        b.eval("document.querySelector('#run-state').dataset.state")? == "running",
+        "cancelling the dialog leaves the run running"
+    );
+    b.click("#abort-run")?;
+    b.wait_for(
+        "the confirmation dialog",
+        "document.querySelector('#abort-dialog').open",
+        Duration::from_secs(5),
+    )?;
+    b.click("#abort-confirm")?;
+    b.wait_for(
+        "the run to end aborted",
+        "document.querySelector('#run-state').dataset.state === 'aborted' && document.querySelector('#abort-run').hidden",
+        Duration::from_secs(30),
+    )?;
+    ensure!(
+        b.eval("document.querySelector('#resume-run').hidden")? == true,
+        "an aborted run offers no Resume"
+    );
+    ensure!(
+        b.eval("document.querySelector('#result').hidden")? == true,
+        "an aborted run shows no result"
+    );
+    let samples = b.eval(
+        "(() => { const a = document.querySelector('#download-samples'); return a.offsetParent ? a.getAttribute('href') : 'hidden'; })()",
+    )?;
+    ensure!(
+        samples == format!("/api/runs/{id}/samples.csv").as_str(),
+        "the logged samples stay downloadable: {samples}"
+    );
+    b.wait_for(
+        "the history to list the run as aborted",
+        &format!("!!document.querySelector('#history-list li[data-run=\"{id}\"] .state-aborted')"),
+        Duration::from_secs(15),
+    )?;
+    b.screenshot(&artifact("browser-aborted.png"))?;
+    fail_on_page_errors(b, "while aborting")?;
+    let shown = b.eval("document.querySelector('#errors').textContent")?;
+    ensure!(shown == "", "the page shows errors: {shown}");
+    Ok(())
+}
+
+#[test]
+fn technician_resumes_an_interrupted_run_from_the_page() -> Result<()> {
+    browser_cdp::chromium_path()?;
+    let rt = tokio::runtime::Runtime::new()?;
+    let dir = tempfile::tempdir()?;
+    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let args = ["--listen", "127.0.0.1:0", "--db", &db];
+    let station = env!("CARGO_BIN_EXE_station");
+
+    // A run killed (SIGKILL) in its first position is `interrupted` after a restart.
+    let (mut first, base) = spawn_station(station, &args)?;
+    let id = rt.block_on(async {
+        let api = Api::new(base);
+        let id = api
+            .start_run(&json!({"label": "resumed", "plan": short_plan()}))
+            .await?;
+        api.wait_run(&id, Duration::from_secs(120), |v| {
+            v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 2)
+        })
+        .await?;
+        anyhow::Ok(id)
+    })?;
+    first.0.kill()?;
+    first.0.wait()?;
+    drop(first);
+    let (_second, base) = spawn_station(station, &args)?;
+
+    let mut b = Chromium::launch(WIDTH, HEIGHT)?;
+    let res = resume_from_page(&mut b, &base, &id);
+    if res.is_err() {
+        let _ = b.screenshot(&artifact("browser-resume-failure.png"));
+    }
+    res
+}
+
+fn resume_from_page(b: &mut Chromium, base: &str, id: &str) -> Result<()> {
+    // Opened from the history, as a technician would after a power cut.
+    b.navigate(&format!("{base}/#/history"))?;
+    b.wait_for(
+        "the history to list the interrupted run",
+        &format!("!!document.querySelector('#history-table tr[data-run=\"{id}\"][data-state=\"interrupted\"]')"),
+        Duration::from_secs(20),
+    )?;
+    b.click(&format!("#history-table tr[data-run=\"{id}\"] a"))?;
+    b.wait_for(
+        "the interrupted run with its Resume button",
+        "document.querySelector('#run-state').dataset.state === 'interrupted' && !document.querySelector('#resume-run').hidden && document.querySelector('#abort-run').hidden",
+        Duration::from_secs(20),
+    )?;
+    let stopped = b.eval("document.querySelectorAll('#steps .step-done').length")?;
+    ensure!(
+        stopped.as_u64().unwrap_or(0) >= 2,
+        "the steps done before the kill are shown done: {stopped}"
+    );
+    b.click("#resume-run")?;
+    b.wait_for(
+        "the resumed run to complete with its result",
+        "document.querySelector('#run-state').dataset.state === 'completed' && document.querySelectorAll('#result-table [data-testid=\"rho-value\"][data-expanded]').length === 9",
+        Duration::from_secs(180),
+    )?;
+    ensure!(
+        b.eval("document.querySelector('#resume-run').hidden")? == true,
+        "no Resume on a completed run"
+    );
+    b.screenshot(&artifact("browser-resumed.png"))?;
+    fail_on_page_errors(b, "while resuming")?;
     let shown = b.eval("document.querySelector('#errors').textContent")?;
     ensure!(shown == "", "the page shows errors: {shown}");
     Ok(())

@@ -120,7 +120,7 @@ function renderSteps() {
         el(
           "span",
           { class: "step-meta muted" },
-          state === "running" ? "in progress" : state,
+          state === "running" ? (active ? "in progress" : `stopped here (run ${c.run?.state || "ended"})`) : state,
           s.samples ? ` · ${s.samples.toLocaleString("en-US")} samples` : "",
           s.lost ? el("span", { class: "warn" }, ` · ${s.lost} lost`) : "",
         ),
