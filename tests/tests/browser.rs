@@ -326,6 +326,26 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
     fail_on_page_errors(b, "by the end of the run")?;
     let shown = b.eval("document.querySelector('#errors').textContent")?;
     ensure!(shown == "", "the page shows errors: {shown}");
+
+    // The table's cable is pulled: the page says so in a banner.
+    ensure!(
+        b.eval("document.querySelector('#device-banner').hidden")? == true,
+        "no device banner while both devices are connected"
+    );
+    station.faults.drop_table_link();
+    let banner = b.wait_for(
+        "the banner saying the table is disconnected",
+        "(() => { const e = document.querySelector('#device-banner'); return !e.hidden && e.textContent; })()",
+        Duration::from_secs(20),
+    )?;
+    ensure!(
+        banner
+            .as_str()
+            .is_some_and(|t| t.contains("table controller") && t.contains("disconnected")),
+        "the banner names the disconnected table: {banner}"
+    );
+    b.screenshot(&artifact("browser-disconnected.png"))?;
+    fail_on_page_errors(b, "after the table was disconnected")?;
     Ok(())
 }
 

@@ -63,9 +63,10 @@ function renderTable(t) {
       el("dd", {}, t.spec || "—"),
       t.error ? [el("dt", {}, "Last error"), el("dd", { class: "bad" }, t.error)] : null,
     ),
+    t.connected === false ? el("p", { class: "warn small" }, "Axis values below are the last known, from before the link was lost.") : null,
     el(
       "table",
-      { class: "axes", id: "axes-table" },
+      { class: `axes${t.connected === false ? " stale" : ""}`, id: "axes-table" },
       el("caption", { class: "sr" }, "Table axes"),
       el("thead", {}, el("tr", {}, el("th", { scope: "col" }, "Axis"), el("th", { scope: "col" }, "Angle"), el("th", { scope: "col" }, "Rate"), el("th", { scope: "col" }, "Status"))),
       el("tbody", {}, rows.length ? rows : el("tr", {}, el("td", { colspan: 4, class: "muted" }, "no axis data"))),
