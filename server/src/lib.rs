@@ -75,11 +75,7 @@ pub fn app(state: AppState) -> Router {
 }
 
 async fn api_not_found(uri: axum::http::Uri) -> error::ApiError {
-    if uri.path().starts_with("/api/") {
-        error::ApiError::NotFound(uri.path().to_string())
-    } else {
-        error::ApiError::NotFound(uri.path().to_string())
-    }
+    error::ApiError::NotFound(uri.path().to_string())
 }
 
 /// A started station: its state, and what tests need from a built-in simulator.

@@ -1,0 +1,90 @@
+//! The full default plan (calibration-method.md: 5 positions, 8 azimuths × 60 s,
+//! 64 revolutions at 90 °/s) on the built-in simulator at maximum speed, through the
+//! whole station (devices, procedure, SQLite logging of every sample, solve): wall time
+//! and peak memory (VmHWM).
+//!
+//! `cargo bench -p server --bench full_run`
+
+use std::time::{Duration, Instant};
+
+use server::{Config, Station};
+
+fn vm_hwm_kib() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let config = Config::parse_from_env_free(["server", "--db", &db]);
+    let station = Station::start(config).await?;
+    let state = station.state.clone();
+    let t0 = Instant::now();
+    let id = server::run::start(&state, server::api::CreateRun::default())
+        .await
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let run = loop {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let v = server::api::run_view(&state, id)
+            .await
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if matches!(
+            v.state.as_str(),
+            "completed" | "failed" | "aborted" | "interrupted"
+        ) {
+            break v;
+        }
+    };
+    let wall = t0.elapsed().as_secs_f64();
+    anyhow::ensure!(
+        run.state == "completed",
+        "run ended {}: {:?}",
+        run.state,
+        run.error
+    );
+    let samples = run.samples_logged.unwrap_or(0);
+    let truth = station.sim.as_ref().map(|s| s.truth.rho0_mm());
+    let result: serde_json::Value = serde_json::from_str(
+        &server::storage::result_json(&state.pool, id)
+            .await?
+            .unwrap_or_default(),
+    )?;
+    println!("full default plan on the built-in simulator (max speed):");
+    println!(
+        "  wall time {wall:.1} s for {samples} samples ({:.0} samples/s), goal <= 30 s",
+        samples as f64 / wall
+    );
+    if let Some(kib) = vm_hwm_kib() {
+        println!("  peak memory (VmHWM) {:.1} MiB", kib as f64 / 1024.0);
+    }
+    if let Some(truth) = truth {
+        for (k, a) in result["accelerometers"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .enumerate()
+        {
+            let rho: Vec<f64> = (0..3)
+                .map(|c| a["rho0_mm"][c].as_f64().unwrap_or(f64::NAN))
+                .collect();
+            let u: Vec<f64> = (0..3)
+                .map(|c| a["expanded_mm"][c].as_f64().unwrap_or(f64::NAN))
+                .collect();
+            println!(
+                "  accelerometer {}: error [{:+.4}, {:+.4}, {:+.4}] mm, U [{:.4}, {:.4}, {:.4}] mm",
+                k + 1,
+                rho[0] - truth[k][0],
+                rho[1] - truth[k][1],
+                rho[2] - truth[k][2],
+                u[0],
+                u[1],
+                u[2]
+            );
+        }
+    }
+    station.stop().await;
+    Ok(())
+}
