@@ -14,7 +14,7 @@ fn sample(i: u64) -> Sample {
     Sample {
         index: i,
         accel_mps2: [0.01 * x.sin(), 9.80665 + 1e-4 * x.cos(), 0.02],
-        gyro_radps: [1e-5, 1.5707963 + 1e-6 * x, -2e-6],
+        gyro_radps: [1e-5, 0.5 + 1e-6 * x, -2e-6],
         temperature_c: 40.0,
     }
 }
