@@ -77,8 +77,10 @@ onTokenNeeded(
       dlg.returnValue = "";
       dlg.addEventListener("close", () => resolve(dlg.returnValue === "ok" ? input.value.trim() : ""), { once: true });
       dlg.showModal();
+      input.focus();
     }),
 );
+$("#token-cancel").addEventListener("click", () => $("#token-dialog").close("cancel"));
 
 initNewRun((run) => {
   refreshHistory();

@@ -350,11 +350,16 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
 }
 
 #[test]
-fn technician_is_refused_a_second_run_and_aborts_with_confirmation() -> Result<()> {
+fn technician_with_a_token_is_refused_a_second_run_and_aborts_with_confirmation() -> Result<()> {
     browser_cdp::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
-    // Real time, so the run is still going while the page is driven.
-    let station = rt.block_on(InProcess::start(&["--sim-speed", "1"]))?;
+    // Real time, so the run is still going while the page is driven; changes need a token.
+    let station = rt.block_on(InProcess::start(&[
+        "--sim-speed",
+        "1",
+        "--api-token",
+        "lab-secret",
+    ]))?;
     let outcome = (|| {
         let mut b = Chromium::launch(WIDTH, HEIGHT)?;
         let res = abort_from_page(&mut b, &station.base);
@@ -374,6 +379,15 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         "document.body && document.body.dataset.ready === 'true'",
         Duration::from_secs(20),
     )?;
+    // The station wants a bearer token for every POST (the prediction's too): the page
+    // asks for it once, keeps it for the tab and retries.
+    b.wait_for(
+        "the token dialog",
+        "document.querySelector('#token-dialog').open",
+        Duration::from_secs(10),
+    )?;
+    b.type_into("#token-input", "lab-secret")?;
+    b.press_key("#token-input", "Enter")?;
     b.wait_for(
         "the default plan's prediction",
         "document.querySelectorAll('#prediction-values td[data-expanded]').length === 9",
@@ -428,8 +442,12 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         "the banner points at the active run: {banner}"
     );
     b.pump(Duration::from_millis(200))?;
+    // Chromium logs the refused requests itself: the prediction's 401 before the
+    // token was given, and the second run's 409.
     b.forget_errors(|e| {
-        e.kind == "browser log error" && e.text.contains("409") && e.text.contains("/api/runs")
+        e.kind == "browser log error"
+            && ((e.text.contains("409") && e.text.contains("/api/runs"))
+                || (e.text.contains("401") && e.text.contains("/api/plan/predict")))
     });
 
     // Back to the run: Abort asks first; "Keep running" keeps it running.
