@@ -1,9 +1,18 @@
 //! The technician's page in a real browser: headless Chromium (the system's, driven over
-//! the DevTools protocol) against a station on the built-in simulator. The page loads,
-//! a short run is started from the form, progress advances live, the result table shows
-//! nine values with their uncertainties (the same numbers the API returns), and a
-//! screenshot is saved to `tests/artifacts/browser-result.png`. Any JavaScript
-//! exception, console error or failed request the page produces fails the test.
+//! the DevTools protocol by `browser_cdp`) against stations on the built-in simulator.
+//!
+//! - A short run started from the form: prediction and duration before starting, a blind
+//!   preset and an out-of-range rate refused next to the field, progress seen advancing
+//!   live, the result table's nine values ± U equal to the API's, plots and downloads,
+//!   the history, and the banner when the table's link drops.
+//! - With `--api-token`: the page asks for the token once; a second run is refused in
+//!   words (409); Abort asks for confirmation, and "Keep running" keeps it running.
+//! - A run interrupted by SIGKILL of the station is resumed from the page to its result.
+//!
+//! Screenshots go to `tests/artifacts/` (`browser-result.png` among them). Any JavaScript
+//! exception, console error or failed request the page produces fails a test, except
+//! the 4xx replies a test provokes on purpose (each forgotten explicitly).
+//! Chromium missing fails the tests with how to install it.
 
 mod browser_cdp;
 
@@ -152,6 +161,33 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         Duration::from_secs(20),
     )?;
     fail_on_page_errors(b, "while choosing presets")?;
+
+    // A rate beyond the station's limit is refused next to the rate field.
+    b.type_into("#rate-dps", "5000")?;
+    let rate_error = b.wait_for(
+        "the refusal of the rate next to its field",
+        "(() => { const e = document.querySelector('#rate-dps-error'); return e && !e.hidden && e.textContent; })()",
+        Duration::from_secs(20),
+    )?;
+    ensure!(
+        rate_error.as_str().is_some_and(|t| t.contains("rate_dps")),
+        "the rate's refusal names the field: {rate_error}"
+    );
+    ensure!(
+        b.eval("document.querySelector('#rate-dps').getAttribute('aria-invalid')")? == "true",
+        "the refused rate is marked invalid"
+    );
+    b.type_into("#rate-dps", "180")?;
+    b.wait_for(
+        "the prediction at 180 °/s",
+        "document.querySelector('#rate-dps-error').hidden && document.querySelectorAll('#prediction-values td[data-expanded]').length === 9",
+        Duration::from_secs(20),
+    )?;
+    b.forget_errors(|e| {
+        e.kind == "browser log error"
+            && e.text.contains("422")
+            && e.text.contains("/api/plan/predict")
+    });
 
     // A short run: 2 s dwell, 1 s settle, 8 revolutions at 180 °/s.
     b.type_into("#run-label", "browser test unit")?;
