@@ -598,11 +598,12 @@ fn resume_from_page(b: &mut Chromium, base: &str, id: &str) -> Result<()> {
         "document.querySelector('#run-state').dataset.state === 'interrupted' && !document.querySelector('#resume-run').hidden && document.querySelector('#abort-run').hidden",
         Duration::from_secs(20),
     )?;
-    let stopped = b.eval("document.querySelectorAll('#steps .step-done').length")?;
-    ensure!(
-        stopped.as_u64().unwrap_or(0) >= 2,
-        "the steps done before the kill are shown done: {stopped}"
-    );
+    // The steps done before the kill are listed done (the list loads after the header).
+    b.wait_for(
+        "the steps done before the kill, listed done",
+        "document.querySelectorAll('#steps .step-done').length >= 2",
+        Duration::from_secs(10),
+    )?;
     b.click("#resume-run")?;
     b.wait_for(
         "the resumed run to complete with its result",
