@@ -430,3 +430,28 @@ async fn api_token_is_required_on_mutating_requests() {
     assert_eq!(v["state"], "aborted");
     st.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn imu_silence_mid_run_fails_the_run() {
+    let st = InProcess::start(&["--imu-timeout-s", "1"]).await.unwrap();
+    let api = st.api();
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 1)
+    })
+    .await
+    .unwrap();
+    st.faults.stop_imu(true);
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "failed", "{run}");
+    let err = run["error"].as_str().unwrap_or_default();
+    assert!(err.contains("IMU"), "error names the IMU: {err}");
+    assert!(run["samples_logged"].as_i64().unwrap() > 0, "samples kept");
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    assert!(
+        log.as_array().unwrap().iter().any(|e| e["kind"] == "table"),
+        "a table stop was made: {log}"
+    );
+    st.faults.stop_imu(false);
+    st.shutdown().await;
+}

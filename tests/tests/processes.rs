@@ -134,6 +134,41 @@ async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion(
     drop(station);
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let args = ["--listen", "127.0.0.1:0", "--db", &db];
+    let (mut station, base) = spawn_station(STATION, &args).unwrap();
+    let api = Api::new(base);
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step"]
+            .as_str()
+            .is_some_and(|s| s.contains("rotation"))
+    })
+    .await
+    .unwrap();
+    let pid = station.0.id().to_string();
+    let term = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
+    assert!(term.success());
+    let status = station.0.wait().unwrap();
+    assert!(status.success(), "clean exit on SIGTERM: {status}");
+    drop(station);
+
+    let (station, base) = spawn_station(STATION, &args).unwrap();
+    let api = Api::new(base);
+    let run = api.run(&id).await.unwrap();
+    assert_eq!(run["state"], "interrupted", "{run}");
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    let stopped =
+        log.as_array().unwrap().iter().any(|e| {
+            e["kind"] == "table" && e["message"].as_str().unwrap().contains("table stopped")
+        });
+    assert!(stopped, "the table was stopped before exit: {log}");
+    drop(station);
+}
+
 #[test]
 fn bad_flags_and_unreachable_devices_exit_non_zero_with_a_message() {
     let out = Command::new(STATION)
