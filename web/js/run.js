@@ -75,7 +75,8 @@ function renderRun(run) {
     err.hidden = true;
   }
   $("#abort-run").hidden = !active;
-  $("#resume-run").hidden = run.state !== "interrupted";
+  // The server resumes interrupted and failed runs from their first incomplete step.
+  $("#resume-run").hidden = !(run.state === "interrupted" || run.state === "failed");
   const samples = $("#download-samples");
   samples.href = `/api/runs/${encodeURIComponent(run.id)}/samples.csv`;
   samples.setAttribute("download", `run-${run.id}-samples.csv`);
