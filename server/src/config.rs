@@ -235,7 +235,7 @@ mod tests {
     #[test]
     fn bad_values_are_rejected_naming_the_flag() {
         let e = Config::command_for_test()
-            .try_get_matches_from(["server", "--imu-rate", "-3"])
+            .try_get_matches_from(["server", "--imu-rate", "0"])
             .unwrap_err()
             .to_string();
         assert!(e.contains("--imu-rate"), "{e}");
