@@ -301,6 +301,17 @@ pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
     }
     let plan: Plan = serde_json::from_str(&row.plan_json).map_err(anyhow::Error::from)?;
     let imu: ImuLayout = serde_json::from_str(&row.imu_json).map_err(anyhow::Error::from)?;
+    // The completed steps' windows were counted on the sample clock of that time.
+    let station: serde_json::Value =
+        serde_json::from_str(&row.station_json).map_err(anyhow::Error::from)?;
+    if let Some(rate) = station["imu_rate_hz"].as_f64()
+        && rate != state.config.imu_rate
+    {
+        return Err(ApiError::Conflict(format!(
+            "run {id} was measured at an IMU rate of {rate} Hz; the station now runs at {} Hz",
+            state.config.imu_rate
+        )));
+    }
     let steps = storage::steps(&state.pool, id).await?;
     let spec = RunSpec {
         id,
