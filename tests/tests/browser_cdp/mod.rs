@@ -51,7 +51,7 @@ pub struct PageError {
 }
 
 pub struct Chromium {
-    child: Child,
+    child: Killed,
     ws: WebSocket<MaybeTlsStream<TcpStream>>,
     session: String,
     next_id: u64,
@@ -84,21 +84,23 @@ impl Chromium {
         let profile = tempfile::Builder::new()
             .prefix("station-browser-profile-")
             .tempdir()?;
-        let mut child = Command::new(&exe)
-            .args(FLAGS)
-            .arg(format!("--user-data-dir={}", profile.path().display()))
-            .arg(format!("--window-size={width},{height}"))
-            .arg("about:blank")
-            .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .with_context(|| format!("starting {}", exe.display()))?;
+        let mut child = Killed(
+            Command::new(&exe)
+                .args(FLAGS)
+                .arg(format!("--user-data-dir={}", profile.path().display()))
+                .arg(format!("--window-size={width},{height}"))
+                .arg("about:blank")
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::piped())
+                .spawn()
+                .with_context(|| format!("starting {}", exe.display()))?,
+        );
 
         // Chromium prints the browser's WebSocket address on stderr; keep draining it
         // afterwards so it never blocks on a full pipe.
         let (tx, rx) = mpsc::channel();
-        let stderr = child.stderr.take().context("chromium stderr")?;
+        let stderr = child.0.stderr.take().context("chromium stderr")?;
         std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(Result::ok) {
                 if tx.send(line).is_err() {
@@ -118,8 +120,8 @@ impl Chromium {
                     seen.push(line);
                 }
                 Err(_) => {
-                    let _ = child.kill();
-                    let status = child.wait().ok();
+                    let _ = child.0.kill();
+                    let status = child.0.wait().ok();
                     bail!(
                         "Chromium did not announce its DevTools address within 30 s (exit: {status:?}); its stderr:\n{}",
                         seen.join("\n")
@@ -467,8 +469,24 @@ impl Chromium {
 
 impl Drop for Chromium {
     fn drop(&mut self) {
+        // Ask the browser to close (its helper processes go with it), then kill it if it
+        // has not exited within two seconds.
+        if self.send("Browser.close", json!({}), None).is_ok() {
+            let end = Instant::now() + Duration::from_secs(2);
+            while Instant::now() < end && matches!(self.child.0.try_wait(), Ok(None)) {
+                std::thread::sleep(Duration::from_millis(20));
+            }
+        }
         let _ = self.ws.close(None);
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+    }
+}
+
+/// The browser process, killed when dropped (also when `launch` fails half-way).
+struct Killed(Child);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
     }
 }
