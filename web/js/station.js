@@ -78,17 +78,17 @@ function renderTable(t) {
 export function countersList(c) {
   c = c || {};
   const items = [
-    ["frames", "Frames", c.frames],
-    ["rejected", "Rejected", c.rejected],
-    ["lost", "Lost", c.lost],
-    ["consumer_full", "Consumer full", c.consumer_full],
-    ["skipped_headers", "Skipped headers", c.skipped_headers],
-    ["device_errors", "Device errors", c.device_errors],
+    ["frames", "Frames", c.frames, "IMU frames decoded"],
+    ["rejected", "Rejected", c.rejected, "frames refused (CRC, checksum, parse, invalid)"],
+    ["lost", "Lost", c.lost, "samples missing from the IMU's sequence counter"],
+    ["consumer_full", "Consumer full", c.consumer_full, "times the station's sample queue was full and the reader waited (back-pressure; nothing is dropped)"],
+    ["skipped_headers", "Skipped headers", c.skipped_headers, "bytes skipped to find the next frame header"],
+    ["device_errors", "Device errors", c.device_errors, "status words reporting a device error"],
   ];
   const reasons = c.rejected_by_reason && typeof c.rejected_by_reason === "object" ? Object.entries(c.rejected_by_reason).filter(([, v]) => v) : [];
   return [
-    ...items.flatMap(([key, label, v]) => [
-      el("dt", {}, label),
+    ...items.flatMap(([key, label, v, help]) => [
+      el("dt", { title: help }, label),
       el("dd", { class: `num${(key === "lost" || key === "rejected") && v > 0 ? " warn" : ""}`, dataset: { counter: key } }, isNum(v) ? v.toLocaleString("en-US") : "—"),
     ]),
     reasons.length ? [el("dt", {}, "Rejected by reason"), el("dd", {}, reasons.map(([k, v]) => `${k} ${v}`).join(", "))] : null,
