@@ -78,12 +78,13 @@ function renderTable(t) {
 export function countersList(c) {
   c = c || {};
   const items = [
-    ["frames", "Frames", c.frames, "IMU frames decoded"],
+    ["frames", "Frames", c.frames, "samples accepted (each delivered to the station)"],
     ["rejected", "Rejected", c.rejected, "frames refused (CRC, checksum, parse, invalid)"],
-    ["lost", "Lost", c.lost, "samples missing from the IMU's sequence counter"],
+    ["lost", "Lost", c.lost, "sample-clock slots with no frame (sequence gaps)"],
     ["consumer_full", "Consumer full", c.consumer_full, "times the station's sample queue was full and the reader waited (back-pressure; nothing is dropped)"],
-    ["skipped_headers", "Skipped headers", c.skipped_headers, "bytes skipped to find the next frame header"],
-    ["device_errors", "Device errors", c.device_errors, "status words reporting a device error"],
+    ["skipped_headers", "Other messages", c.skipped_headers, "other recognised messages skipped (KVH Format B/C/BIT, other $VN)"],
+    ["discarded_bytes", "Discarded bytes", c.discarded_bytes, "bytes dropped while resynchronising (garbage, partial frames)"],
+    ["device_errors", "Device errors", c.device_errors, "$VNERR reports from the IMU"],
   ];
   const reasons = c.rejected_by_reason && typeof c.rejected_by_reason === "object" ? Object.entries(c.rejected_by_reason).filter(([, v]) => v) : [];
   return [
