@@ -487,8 +487,14 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
                 residual_mps2: residuals[k],
                 std_mps2: var_d[k].sqrt(),
             });
+            // A position where this accelerometer's axis is (nearly) along the spin axis
+            // sees almost no centripetal lever: |W| is then ω²·(misalignment), and a
+            // per-revolution projection would divide noise by it. Below 5 % of the full
+            // lever ω²·|se| no per-revolution estimate is reported (the position still
+            // enters the least squares with its proper, small weight).
             let wn = design.ws[k].norm();
-            rev_directions[k].push((wn > 1e-9 * omega * omega).then(|| (design.ws[k] / wn).into()));
+            let full_lever = omega * omega * se.norm();
+            rev_directions[k].push((wn > 0.05 * full_lever).then(|| (design.ws[k] / wn).into()));
             tilt_obs.push(HarmonicObservation {
                 beta: angles[k].0,
                 gamma: angles[k].1,

@@ -93,6 +93,13 @@ fn exact_synthetic_recovery_default_plan() {
             assert!(r.residual_mps2.abs() < 1e-12, "{r:?}");
             assert!((r.fitted_mps2 - r.delta_mps2).abs() < 1e-12);
         }
+        // Position 1 spins about Y: the (misaligned) Y accelerometer sees only
+        // ω²·misalignment of lever, so it gets no per-revolution projection (which would
+        // divide noise by ~0), while X and Z do.
+        let p1 = &cal.per_revolution[0];
+        assert!(p1.directions[1].is_none() && p1.scatter_mm[1].is_none());
+        assert!(p1.revolutions.iter().all(|r| r.projection_mm[1].is_none()));
+        assert!(p1.directions[0].is_some() && p1.directions[2].is_some());
     }
 }
 
