@@ -391,6 +391,55 @@ enum Stop {
     Storage(#[from] storage::StorageError),
     #[error("solve: {0}")]
     Solve(String),
+    #[error(
+        "the gyro never showed the table settled at {expected_dps:.3} °/s (last 10 ms mean \
+         {seen_dps:.3} °/s) within 60 s of samples: check --imu-gyro and --imu-rate"
+    )]
+    NotSettled { expected_dps: f64, seen_dps: f64 },
+}
+
+/// Watches 10 ms block means of the gyro magnitude for motion other than expected.
+struct MotionDetector {
+    expected_radps: f64,
+    tolerance_radps: f64,
+    block: u64,
+    n: u64,
+    sum: [f64; 3],
+    last_mean_radps: f64,
+}
+
+impl MotionDetector {
+    fn new(expected_radps: f64, rate_hz: f64) -> Self {
+        MotionDetector {
+            expected_radps: expected_radps.abs(),
+            // Earth rate, gyro bias and scale errors stay well inside this; a move at
+            // the positioning speed or a rate still ramping does not.
+            tolerance_radps: 0.02 + 0.005 * expected_radps.abs(),
+            block: ((rate_hz / 100.0).round() as u64).max(1),
+            n: 0,
+            sum: [0.0; 3],
+            last_mean_radps: 0.0,
+        }
+    }
+
+    /// Adds a sample; at the end of a block that shows unexpected motion, returns the
+    /// block's last index.
+    fn push(&mut self, s: &Sample) -> Option<u64> {
+        for c in 0..3 {
+            self.sum[c] += s.gyro_radps[c];
+        }
+        self.n += 1;
+        if self.n < self.block {
+            return None;
+        }
+        let n = self.n as f64;
+        let mean = self.sum.map(|v| v / n);
+        self.n = 0;
+        self.sum = [0.0; 3];
+        self.last_mean_radps = mean.iter().map(|v| v * v).sum::<f64>().sqrt();
+        ((self.last_mean_radps - self.expected_radps).abs() > self.tolerance_radps)
+            .then_some(s.index)
+    }
 }
 
 struct Procedure {
@@ -777,13 +826,36 @@ impl Procedure {
         Ok(())
     }
 
-    /// First index of a window that starts `settle_s` after "now". Now is the newest
-    /// sample decoded when the table reported in position / at rate, not the last one
-    /// this task consumed: samples still queued towards the run were taken earlier.
-    fn window_start(&self) -> u64 {
+    /// Settles before a window and returns its first sample index: `settle_s` after
+    /// "now" and `settle_s` after the last motion the gyro shows.
+    ///
+    /// "Now" is the newest sample decoded when the table reported in position / at rate,
+    /// not the last one this task consumed (samples still queued towards the run were
+    /// taken earlier). A device buffer upstream of the decoder can still hold samples
+    /// from before the table got there, so the gyro has the last word: every 10 ms block
+    /// whose mean rate differs from `expected_radps` (0 at rest, ω in rotation) by more
+    /// than the tolerance restarts the settling. A table the gyro never sees settle
+    /// (e.g. wrong `--imu-gyro`) fails the run after a minute of samples.
+    async fn settle(&mut self, expected_radps: f64) -> Result<u64, Stop> {
         let settle = calib_solver::plan::window_samples(self.plan.settle_s, self.rate_hz);
         let now = self.last_index.max(self.state.devices.last_decoded_index());
-        now.map_or(0, |i| i + 1) + settle
+        let mut start = now.map_or(0, |i| i + 1) + settle;
+        let give_up = start + calib_solver::plan::window_samples(60.0, self.rate_hz);
+        let mut det = MotionDetector::new(expected_radps, self.rate_hz);
+        while self.last_index.is_none_or(|i| i + 1 < start) {
+            let s = self.sample().await?;
+            if let Some(moving) = det.push(&s) {
+                start = start.max(moving + 1 + settle);
+            }
+            if s.index > give_up {
+                return Err(Stop::NotSettled {
+                    expected_dps: expected_radps.to_degrees(),
+                    seen_dps: det.last_mean_radps.to_degrees(),
+                });
+            }
+            self.tick();
+        }
+        Ok(start)
     }
 
     async fn warm_up(&mut self) -> Result<(), Stop> {
@@ -806,10 +878,9 @@ impl Procedure {
         let outer = self.outer();
         self.move_axis(outer, c[outer.index()].rem_euclid(360.0))
             .await?;
-        let first = self.window_start();
+        let first = self.settle(0.0).await?;
         let n = calib_solver::plan::window_samples(self.plan.static_dwell_s, self.rate_hz);
         let mut acc = StaticAccumulator::new(first, n, self.rate_hz)?;
-        self.discard_until(first.saturating_sub(1)).await?;
         while !acc.is_done() {
             let s = self.sample().await?;
             if s.index >= first {
@@ -835,14 +906,13 @@ impl Procedure {
             t.spin(outer, rate, Some(acc), timeout),
         )
         .await?;
-        let first = self.window_start();
+        let first = self.settle(self.plan.rate_dps.to_radians()).await?;
         let mut gate = RotationGate::new(
             first,
             self.rate_hz,
             self.plan.rate_dps,
             self.plan.revolutions,
         )?;
-        self.discard_until(first.saturating_sub(1)).await?;
         let span = (gate.last_index() - first + 1) as f64;
         while !gate.is_done() {
             let s = self.sample().await?;

@@ -199,10 +199,23 @@ impl Api {
 }
 
 /// Asserts every component of every accelerometer's ρ0 is within its expanded
-/// uncertainty of the truth (and that the uncertainty is a real, small number).
+/// uncertainty U of the truth (and that U is a real, small number).
+///
+/// Use it where U is dominated by stated Type B inputs (an ideal simulated IMU): there
+/// it must hold every time. With a noisy IMU, U is a ≈95 % interval per component, so
+/// nine components all inside U hold only about two runs in three; use
+/// [`assert_within_k_uncertainty`] there.
 pub fn assert_within_uncertainty(result: &Value, truth_rho0_mm: &[[f64; 3]; 3]) {
+    assert_within_k_uncertainty(result, truth_rho0_mm, 1.0);
+}
+
+/// As [`assert_within_uncertainty`] with a margin: |ρ0 − truth| ≤ k·U for every
+/// component. k = 2 is a gross-error check (≈4σ) that a noisy run passes essentially
+/// always, and that a window slip or a window taken while the table moves fails by far.
+pub fn assert_within_k_uncertainty(result: &Value, truth_rho0_mm: &[[f64; 3]; 3], k: f64) {
     let accs = result["accelerometers"].as_array().expect("accelerometers");
     assert_eq!(accs.len(), 3, "{result}");
+    let mut worst = 0.0_f64;
     for a in accs {
         let i = a["index"].as_u64().expect("index") as usize;
         let truth = truth_rho0_mm[i - 1];
@@ -213,13 +226,25 @@ pub fn assert_within_uncertainty(result: &Value, truth_rho0_mm: &[[f64; 3]; 3]) 
                 u > 0.0 && u < 2.0,
                 "accelerometer {i} component {c}: expanded uncertainty {u} mm"
             );
+            worst = worst.max((got - truth[c]).abs() / u);
             assert!(
-                (got - truth[c]).abs() <= u,
-                "accelerometer {i} component {c}: ρ0 = {got:.4} mm, truth {:.4} mm, U = {u:.4} mm",
+                (got - truth[c]).abs() <= k * u,
+                "accelerometer {i} component {c}: ρ0 = {got:.4} mm, truth {:.4} mm, \
+                 U = {u:.4} mm (allowed {k}·U)",
                 truth[c]
             );
         }
     }
+    eprintln!("largest |ρ0 − truth| / U = {worst:.2}");
+}
+
+/// The default simulator with a perfect IMU (no noise, bias, scale, misalignment,
+/// quantisation): U is then the stated Type B part, and the station's answer must
+/// fall inside it every time.
+pub fn ideal_imu_sim() -> SimConfig {
+    let mut cfg = SimConfig::default();
+    cfg.imu = cfg.imu.ideal();
+    cfg
 }
 
 /// Counts the data rows of a samples.csv body (checking its header).

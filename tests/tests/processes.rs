@@ -6,14 +6,14 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use serde_json::json;
-use station_tests::{Api, Proc, assert_within_uncertainty, csv_rows, short_plan, spawn_station};
+use station_tests::{Api, Proc, assert_within_k_uncertainty, csv_rows, short_plan, spawn_station};
 
 const STATION: &str = env!("CARGO_BIN_EXE_station");
 const PTY_SIM: &str = env!("CARGO_BIN_EXE_pty-sim");
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn short_plan_over_real_ptys_completes_within_uncertainty() {
+async fn short_plan_over_real_ptys_completes_within_2u() {
     let mut sim = Command::new(PTY_SIM)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -59,7 +59,7 @@ async fn short_plan_over_real_ptys_completes_within_uncertainty() {
     assert_eq!(run["state"], "completed", "{run}");
     let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
     assert_eq!(status, 200);
-    assert_within_uncertainty(&result, &truth.rho0_mm());
+    assert_within_k_uncertainty(&result, &truth.rho0_mm(), 2.0);
     let (_, csv) = api
         .get_text(&format!("/api/runs/{id}/samples.csv"))
         .await
@@ -130,7 +130,7 @@ async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion(
         .unwrap()
         .truth()
         .clone();
-    assert_within_uncertainty(&result, &truth.rho0_mm());
+    assert_within_k_uncertainty(&result, &truth.rho0_mm(), 2.0);
     drop(station);
 }
 
