@@ -470,3 +470,39 @@ async fn ideal_imu_short_plan_is_within_its_expanded_uncertainty() {
     assert_within_uncertainty(&result, &st.truth.rho0_mm());
     st.shutdown().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn table_fault_mid_run_fails_the_run_naming_the_fault() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 1)
+    })
+    .await
+    .unwrap();
+    st.faults
+        .latch_fault(table_driver::table::ErrorCode::FollowingError);
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "failed", "{run}");
+    let err = run["error"].as_str().unwrap_or_default();
+    assert!(
+        err.contains("FOLLOWING ERROR"),
+        "error names the fault: {err}"
+    );
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn vnimu_stream_short_plan_completes() {
+    let st = InProcess::start(&["--imu-format", "vnimu"]).await.unwrap();
+    let api = st.api();
+    let (_, station) = api.get("/api/station").await.unwrap();
+    assert_eq!(station["imu"]["format"], "vnimu");
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    let (_, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_within_k_uncertainty(&result, &st.truth.rho0_mm(), 2.0);
+    st.shutdown().await;
+}
