@@ -395,7 +395,8 @@ impl Writer {
         self.tx.send(w).await.map_err(|_| StorageError::WriterGone)
     }
 
-    /// Waits until every write sent before this call is committed.
+    /// Waits until every write sent before this call is committed; an error if any
+    /// write since the previous flush failed (those writes are lost, and now known).
     pub async fn flush(&self) -> Result<()> {
         let (tx, rx) = oneshot::channel();
         self.send(Write::Flush(tx)).await?;
@@ -426,12 +427,16 @@ async fn writer_task(
     // Other writes waiting to go into the same transaction as the samples before them.
     let mut ops: Vec<Write> = Vec::new();
     let mut deadline: Option<tokio::time::Instant> = None;
+    // The first write failure since the last `Flush`, reported to its sender.
+    let mut failed: Option<String> = None;
     loop {
         let msg = match deadline {
             Some(d) => tokio::select! {
                 m = rx.recv() => m,
                 _ = tokio::time::sleep_until(d) => {
-                    let _ = flush(&pool, &mut pending, &mut ops, &stats).await;
+                    if let Err(e) = flush(&pool, &mut pending, &mut ops, &stats).await {
+                        failed.get_or_insert(e);
+                    }
                     deadline = None;
                     continue;
                 }
@@ -455,13 +460,19 @@ async fn writer_task(
             Write::Flush(reply) => {
                 let r = flush(&pool, &mut pending, &mut ops, &stats).await;
                 deadline = None;
+                let r = match failed.take() {
+                    Some(e) => Err(e),
+                    None => r,
+                };
                 let _ = reply.send(r);
                 continue;
             }
             other => ops.push(other),
         }
         if pending.rows.len() >= FLUSH_ROWS || ops.len() >= 64 {
-            let _ = flush(&pool, &mut pending, &mut ops, &stats).await;
+            if let Err(e) = flush(&pool, &mut pending, &mut ops, &stats).await {
+                failed.get_or_insert(e);
+            }
             deadline = None;
         } else if deadline.is_none() {
             deadline = Some(tokio::time::Instant::now() + FLUSH_AFTER);
@@ -625,4 +636,90 @@ async fn apply(conn: &mut sqlx::SqliteConnection, op: &Write) -> Result<()> {
         Write::Samples { .. } | Write::Flush(_) => {}
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(i: u64) -> Sample {
+        Sample {
+            index: i,
+            accel_mps2: [0.1, 9.8, -0.2],
+            gyro_radps: [0.0, 1.0, 0.0],
+            temperature_c: 40.0,
+        }
+    }
+
+    fn new_run() -> NewRun {
+        NewRun {
+            label: Some("t".into()),
+            plan_json: "{}".into(),
+            imu_json: "{}".into(),
+            station_json: "{}".into(),
+            warmup_s: 0.0,
+            steps: vec![],
+        }
+    }
+
+    #[tokio::test]
+    async fn writer_keeps_every_sample_in_order_and_reports_lost_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        let pool = open(&format!("sqlite://{}/sub/t.db", dir.path().display()))
+            .await
+            .unwrap();
+        let run = insert_run(&pool, &new_run()).await.unwrap();
+        let (writer, stats, task) = Writer::spawn(pool.clone(), 4);
+        for chunk in 0..25u64 {
+            let samples = (chunk * 999..(chunk + 1) * 999).map(sample).collect();
+            writer
+                .send(Write::Samples {
+                    run_id: run,
+                    step: Some(chunk as i64 % 3),
+                    samples,
+                })
+                .await
+                .unwrap();
+        }
+        writer.flush().await.unwrap();
+        assert_eq!(sample_count(&pool, run).await.unwrap(), 25 * 999);
+        let rows: Vec<SampleRow> = samples(&pool, run)
+            .map(|r| r.unwrap())
+            .collect::<Vec<_>>()
+            .await;
+        assert_eq!(rows.len(), 25 * 999);
+        assert!(
+            rows.windows(2).all(|w| w[1].idx == w[0].idx + 1),
+            "arrival order"
+        );
+        assert_eq!(rows[1000].step, Some(1));
+
+        // An event for a run that does not exist violates the foreign key: the batch
+        // fails, and the next flush says so instead of pretending.
+        writer
+            .send(Write::Event {
+                run_id: run + 100,
+                kind: "x".into(),
+                message: "y".into(),
+            })
+            .await
+            .unwrap();
+        assert!(writer.flush().await.is_err());
+        assert_eq!(stats.errors.load(std::sync::atomic::Ordering::Relaxed), 1);
+        writer.flush().await.unwrap();
+        drop(writer);
+        task.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn runs_left_active_are_marked_interrupted() {
+        let dir = tempfile::tempdir().unwrap();
+        let pool = open(&format!("sqlite://{}/t.db", dir.path().display()))
+            .await
+            .unwrap();
+        let id = insert_run(&pool, &new_run()).await.unwrap();
+        assert_eq!(mark_interrupted(&pool).await.unwrap(), vec![id]);
+        assert_eq!(run(&pool, id).await.unwrap().unwrap().state, "interrupted");
+        assert!(mark_interrupted(&pool).await.unwrap().is_empty());
+    }
 }
