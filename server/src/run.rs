@@ -661,7 +661,18 @@ impl Procedure {
         Self::controller_axis(self.geometry.outer.controller_axis)
     }
 
+    /// Clears a fault latched by an earlier run (an interlock still open fails the
+    /// next motion command again), enables the axes, stops the outer axis, puts every
+    /// axis in position mode and homes the table if the controller reports it unhomed.
     async fn prepare_table(&mut self) -> Result<(), Stop> {
+        let t = self.table.clone();
+        let st = self.table_op("STAT? 1", t.status(Axis::Outer)).await?;
+        if st.fault() {
+            let t = self.table.clone();
+            self.table_op("CLR", t.clear()).await?;
+            self.event("table", "cleared a latched fault (CLR)".to_string())
+                .await;
+        }
         let t = self.table.clone();
         self.table_op("enable all axes", t.enable(AxisSel::All))
             .await?;
@@ -674,6 +685,22 @@ impl Procedure {
                 t.set_mode(axis, Mode::Pos),
             )
             .await?;
+        }
+        let mut homed = true;
+        for axis in Axis::ALL {
+            let t = self.table.clone();
+            let st = self
+                .table_op(format!("STAT? {}", axis.number()), t.status(axis))
+                .await?;
+            homed &= st.homed();
+        }
+        if !homed {
+            self.event("table", "homing every axis (HOME ALL)".to_string())
+                .await;
+            let t = self.table.clone();
+            let timeout = self.motion_timeout(360.0);
+            self.table_op("HOME ALL", t.home(AxisSel::All, timeout))
+                .await?;
         }
         Ok(())
     }

@@ -490,6 +490,17 @@ async fn table_fault_mid_run_fails_the_run_naming_the_fault() {
         err.contains("FOLLOWING ERROR"),
         "error names the fault: {err}"
     );
+    // The next run clears the latched fault (CLR) and completes.
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    let cleared = log
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|e| e["message"].as_str().unwrap().contains("CLR"));
+    assert!(cleared, "{log}");
     st.shutdown().await;
 }
 
