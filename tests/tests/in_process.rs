@@ -505,15 +505,39 @@ async fn table_fault_mid_run_fails_the_run_naming_the_fault() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn vnimu_stream_short_plan_completes() {
+async fn vnimu_stream_short_plan_with_warm_up_completes() {
     let st = InProcess::start(&["--imu-format", "vnimu"]).await.unwrap();
     let api = st.api();
     let (_, station) = api.get("/api/station").await.unwrap();
     assert_eq!(station["imu"]["format"], "vnimu");
-    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let id = api
+        .start_run(&json!({"plan": short_plan(), "warmup_s": 2}))
+        .await
+        .unwrap();
     let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
     assert_eq!(run["state"], "completed", "{run}");
+    assert_eq!(run["warmup_s"], 2.0);
     let (_, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
     assert_within_k_uncertainty(&result, &st.truth.rho0_mm(), 2.0);
+    // Warm-up (and table preparation) samples are logged outside any step: an empty
+    // step column, at least the 2 s of warm-up.
+    let (_, csv) = api
+        .get_text(&format!("/api/runs/{id}/samples.csv"))
+        .await
+        .unwrap();
+    let warm = csv
+        .lines()
+        .skip(1)
+        .filter(|l| l.split(',').nth(1) == Some(""))
+        .count();
+    assert!(warm >= 2000, "warm-up samples: {warm}");
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    assert!(
+        log.as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e["kind"] == "warm-up"),
+        "{log}"
+    );
     st.shutdown().await;
 }
