@@ -279,7 +279,8 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
 }
 
 /// `POST /api/runs/{id}/resume`: continues an interrupted (or failed) run from its
-/// first incomplete step, reusing the completed ones.
+/// first incomplete step, reusing the completed positions (a partly measured position is
+/// measured again whole).
 pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
     let mut slot = state.runs.inner.lock().await;
     if let Some(a) = slot.as_ref()
@@ -312,7 +313,39 @@ pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
             state.config.imu_rate
         )));
     }
-    let steps = storage::steps(&state.pool, id).await?;
+    let mut steps = storage::steps(&state.pool, id).await?;
+    // Â − Â0 of a position needs its static and rotation windows in one bias epoch and
+    // on one sample clock; a restarted station (or IMU) starts both anew. So a resume
+    // reuses only whole positions and measures a partly done one again from its first
+    // azimuth (the earlier samples stay logged).
+    let partial: std::collections::BTreeSet<i64> = steps
+        .iter()
+        .filter(|s| s.state != "done")
+        .map(|s| s.position)
+        .collect();
+    for &position in &partial {
+        let reopened = storage::reopen_position(&state.pool, id, position).await?;
+        if reopened > 0 {
+            for s in steps.iter_mut().filter(|s| s.position == position) {
+                s.state = "pending".into();
+                s.first_index = None;
+                s.last_index = None;
+                s.samples = 0;
+                s.lost = 0;
+                s.stats_json = None;
+            }
+            storage::insert_event(
+                &state.pool,
+                id,
+                "resume",
+                &format!(
+                    "position {position}: {reopened} completed step(s) measured again, so that \
+                     its static and rotation windows share one bias epoch"
+                ),
+            )
+            .await?;
+        }
+    }
     let spec = RunSpec {
         id,
         plan,

@@ -251,6 +251,33 @@ pub async fn result_json(pool: &SqlitePool, run_id: i64) -> Result<Option<String
     Ok(row.map(|r| r.0))
 }
 
+/// Sets every step of `position` back to `pending` (window and statistics cleared) so a
+/// resumed run measures the whole position again; its logged samples stay. Returns the
+/// number of steps that had been done.
+pub async fn reopen_position(pool: &SqlitePool, run_id: i64, position: i64) -> Result<u64> {
+    let r = sqlx::query(
+        "UPDATE steps SET state = 'pending', first_index = NULL, last_index = NULL, \
+         samples = 0, lost = 0, stats_json = NULL, finished_at = NULL \
+         WHERE run_id = ? AND position = ? AND state = 'done'",
+    )
+    .bind(run_id)
+    .bind(position)
+    .execute(pool)
+    .await?;
+    Ok(r.rows_affected())
+}
+
+/// Records an event outside a run task (e.g. when a run is resumed).
+pub async fn insert_event(pool: &SqlitePool, run_id: i64, kind: &str, message: &str) -> Result<()> {
+    sqlx::query("INSERT INTO events (run_id, kind, message) VALUES (?, ?, ?)")
+        .bind(run_id)
+        .bind(kind)
+        .bind(message)
+        .execute(pool)
+        .await?;
+    Ok(())
+}
+
 pub async fn sample_count(pool: &SqlitePool, run_id: i64) -> Result<i64> {
     let row: (i64,) = sqlx::query_as("SELECT COUNT(*) FROM samples WHERE run_id = ?")
         .bind(run_id)

@@ -117,12 +117,39 @@ async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion(
     let (_, steps2) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
     let steps2 = steps2.as_array().unwrap();
     assert!(steps2.iter().all(|s| s["state"] == "done"));
-    // The steps completed before the kill were reused, not measured again.
-    for (a, b) in steps.as_array().unwrap().iter().zip(steps2) {
-        if a["state"] == "done" {
-            assert_eq!(a, b, "step reused unchanged");
+    // The positions completed before the kill were reused, not measured again; a partly
+    // measured position was measured again whole (one bias epoch and sample clock for its
+    // static and rotation windows).
+    let steps = steps.as_array().unwrap();
+    let complete = |p: &serde_json::Value| {
+        steps
+            .iter()
+            .filter(|s| s["position"] == *p)
+            .all(|s| s["state"] == "done")
+    };
+    let mut reused = 0;
+    let mut remeasured = 0;
+    for (a, b) in steps.iter().zip(steps2) {
+        if complete(&a["position"]) {
+            assert_eq!(a, b, "step of a completed position reused unchanged");
+            reused += 1;
+        } else if a["state"] == "done" {
+            assert_ne!(
+                a["first_index"], b["first_index"],
+                "partial position re-measured"
+            );
+            remeasured += 1;
         }
     }
+    assert!(reused >= 9, "a whole position was reused ({reused} steps)");
+    // (How far the killed station got into the next position depends on timing.)
+    eprintln!("resume: {reused} steps reused, {remeasured} measured again");
+    let (_, events) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    assert_eq!(
+        events.to_string().contains("measured again"),
+        remeasured > 0,
+        "a re-measurement is logged exactly when one happened: {events}"
+    );
     assert!(run["samples_logged"].as_i64().unwrap() > logged_before);
     let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
     assert_eq!(status, 200, "{result}");
