@@ -34,6 +34,9 @@ pub struct CreateRun {
     /// IMU warm-up before the first position, s of the sample clock (default: the
     /// station's `--warmup-s`).
     pub warmup_s: Option<f64>,
+    /// The operator accepts a rank-deficient plan (default false: refused with 422);
+    /// the result then reports the blind components `observable: false`.
+    pub allow_unobservable: Option<bool>,
 }
 
 /// `POST /api/plan/predict` body.
@@ -44,6 +47,9 @@ pub struct PredictRequest {
     pub plan: Option<Plan>,
     #[schema(value_type = Option<Object>)]
     pub imu: Option<ImuLayout>,
+    /// Predict a rank-deficient plan too (default false: 422); the body then has
+    /// `observable: false`, null figures for blind components and a `blind` list.
+    pub allow_unobservable: Option<bool>,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -74,6 +80,8 @@ pub struct RunView {
     #[schema(value_type = Object)]
     pub imu: serde_json::Value,
     pub warmup_s: f64,
+    /// The run was started with the operator's opt-in to a rank-deficient plan.
+    pub allow_unobservable: bool,
     /// Samples logged to the database for this run (every attempt); null while the
     /// run is active (see `progress.samples`).
     pub samples_logged: Option<i64>,
@@ -127,13 +135,16 @@ impl From<storage::StepRow> for StepView {
 // ---------------------------------------------------------------------------------
 // Auth
 
-/// Mutating requests need `Authorization: Bearer <token>` when `--api-token` is set.
+/// Mutating requests need `Authorization: Bearer <token>` when `--api-token` is set
+/// (`POST /api/plan/predict` computes and changes nothing, so it is open like a GET).
 pub async fn require_token(
     State(state): State<AppState>,
     req: Request,
     next: Next,
 ) -> Result<Response, ApiError> {
-    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS);
+    // A plan prediction is a POST (it carries a body) but changes nothing.
+    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS)
+        && req.uri().path() != "/api/plan/predict";
     if let (true, Some(token)) = (mutating, state.config.api_token.as_deref()) {
         let given = req
             .headers()
@@ -274,6 +285,10 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         plan: serde_json::from_str(&row.plan_json).unwrap_or(serde_json::Value::Null),
         imu: serde_json::from_str(&row.imu_json).unwrap_or(serde_json::Value::Null),
         warmup_s: row.warmup_s,
+        allow_unobservable: serde_json::from_str::<serde_json::Value>(&row.station_json)
+            .ok()
+            .and_then(|v| v["allow_unobservable"].as_bool())
+            .unwrap_or(false),
         samples_logged,
     })
 }
@@ -428,7 +443,8 @@ pub async fn predict(
 ) -> Result<Json<serde_json::Value>, ApiError> {
     let plan = req.plan.unwrap_or_default();
     let imu = req.imu.unwrap_or_default();
-    Ok(Json(crate::run::predict(&state, &plan, &imu)?))
+    let allow = req.allow_unobservable.unwrap_or(false);
+    Ok(Json(crate::run::predict(&state, &plan, &imu, allow)?))
 }
 
 // ---------------------------------------------------------------------------------

@@ -5,8 +5,8 @@
 //!   preset and an out-of-range rate refused next to the field, progress seen advancing
 //!   live, the result table's nine values ± U equal to the API's, plots and downloads,
 //!   the history, and the banner when the table's link drops.
-//! - With `--api-token`: the page asks for the token once; a second run is refused in
-//!   words (409); Abort asks for confirmation, and "Keep running" keeps it running.
+//! - With `--api-token`: the page asks for the token once, when a run is started; a
+//!   second run is refused in words (409); Abort asks for confirmation, and "Keep running" keeps it running.
 //! - A run interrupted by SIGKILL of the station is resumed from the page to its result.
 //!
 //! Screenshots go to `tests/artifacts/` (`browser-result.png` among them). Any JavaScript
@@ -415,15 +415,7 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         "document.body && document.body.dataset.ready === 'true'",
         Duration::from_secs(20),
     )?;
-    // The station wants a bearer token for every POST (the prediction's too): the page
-    // asks for it once, keeps it for the tab and retries.
-    b.wait_for(
-        "the token dialog",
-        "document.querySelector('#token-dialog').open",
-        Duration::from_secs(10),
-    )?;
-    b.type_into("#token-input", "lab-secret")?;
-    b.press_key("#token-input", "Enter")?;
+    // A prediction changes nothing and needs no token.
     b.wait_for(
         "the default plan's prediction",
         "document.querySelectorAll('#prediction-values td[data-expanded]').length === 9",
@@ -431,6 +423,15 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
     )?;
     b.type_into("#run-label", "to be aborted")?;
     b.press_key("#start-run", "Enter")?;
+    // Starting a run needs the bearer token: the page asks for it once, keeps it for the
+    // tab and retries.
+    b.wait_for(
+        "the token dialog",
+        "document.querySelector('#token-dialog').open",
+        Duration::from_secs(10),
+    )?;
+    b.type_into("#token-input", "lab-secret")?;
+    b.press_key("#token-input", "Enter")?;
     let hash = b.wait_for(
         "the page to open the new run",
         "location.hash.startsWith('#/runs/') ? location.hash : ''",
@@ -478,12 +479,12 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         "the banner points at the active run: {banner}"
     );
     b.pump(Duration::from_millis(200))?;
-    // Chromium logs the refused requests itself: the prediction's 401 before the
+    // Chromium logs the refused requests itself: the first start's 401 before the
     // token was given, and the second run's 409.
     b.forget_errors(|e| {
         e.kind == "browser log error"
-            && ((e.text.contains("409") && e.text.contains("/api/runs"))
-                || (e.text.contains("401") && e.text.contains("/api/plan/predict")))
+            && e.text.contains("/api/runs")
+            && (e.text.contains("409") || e.text.contains("401"))
     });
 
     // Back to the run: Abort asks first; "Keep running" keeps it running.

@@ -410,13 +410,16 @@ async fn api_token_is_required_on_mutating_requests() {
     assert_eq!(status, 401, "{v}");
     let mut wrong = st.api();
     wrong.token = Some("guess".into());
-    let (status, _) = wrong
-        .post("/api/plan/predict", Some(&json!({})))
-        .await
-        .unwrap();
+    let (status, _) = wrong.post("/api/runs", Some(&json!({}))).await.unwrap();
     assert_eq!(status, 401);
     let (status, _) = anon.get("/api/runs").await.unwrap();
     assert_eq!(status, 200, "reads need no token");
+    // A prediction changes nothing: the page may show it before the token is given.
+    let (status, v) = anon
+        .post("/api/plan/predict", Some(&json!({})))
+        .await
+        .unwrap();
+    assert_eq!(status, 200, "{v}");
     let mut ok = st.api();
     ok.token = Some("s3cret".into());
     let id = ok.start_run(&json!({"plan": short_plan()})).await.unwrap();
