@@ -178,7 +178,7 @@ pub async fn healthz() -> Json<serde_json::Value> {
     responses((status = 200, description = "devices, connection, counters", body = Object)))]
 pub async fn station(State(state): State<AppState>) -> Json<serde_json::Value> {
     let active = state.runs.active_id().await;
-    let mut v = state.devices.view(active.is_none()).await;
+    let mut v = state.devices.view().await;
     v["active_run"] = active.map_or(serde_json::Value::Null, |id| id.to_string().into());
     Json(v)
 }

@@ -53,7 +53,13 @@ pub struct Devices {
     last_decoded: watch::Receiver<Option<LastSample>>,
     live: Arc<Mutex<Option<LiveView>>>,
     sink: Arc<watch::Sender<Sink>>,
+    /// When the station view last queried the table (it queries at most every
+    /// [`VIEW_REFRESH`], however many pages poll).
+    last_refresh: Arc<Mutex<Option<std::time::Instant>>>,
 }
+
+/// The station view's table refresh period.
+const VIEW_REFRESH: Duration = Duration::from_millis(250);
 
 impl Devices {
     /// Opens both devices (or the built-in simulator), identifies the table and starts
@@ -133,6 +139,7 @@ impl Devices {
                 last_decoded: last_sample,
                 live,
                 sink: Arc::new(sink_tx),
+                last_refresh: Arc::new(Mutex::new(None)),
             },
             sim_side,
             background,
@@ -179,10 +186,20 @@ impl Devices {
         }
     }
 
-    /// `GET /api/station` body (without `active_run`). When `refresh` is set the table
-    /// is queried first (briefly); otherwise its last known state is shown.
-    pub async fn view(&self, refresh: bool) -> serde_json::Value {
-        if refresh && self.table.is_connected() {
+    /// `GET /api/station` body (without `active_run`). The table's axes are queried
+    /// first (briefly, at most every [`VIEW_REFRESH`]; during a run too, so a spinning
+    /// axis shows its angle — the client task serialises these with the procedure's
+    /// commands); otherwise, or when the table does not answer, its last known state.
+    pub async fn view(&self) -> serde_json::Value {
+        let due = {
+            let mut last = self.last_refresh.lock().unwrap_or_else(|e| e.into_inner());
+            let due = last.is_none_or(|t| t.elapsed() >= VIEW_REFRESH);
+            if due {
+                *last = Some(std::time::Instant::now());
+            }
+            due
+        };
+        if due && self.table.is_connected() {
             let _ = tokio::time::timeout(Duration::from_millis(500), self.table.refresh()).await;
         }
         let snap = self.table.snapshot();

@@ -649,6 +649,16 @@ async fn apply(conn: &mut sqlx::SqliteConnection, op: &Write) -> Result<()> {
             .bind(run_id)
             .execute(&mut *conn)
             .await?;
+            if *finished || state == "interrupted" {
+                // The step being worked on when the run ended was not completed: it is
+                // pending again (its samples stay logged).
+                sqlx::query(
+                    "UPDATE steps SET state = 'pending' WHERE run_id = ? AND state = 'running'",
+                )
+                .bind(run_id)
+                .execute(&mut *conn)
+                .await?;
+            }
         }
         Write::Result {
             run_id,

@@ -177,6 +177,13 @@ async fn abort_mid_rotation_stops_the_table_and_keeps_samples() {
         .await
         .unwrap();
     assert_eq!(csv_rows(&csv) as i64, logged);
+    let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+    let steps = steps.as_array().unwrap();
+    assert!(
+        steps.iter().all(|s| s["state"] != "running"),
+        "the step cut short is pending again, not left running: {steps:?}"
+    );
+    assert!(steps.iter().any(|s| s["state"] == "done"));
     let (status, _) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
     assert_eq!(status, 409, "no result for an aborted run");
     let (status, _) = api

@@ -102,6 +102,8 @@ function renderSteps() {
     return;
   }
   let currentLi = null;
+  // An ended run that did not complete stopped at its first step not done.
+  const stopAt = !active && c.run && c.run.state !== "completed" ? c.steps.find((s) => s.state !== "done")?.index : undefined;
   fill(
     list,
     c.steps.map((s) => {
@@ -121,7 +123,7 @@ function renderSteps() {
         el(
           "span",
           { class: "step-meta muted" },
-          state === "running" ? (active ? "in progress" : `stopped here (run ${c.run?.state || "ended"})`) : state,
+          state === "running" && active ? "in progress" : s.index === stopAt ? `stopped here (run ${c.run?.state || "ended"})` : state,
           s.samples ? ` · ${s.samples.toLocaleString("en-US")} samples` : "",
           s.lost ? el("span", { class: "warn" }, ` · ${s.lost} lost`) : "",
         ),
