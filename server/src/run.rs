@@ -439,6 +439,8 @@ struct MotionDetector {
     n: u64,
     sum: [f64; 3],
     last_mean_radps: f64,
+    /// Whether any gyro word of the current block was non-zero.
+    any_gyro: bool,
 }
 
 impl MotionDetector {
@@ -452,6 +454,7 @@ impl MotionDetector {
             n: 0,
             sum: [0.0; 3],
             last_mean_radps: 0.0,
+            any_gyro: false,
         }
     }
 
@@ -460,6 +463,7 @@ impl MotionDetector {
     fn push(&mut self, s: &Sample) -> Option<u64> {
         for c in 0..3 {
             self.sum[c] += s.gyro_radps[c];
+            self.any_gyro |= s.gyro_radps[c] != 0.0;
         }
         self.n += 1;
         if self.n < self.block {
@@ -470,7 +474,10 @@ impl MotionDetector {
         self.n = 0;
         self.sum = [0.0; 3];
         self.last_mean_radps = mean.iter().map(|v| v * v).sum::<f64>().sqrt();
-        ((self.last_mean_radps - self.expected_radps).abs() > self.tolerance_radps)
+        // A unit whose gyro words are all exactly zero has no gyro output (a real gyro
+        // is never exactly 0 on three axes): then the settle time alone applies.
+        let blind = !std::mem::take(&mut self.any_gyro);
+        (!blind && (self.last_mean_radps - self.expected_radps).abs() > self.tolerance_radps)
             .then_some(s.index)
     }
 }
@@ -1174,4 +1181,41 @@ pub fn predict(
 ) -> Result<serde_json::Value, ApiError> {
     validate(state, plan, imu)?;
     crate::solve::predict(state, plan, imu, &geometry()).map_err(|e| ApiError::invalid("plan", e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(index: u64, gyro_radps: [f64; 3]) -> Sample {
+        Sample {
+            index,
+            accel_mps2: [0.0, 9.8, 0.0],
+            gyro_radps,
+            temperature_c: 25.0,
+        }
+    }
+
+    fn blocks(det: &mut MotionDetector, gyro: [f64; 3], n: u64) -> Vec<u64> {
+        (0..n).filter_map(|i| det.push(&sample(i, gyro))).collect()
+    }
+
+    #[test]
+    fn motion_detector_sees_unexpected_motion_only() {
+        // At rest: Earth rate and bias are not motion; a move at 5 °/s is.
+        let mut det = MotionDetector::new(0.0, 1000.0);
+        assert!(blocks(&mut det, [7e-5, 2e-5, -1e-5], 100).is_empty());
+        assert_eq!(blocks(&mut det, [0.0, 0.09, 0.0], 20), vec![9, 19]);
+        // Spinning at 90 °/s: the rate itself is expected; a rate still ramping is not.
+        let w = 90f64.to_radians();
+        let mut det = MotionDetector::new(w, 1000.0);
+        assert!(blocks(&mut det, [0.0, w * (1.0 + 5e-4), 0.0], 100).is_empty());
+        assert_eq!(blocks(&mut det, [0.0, 0.8 * w, 0.0], 10), vec![9]);
+    }
+
+    #[test]
+    fn motion_detector_ignores_a_unit_without_gyro_output() {
+        let mut det = MotionDetector::new(90f64.to_radians(), 1000.0);
+        assert!(blocks(&mut det, [0.0; 3], 100).is_empty());
+    }
 }
