@@ -9,7 +9,7 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::{G, TableGeometry, spin_axis_p, w_vector};
-use crate::observability::{Unobservable, check};
+use crate::observability::{BlindSpot, Unobservable, analyse, check};
 use crate::plan::{ImuLayout, Plan, PlanError};
 use crate::stats::{coverage_factor, welch_satterthwaite};
 use crate::uncertainty::{Design, TypeBContext, TypeBInputs, random_walk_functional, type_b_terms};
@@ -178,11 +178,17 @@ pub struct PredictedAccelerometer {
     /// Noise and bias drift only (what repeated runs scatter by).
     pub random_std_mm: [f64; 3],
     pub condition: f64,
+    /// Per component: false when the plan cannot see it (its figures are then not
+    /// an uncertainty).
+    pub observable: [bool; 3],
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Prediction {
     pub observable: bool,
+    /// Every direction of ρ0 the plan cannot see, per accelerometer (empty when
+    /// observable); a component with a part along one has no meaningful uncertainty.
+    pub blind: Vec<BlindSpot>,
     pub duration_s: f64,
     pub accelerometers: Vec<PredictedAccelerometer>,
 }
@@ -206,10 +212,26 @@ pub fn predict(
     type_b: &TypeBInputs,
 ) -> Result<Prediction, PredictError> {
     plan.validate()?;
+    check(plan, imu, geometry)?;
+    Ok(predict_allowing_unobservable(
+        plan, imu, geometry, noise, type_b,
+    )?)
+}
+
+/// As [`predict`], but a rank-deficient plan is predicted too (`observable: false`):
+/// the numbers of a blind component are meaningless — [`Prediction::blind`] names them.
+pub fn predict_allowing_unobservable(
+    plan: &Plan,
+    imu: &ImuLayout,
+    geometry: &TableGeometry,
+    noise: &NoiseModel,
+    type_b: &TypeBInputs,
+) -> Result<Prediction, PlanError> {
+    plan.validate()?;
     imu.validate()?;
     noise.validate()?;
     type_b.validate()?;
-    let obs = check(plan, imu, geometry)?;
+    let obs = analyse(plan, imu, geometry);
     let motion = TableMotion::default();
     let sigma = noise.sample_std_mps2();
     let q2 = noise.q_mps2_rts().powi(2);
@@ -293,10 +315,23 @@ pub fn predict(
             coverage_factor: k_max,
             random_std_mm,
             condition: obs.accelerometers[i].condition,
+            observable: design.observable(),
         });
     }
+    let blind: Vec<BlindSpot> = obs
+        .accelerometers
+        .iter()
+        .flat_map(|a| {
+            a.blind_directions.iter().map(|d| BlindSpot {
+                accelerometer: a.index,
+                direction: *d,
+                rank: a.rank,
+            })
+        })
+        .collect();
     Ok(Prediction {
-        observable: true,
+        observable: blind.is_empty(),
+        blind,
         duration_s: plan_duration_s(plan, &motion),
         accelerometers,
     })

@@ -52,8 +52,6 @@ pub enum SolveError {
         expected: String,
         got: String,
     },
-    #[error("accelerometer {0} observes no direction of its lever arm")]
-    Blind(usize),
 }
 
 fn mismatch(what: impl Into<String>, expected: impl ToString, got: impl ToString) -> SolveError {
@@ -458,9 +456,6 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
             .map(|v| if *v > 0.0 { *v } else { 1.0 })
             .collect();
         let design = Design::new(ws, vs);
-        if design.rank == 0 {
-            return Err(SolveError::Blind(i + 1));
-        }
         let rho0 = design.solve(&d);
         let observable = design.observable();
         let residuals: Vec<f64> = (0..k_n).map(|k| d[k] - design.ws[k].dot(&rho0)).collect();

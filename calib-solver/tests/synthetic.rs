@@ -256,6 +256,77 @@ fn source_single_axis_experiment() {
     }
 }
 
+/// The single-axis plan with the default X/Y/Z layout: the Y accelerometer (rank 0)
+/// sees nothing yet the run solves — ρ11 and ρ33 recovered, every blind component
+/// reported unobservable with no uncertainty — and the prediction names the blind
+/// directions instead of failing.
+#[test]
+fn single_axis_plan_with_a_blind_accelerometer_solves_and_predicts() {
+    let plan = Plan {
+        revolutions: 2,
+        static_dwell_s: 1.0,
+        settle_s: 0.5,
+        ..Plan::source_single_axis()
+    };
+    let imu = ImuLayout::default();
+    let rho0 = [[28.0, 3.0, -2.0], [-5.0, 40.0, 7.0], [1.0, -4.0, 55.0]];
+    let truth = Truth::nominal(&rho0, noiseless(100.0));
+    let cal = solve(&run(&plan, &imu, &truth, TypeBInputs::default(), 3)).unwrap();
+    let expect = [[true, false, false], [false; 3], [false, false, true]];
+    for (i, a) in cal.accelerometers.iter().enumerate() {
+        assert_eq!(a.observable, expect[i], "acc {}", i + 1);
+        for j in 0..3 {
+            assert_eq!(
+                a.std_mm[j].is_some(),
+                expect[i][j],
+                "acc {} comp {j}",
+                i + 1
+            );
+            if expect[i][j] {
+                assert!((a.rho0_mm[j] - rho0[i][j]).abs() < 1e-6, "acc {}", i + 1);
+            }
+        }
+    }
+    let noise = NoiseModel {
+        rate_hz: 100.0,
+        noise_density_ug_rthz: 60.0,
+        bias_random_walk_ug_rts: 0.0,
+    };
+    let geometry = Default::default();
+    assert!(matches!(
+        calib_solver::predict(&plan, &imu, &geometry, &noise, &TypeBInputs::default()),
+        Err(calib_solver::predict::PredictError::Unobservable(_))
+    ));
+    let p = calib_solver::predict::predict_allowing_unobservable(
+        &plan,
+        &imu,
+        &geometry,
+        &noise,
+        &TypeBInputs::default(),
+    )
+    .unwrap();
+    assert!(!p.observable);
+    for (i, a) in p.accelerometers.iter().enumerate() {
+        assert_eq!(a.observable, expect[i], "acc {}", i + 1);
+    }
+    let blind: Vec<(usize, [f64; 3])> = p
+        .blind
+        .iter()
+        .map(|b| (b.accelerometer, b.direction))
+        .collect();
+    assert_eq!(blind.iter().filter(|b| b.0 == 1).count(), 2);
+    assert_eq!(blind.iter().filter(|b| b.0 == 2).count(), 3);
+    assert_eq!(blind.iter().filter(|b| b.0 == 3).count(), 2);
+    // Accelerometer 1's blind directions span y and z: none has an x part.
+    assert!(
+        blind
+            .iter()
+            .filter(|b| b.0 == 1)
+            .all(|b| b.1[0].abs() < 1e-9)
+    );
+    assert!(p.accelerometers[0].std_mm[0].is_finite() && p.accelerometers[0].std_mm[0] > 0.0);
+}
+
 /// Lost samples (a gap every 997 samples) neither shift the revolution windows nor bias
 /// the answer; they are counted.
 #[test]
