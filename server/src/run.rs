@@ -17,6 +17,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use calib_solver::geometry::TableGeometry;
+use calib_solver::observability::BlindSpot;
 use calib_solver::{ImuLayout, Plan, RotationGate, RotationStats, StaticAccumulator, StaticStats};
 use serde::{Deserialize, Serialize};
 use table_driver::imu::Sample;
@@ -164,8 +165,15 @@ fn geometry() -> TableGeometry {
 }
 
 /// Checks a plan and layout as `POST /api/runs` does: ranges (naming the field), the
-/// sample clock, and observability (naming the accelerometer and direction).
-pub fn validate(state: &AppState, plan: &Plan, imu: &ImuLayout) -> Result<(), ApiError> {
+/// sample clock, and observability (naming the accelerometer and direction). With
+/// `allow_unobservable` (the operator's opt-in) a rank-deficient plan passes; the blind
+/// spots are returned (empty when the plan sees everything).
+pub fn validate(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+    allow_unobservable: bool,
+) -> Result<Vec<BlindSpot>, ApiError> {
     plan.validate()
         .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
     imu.validate()
@@ -183,11 +191,30 @@ pub fn validate(state: &AppState, plan: &Plan, imu: &ImuLayout) -> Result<(), Ap
             format!("plan.rate_dps gives fewer than 4 samples per revolution at {rate_hz} Hz"),
         ));
     }
-    calib_solver::observability::check(plan, imu, &geometry()).map_err(|e| ApiError::Invalid {
-        field: Some("plan.positions".into()),
-        message: format!("the plan is rank-deficient: {e}"),
-    })?;
-    Ok(())
+    match calib_solver::observability::check(plan, imu, &geometry()) {
+        Ok(_) => Ok(Vec::new()),
+        Err(e) if allow_unobservable => Ok(e.blind),
+        Err(e) => Err(ApiError::Invalid {
+            field: Some("plan.positions".into()),
+            message: format!(
+                "the plan is rank-deficient: {e} (set allow_unobservable to run it anyway)"
+            ),
+        }),
+    }
+}
+
+/// One line naming every blind accelerometer and direction.
+fn describe_blind(blind: &[BlindSpot]) -> String {
+    blind
+        .iter()
+        .map(|b| {
+            format!(
+                "accelerometer {} along ({:.3}, {:.3}, {:.3}) (rank {})",
+                b.accelerometer, b.direction[0], b.direction[1], b.direction[2], b.rank
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
 }
 
 fn plan_steps(plan: &Plan) -> Vec<StepRow> {
@@ -236,7 +263,8 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
             "label must be at most 200 characters",
         ));
     }
-    validate(state, &plan, &imu)?;
+    let allow_unobservable = req.allow_unobservable.unwrap_or(false);
+    let blind = validate(state, &plan, &imu, allow_unobservable)?;
     let mut slot = state.runs.inner.lock().await;
     if let Some(a) = slot.as_ref()
         && !a.task.is_finished()
@@ -253,6 +281,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         "imu_rate_hz": state.config.imu_rate,
         "imu_gyro": state.config.imu_gyro,
         "geometry": geometry(),
+        "allow_unobservable": allow_unobservable,
     });
     let steps = plan_steps(&plan);
     let id = storage::insert_run(
@@ -267,6 +296,22 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         },
     )
     .await?;
+    if !blind.is_empty() {
+        // Accepted by the operator's opt-in: the result reports these unobservable.
+        let message = format!(
+            "allow_unobservable: the plan cannot observe {}",
+            describe_blind(&blind)
+        );
+        tracing::warn!(run = id, "{message}");
+        state
+            .writer
+            .send(Write::Event {
+                run_id: id,
+                kind: "unobservable".into(),
+                message,
+            })
+            .await?;
+    }
     let spec = RunSpec {
         id,
         plan,
@@ -1178,8 +1223,9 @@ pub fn predict(
     state: &AppState,
     plan: &Plan,
     imu: &ImuLayout,
+    allow_unobservable: bool,
 ) -> Result<serde_json::Value, ApiError> {
-    validate(state, plan, imu)?;
+    validate(state, plan, imu, allow_unobservable)?;
     crate::solve::predict(state, plan, imu, &geometry()).map_err(|e| ApiError::invalid("plan", e))
 }
 

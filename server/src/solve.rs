@@ -45,14 +45,15 @@ pub fn solve(
     serde_json::to_value(cal).map_err(|e| e.to_string())
 }
 
-/// `POST /api/plan/predict` body for a valid, observable plan.
+/// `POST /api/plan/predict` body for a valid plan (observability already checked by
+/// the caller): a blind component's `std_mm`, `expanded_mm` and `random_std_mm` are null.
 pub fn predict(
     state: &AppState,
     plan: &Plan,
     imu: &ImuLayout,
     geometry: &TableGeometry,
 ) -> Result<serde_json::Value, String> {
-    let p = calib_solver::predict::predict(
+    let p = calib_solver::predict::predict_allowing_unobservable(
         plan,
         imu,
         geometry,
@@ -60,5 +61,18 @@ pub fn predict(
         &state.config.type_b(),
     )
     .map_err(|e| e.to_string())?;
-    serde_json::to_value(p).map_err(|e| e.to_string())
+    let observable: Vec<[bool; 3]> = p.accelerometers.iter().map(|a| a.observable).collect();
+    let mut v = serde_json::to_value(p).map_err(|e| e.to_string())?;
+    if let Some(accs) = v["accelerometers"].as_array_mut() {
+        for (a, obs) in accs.iter_mut().zip(&observable) {
+            for key in ["std_mm", "expanded_mm", "random_std_mm"] {
+                for (j, seen) in obs.iter().enumerate() {
+                    if !seen {
+                        a[key][j] = serde_json::Value::Null;
+                    }
+                }
+            }
+        }
+    }
+    Ok(v)
 }

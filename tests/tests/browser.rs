@@ -1,8 +1,10 @@
 //! The technician's page in a real browser: headless Chromium (the system's, driven over
 //! the DevTools protocol by `browser_cdp`) against stations on the built-in simulator.
 //!
-//! - A short run started from the form: prediction and duration before starting, a blind
-//!   preset and an out-of-range rate refused next to the field, progress seen advancing
+//! - A short run started from the form: prediction and duration before starting, the
+//!   single-axis preset accepted with a note of what it observes, a custom blind plan
+//!   refused next to the positions unless "accept unobservable directions" is ticked,
+//!   an out-of-range rate refused next to the field, progress seen advancing
 //!   live, the result table's nine values ± U equal to the API's, plots and downloads,
 //!   the history, and the banner when the table's link drops.
 //! - With `--api-token`: the page asks for the token once, when a run is started; a
@@ -125,16 +127,57 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         )?
         .to_string();
 
-    // The source's single-axis experiment cannot see every lever-arm direction: the
-    // station refuses it and the page says why, next to the positions.
+    // The source's single-axis experiment sees only some lever-arm components: the
+    // preset opts in to that, the prediction is accepted and a note next to the
+    // positions lists what the plan observes (not an error).
     b.press_key("#plan-preset", "ArrowDown")?;
     ensure!(
         b.eval("document.querySelector('#plan-preset').value")? == "source",
         "ArrowDown selects the source preset"
     );
+    let note = b.wait_for(
+        "the single-axis plan's note next to the positions",
+        "(() => { const n = document.querySelector('#positions-note'); return !n.hidden && document.querySelectorAll('#prediction-values td[data-expanded]').length === 9 && n.textContent; })()",
+        Duration::from_secs(20),
+    )?;
+    ensure!(
+        note.as_str().is_some_and(|t| t.contains("observes only")
+            && t.contains("accelerometer 1 ρx")
+            && t.contains("accelerometer 3 ρz")
+            && t.contains("accelerometer 2 along (")),
+        "the note lists the observed and blind components: {note}"
+    );
+    ensure!(
+        b.eval("document.querySelector('#positions-error').hidden")? == true,
+        "the accepted single-axis plan shows no refusal"
+    );
+    ensure!(
+        b.eval("document.querySelectorAll('#prediction-values td[data-expanded=\"\"]').length")?
+            == 7,
+        "seven of nine components are predicted not observable"
+    );
+    ensure!(
+        b.eval("document.querySelectorAll('#positions-body tr').length")? == 1,
+        "one position in the source preset"
+    );
+
+    // A custom blind plan (the source's printed table) is refused, saying why, next to
+    // the positions — until the technician accepts unobservable directions.
+    let printed = [(0, 0), (45, 0), (45, 45), (-45, 0), (-45, -45)];
+    for _ in 1..printed.len() {
+        b.click("#add-position")?;
+    }
+    for (k, (g, be)) in printed.iter().enumerate() {
+        b.type_into(&format!("#pos-{}-gamma", k + 1), &g.to_string())?;
+        b.type_into(&format!("#pos-{}-beta", k + 1), &be.to_string())?;
+    }
+    ensure!(
+        b.eval("document.querySelector('#plan-preset').value")? == "custom",
+        "edited positions make the plan custom"
+    );
     let refusal = b.wait_for(
-        "the blind plan's refusal next to the positions",
-        "(() => { const e = document.querySelector('#positions-error'); return !e.hidden && e.textContent; })()",
+        "the blind custom plan's refusal next to the positions",
+        "(() => { const e = document.querySelector('#positions-error'); return document.querySelectorAll('#positions-body tr').length === 5 && !e.hidden && e.textContent; })()",
         Duration::from_secs(20),
     )?;
     ensure!(
@@ -144,9 +187,15 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         "the refusal names the blind accelerometer and direction: {refusal}"
     );
     ensure!(
-        b.eval("document.querySelectorAll('#positions-body tr').length")? == 1,
-        "one position in the source preset"
+        b.eval("document.querySelector('#positions-note').hidden")? == true,
+        "a refused plan shows no note"
     );
+    b.click("#allow-unobservable")?;
+    b.wait_for(
+        "the custom blind plan accepted with the checkbox",
+        "(() => { const n = document.querySelector('#positions-note'); return document.querySelector('#positions-error').hidden && !n.hidden && n.textContent.includes('accelerometer 1 along ('); })()",
+        Duration::from_secs(20),
+    )?;
     // Chromium logs the refused request (422) itself; that one was provoked on purpose.
     b.pump(Duration::from_millis(200))?;
     b.forget_errors(|e| {
@@ -154,10 +203,10 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
             && e.text.contains("422")
             && e.text.contains("/api/plan/predict")
     });
-    b.press_key("#plan-preset", "ArrowUp")?;
+    b.click("#reset-form")?;
     b.wait_for(
         "the default plan's prediction again",
-        "document.querySelector('#positions-error').hidden && document.querySelectorAll('#prediction-values td[data-expanded]').length === 9",
+        "document.querySelector('#plan-preset').value === 'default' && !document.querySelector('#allow-unobservable').checked && document.querySelector('#positions-error').hidden && document.querySelector('#positions-note').hidden && document.querySelectorAll('#prediction-values td[data-expanded]:not([data-expanded=\"\"])').length === 9",
         Duration::from_secs(20),
     )?;
     fail_on_page_errors(b, "while choosing presets")?;

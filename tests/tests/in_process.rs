@@ -551,3 +551,118 @@ async fn vnimu_stream_short_plan_with_warm_up_completes() {
     );
     st.shutdown().await;
 }
+
+/// The source's single-axis experiment (γ = β = 0) is blind for most of ρ: refused by
+/// default, run with the operator's `allow_unobservable` opt-in. Accelerometer 1's x and
+/// accelerometer 3's z come out within 2·U; the Y accelerometer sees nothing and says so.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn single_axis_plan_runs_only_with_allow_unobservable() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+    let plan = json!({
+        "positions": [{"gamma_deg": 0, "beta_deg": 0}],
+        "rate_dps": 180,
+        "revolutions": 4,
+        "static_dwell_s": 2,
+        "settle_s": 1
+    });
+    let (status, v) = api
+        .post("/api/runs", Some(&json!({"plan": plan})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "refused without the opt-in: {v}");
+    let msg = v["error"].as_str().unwrap();
+    assert!(
+        msg.contains("accelerometer 2") && msg.contains("along ("),
+        "{msg}"
+    );
+    let (status, v) = api
+        .post("/api/plan/predict", Some(&json!({"plan": plan})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+
+    // Predicted with the opt-in: null figures and a blind list.
+    let (status, p) = api
+        .post(
+            "/api/plan/predict",
+            Some(&json!({"plan": plan, "allow_unobservable": true})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(status, 200, "{p}");
+    assert_eq!(p["observable"], false);
+    assert!(
+        p["accelerometers"][0]["std_mm"][0].as_f64().unwrap() > 0.0,
+        "{p}"
+    );
+    assert!(p["accelerometers"][0]["std_mm"][1].is_null(), "{p}");
+    assert_eq!(
+        p["accelerometers"][1]["expanded_mm"],
+        json!([null, null, null])
+    );
+    let blind = p["blind"].as_array().unwrap();
+    assert!(
+        blind.iter().any(|b| b["accelerometer"] == 2),
+        "names accelerometer 2: {p}"
+    );
+    assert!(
+        blind
+            .iter()
+            .all(|b| b["direction"].as_array().unwrap().len() == 3)
+    );
+
+    let id = api
+        .start_run(&json!({"label": "single axis", "plan": plan, "allow_unobservable": true}))
+        .await
+        .unwrap();
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    assert_eq!(run["allow_unobservable"], true);
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    assert!(
+        log.as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e["kind"] == "unobservable"
+                && e["message"]
+                    .as_str()
+                    .unwrap()
+                    .contains("accelerometer 2 along (")),
+        "the opt-in is logged naming the blind directions: {log}"
+    );
+
+    let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+    assert_eq!(status, 200, "{result}");
+    let truth = st.truth.rho0_mm();
+    let accs = result["accelerometers"].as_array().unwrap();
+    assert_eq!(
+        accs[0]["observable"],
+        json!([true, false, false]),
+        "{result}"
+    );
+    assert_eq!(
+        accs[1]["observable"],
+        json!([false, false, false]),
+        "{result}"
+    );
+    assert_eq!(
+        accs[2]["observable"],
+        json!([false, false, true]),
+        "{result}"
+    );
+    assert_eq!(accs[1]["std_mm"], json!([null, null, null]));
+    assert_eq!(accs[1]["expanded_mm"], json!([null, null, null]));
+    for (i, c) in [(0, 0), (2, 2)] {
+        let got = accs[i]["rho0_mm"][c].as_f64().unwrap();
+        let u = accs[i]["expanded_mm"][c].as_f64().unwrap();
+        assert!(u > 0.0 && u < 2.0, "acc {} comp {c}: U = {u}", i + 1);
+        assert!(
+            (got - truth[i][c]).abs() <= 2.0 * u,
+            "acc {} comp {c}: ρ0 = {got:.4} mm, truth {:.4} mm, U = {u:.4} mm",
+            i + 1,
+            truth[i][c]
+        );
+    }
+    st.shutdown().await;
+}

@@ -214,7 +214,34 @@ function readRequest() {
     ...(label ? { label } : {}),
     plan: orderedPlan,
     imu: { accelerometers, reference_offset_mm: offset },
+    ...(allowUnobservable() ? { allow_unobservable: true } : {}),
   };
+}
+
+/** The single-axis preset is blind by design; any other plan only with the checkbox. */
+function allowUnobservable() {
+  return $("#plan-preset").value === "source" || $("#allow-unobservable").checked;
+}
+
+const vec = (d) => `(${d.map((v) => fmt(v, 3)).join(", ")})`;
+
+/** The note next to the positions: what an accepted blind plan does and does not see. */
+function showBlindNote(p) {
+  const note = $("#positions-note");
+  const blind = Array.isArray(p.blind) ? p.blind : [];
+  if (p.observable !== false || !blind.length) {
+    note.hidden = true;
+    note.textContent = "";
+    return;
+  }
+  const seen = (Array.isArray(p.accelerometers) ? p.accelerometers : []).flatMap((a) =>
+    CHANNELS.filter((_, j) => a.observable?.[j]).map((c) => `accelerometer ${a.index} ρ${c}`),
+  );
+  const unseen = blind.map((b) => `accelerometer ${b.accelerometer} along ${vec(b.direction)}`);
+  note.textContent =
+    `This plan observes only ${seen.length ? seen.join(", ") : "no component"}. ` +
+    `Not observable (reported as such in the result): ${unseen.join("; ")}.`;
+  note.hidden = false;
 }
 
 // ---------------------------------------------------------------------------------
@@ -282,18 +309,22 @@ async function predictNow() {
   }
   predictAbort?.abort();
   predictAbort = new AbortController();
+  showBlindNote({});
   $("#prediction-status").textContent = "Computing…";
   $("#prediction-status").className = "muted";
   try {
-    const p = await post("/api/plan/predict", { plan: req.plan, imu: req.imu }, { signal: predictAbort.signal });
+    const body = { plan: req.plan, imu: req.imu, ...(req.allow_unobservable ? { allow_unobservable: true } : {}) };
+    const p = await post("/api/plan/predict", body, { signal: predictAbort.signal });
     if (seq !== predictSeq) return;
     renderPrediction(p);
+    showBlindNote(p);
   } catch (e) {
     if (e.name === "AbortError" || seq !== predictSeq) return;
     if (e instanceof ApiError && e.status === 422) {
       // A refused plan (blind or out of range) is an answer, not a page error.
       const message = e.message.replace(/ \(POST [^)]*\)$/, "");
-      showFieldError(e.field || "plan.positions", `Refused: ${message}`);
+      const hint = /rank-deficient/.test(message) ? " Tick “accept unobservable directions” to run it anyway." : "";
+      showFieldError(e.field || "plan.positions", `Refused: ${message}${hint}`);
       predictionUnavailable(`No prediction: the station refuses this plan (the reason is shown next to the ${e.field && !e.field.startsWith("plan.positions") ? "field it names" : "positions"}).`);
     } else {
       predictionUnavailable(`Prediction unavailable: ${e.message}`, "bad");
@@ -342,6 +373,7 @@ async function start(ev) {
 
 function resetForm() {
   $("#plan-preset").value = "default";
+  $("#allow-unobservable").checked = false;
   applyPreset("default");
   setAccels(DEFAULT_AXES);
   for (const c of ["x", "y", "z"]) $(`#offset-${c}`).value = "0";
