@@ -80,7 +80,7 @@ pub enum GatingError {
 
 /// What a push did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Progress {
+pub enum Push {
     /// The sample was used; more are needed.
     Accepted,
     /// The window is complete (this sample was its last, or lies beyond it and was not
@@ -90,6 +90,7 @@ pub enum Progress {
 
 /// Statistics of one static azimuth window.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct StaticStats {
     pub first_index: u64,
     pub last_index: u64,
@@ -140,7 +141,7 @@ impl StaticAccumulator {
     }
 
     #[inline]
-    pub fn push(&mut self, index: u64, accel_mps2: &[f64; 3]) -> Result<Progress, GatingError> {
+    pub fn push(&mut self, index: u64, accel_mps2: &[f64; 3]) -> Result<Push, GatingError> {
         if let Some(p) = self.previous
             && index <= p
         {
@@ -154,14 +155,14 @@ impl StaticAccumulator {
         }
         self.previous = Some(index);
         if index > self.last {
-            return Ok(Progress::Done);
+            return Ok(Push::Done);
         }
         self.count += 1;
         self.sums.add(1.0, accel_mps2);
         Ok(if index == self.last {
-            Progress::Done
+            Push::Done
         } else {
-            Progress::Accepted
+            Push::Accepted
         })
     }
 
@@ -194,6 +195,7 @@ impl StaticAccumulator {
 
 /// One gated revolution.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RevolutionStats {
     /// Sample weight received (samples_per_revolution when nothing was lost).
     pub weight: f64,
@@ -205,6 +207,7 @@ pub struct RevolutionStats {
 
 /// Statistics of one rotation step: exact whole revolutions on the sample clock.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RotationStats {
     pub start_index: u64,
     pub last_index: u64,
@@ -307,7 +310,7 @@ impl RotationGate {
     }
 
     #[inline]
-    pub fn push(&mut self, index: u64, accel_mps2: &[f64; 3]) -> Result<Progress, GatingError> {
+    pub fn push(&mut self, index: u64, accel_mps2: &[f64; 3]) -> Result<Push, GatingError> {
         if let Some(p) = self.previous
             && index <= p
         {
@@ -321,7 +324,7 @@ impl RotationGate {
         }
         self.previous = Some(index);
         if index > self.last {
-            return Ok(Progress::Done);
+            return Ok(Push::Done);
         }
         self.count += 1;
         let pos = (index - self.start) as f64;
@@ -351,9 +354,9 @@ impl RotationGate {
             }
         }
         Ok(if index == self.last {
-            Progress::Done
+            Push::Done
         } else {
-            Progress::Accepted
+            Push::Accepted
         })
     }
 

@@ -11,6 +11,7 @@ pub const G: f64 = 9.80665;
 /// Which controller axis (1..=3) drives a gimbal, with what sign and zero offset:
 /// `controller_deg = zero_offset_deg + sign·gimbal_deg`.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct AxisMap {
     pub controller_axis: u8,
@@ -22,6 +23,7 @@ pub struct AxisMap {
 /// gimbal), inner (γ, along Y of the middle gimbal). Default: controller axes 1, 2, 3,
 /// positive, no offset.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct TableGeometry {
     pub outer: AxisMap,

@@ -46,7 +46,7 @@
 //! `window_samples(static_dwell_s, rate_hz)` indices into a [`StaticAccumulator`] per
 //! azimuth, and pushes the rotation into a [`RotationGate`] that gates exact revolutions
 //! on the sample clock (fractional boundaries by weighting, lost samples counted) until
-//! it reports [`Progress::Done`]. Finished statistics are serde for persistence.
+//! it reports [`Push::Done`]. Finished statistics are serde for persistence.
 
 pub mod accumulate;
 pub mod compensate;
@@ -58,15 +58,15 @@ pub mod solve;
 pub mod static_fit;
 pub mod stats;
 pub mod uncertainty;
+pub mod units;
 
 pub use accumulate::{
-    GatingError, Progress, RevolutionStats, RotationGate, RotationStats, StaticAccumulator,
-    StaticStats,
+    GatingError, Push, RevolutionStats, RotationGate, RotationStats, StaticAccumulator, StaticStats,
 };
 pub use compensate::Compensator;
 pub use geometry::TableGeometry;
 pub use observability::{Observability, Unobservable};
-pub use plan::{Accelerometer, ImuLayout, Plan, PlanError, Position, window_samples};
+pub use plan::{Accelerometer, ImuLayout, InputError, Plan, PlanError, Position, window_samples};
 pub use predict::{NoiseModel, Prediction, predict};
 pub use solve::{Calibration, PositionData, SolveError, SolveInput, solve};
 pub use uncertainty::TypeBInputs;

@@ -13,6 +13,7 @@ pub const RANK_TOLERANCE: f64 = 1e-6;
 
 /// One accelerometer's design quality.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct AccelerometerObservability {
     /// 1-based.
     pub index: usize,
@@ -26,12 +27,14 @@ pub struct AccelerometerObservability {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Observability {
     pub accelerometers: Vec<AccelerometerObservability>,
 }
 
 /// A blind spot of one accelerometer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct BlindSpot {
     pub accelerometer: usize,
     pub direction: [f64; 3],
@@ -40,6 +43,7 @@ pub struct BlindSpot {
 
 /// The plan cannot observe every accelerometer's lever arm in 3-D.
 #[derive(Debug, Clone, PartialEq, thiserror::Error, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[error("{}", self.describe())]
 pub struct Unobservable {
     /// Every accelerometer with rank < 3, in order (at least one).

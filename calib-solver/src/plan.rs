@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 /// One plan position: inner angle γ and middle angle β of the gimbals, degrees.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Position {
     pub gamma_deg: f64,
     pub beta_deg: f64,
@@ -22,6 +23,7 @@ impl Position {
 /// A calibration plan (calibration-method.md "The procedure"). Every field is optional
 /// in JSON; missing ones take the spec's default plan and timing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct Plan {
     pub positions: Vec<Position>,
@@ -56,15 +58,19 @@ impl Default for Plan {
     }
 }
 
-/// A plan or layout field that is out of range; `field` is its JSON path.
+/// An input field that is out of range (plan, layout, noise model, Type B inputs);
+/// `field` is its JSON path.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 #[error("{field} {message}")]
-pub struct PlanError {
+pub struct InputError {
     pub field: String,
     pub message: String,
 }
 
-impl PlanError {
+/// What plan and layout validation returns: an [`InputError`] naming the plan's field.
+pub type PlanError = InputError;
+
+impl InputError {
     fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
         Self {
             field: field.into(),
@@ -183,6 +189,7 @@ pub fn window_samples(duration_s: f64, rate_hz: f64) -> u64 {
 
 /// One single-axis accelerometer: its nominal sensitive axis in the instrument frame.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Accelerometer {
     pub axis: [f64; 3],
@@ -191,6 +198,7 @@ pub struct Accelerometer {
 /// The IMU's accelerometers (channel i of a sample is accelerometer i+1) and ПО, the
 /// vector from the instrument reference point П to the table centre O, mm.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct ImuLayout {
     pub accelerometers: Vec<Accelerometer>,

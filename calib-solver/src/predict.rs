@@ -10,12 +10,14 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::{G, TableGeometry, spin_axis_p, w_vector};
 use crate::observability::{BlindSpot, Unobservable, analyse, check};
-use crate::plan::{ImuLayout, Plan, PlanError};
+use crate::plan::{ImuLayout, InputError, Plan};
 use crate::stats::{coverage_factor, welch_satterthwaite};
-use crate::uncertainty::{Design, TypeBContext, TypeBInputs, random_walk_functional, type_b_terms};
+pub(crate) use crate::uncertainty::drift_functional;
+use crate::uncertainty::{Design, TypeBContext, TypeBInputs, type_b_terms};
 
 /// Accelerometer noise model of the IMU.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct NoiseModel {
     /// IMU output rate, Hz (the sample clock).
@@ -55,7 +57,7 @@ impl NoiseModel {
         self.bias_random_walk_ug_rts * 1e-6 * G
     }
 
-    pub fn validate(&self) -> Result<(), PlanError> {
+    pub fn validate(&self) -> Result<(), InputError> {
         for (f, v, pos) in [
             ("noise.rate_hz", self.rate_hz, true),
             (
@@ -70,7 +72,7 @@ impl NoiseModel {
             ),
         ] {
             if !(v.is_finite() && (v > 0.0 || (!pos && v == 0.0))) {
-                return Err(PlanError {
+                return Err(InputError {
                     field: f.into(),
                     message: if pos { "must be > 0" } else { "must be ≥ 0" }.into(),
                 });
@@ -82,6 +84,7 @@ impl NoiseModel {
 
 /// Table motion assumed for the duration estimate.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TableMotion {
     pub move_dps: f64,
     pub accel_dps2: f64,
@@ -158,25 +161,21 @@ pub fn plan_duration_s(plan: &Plan, motion: &TableMotion) -> f64 {
     total
 }
 
-/// Variance of Â − Â0 due to the bias random walk, per unit q² (s), for one timeline.
-pub(crate) fn drift_functional(statics: &[(f64, f64)], rotation: (f64, f64)) -> f64 {
-    let n = statics.len() as f64;
-    let mut w: Vec<(f64, f64, f64)> = statics
-        .iter()
-        .map(|&(a, b)| (a, b, -1.0 / (n * (b - a))))
-        .collect();
-    w.push((rotation.0, rotation.1, 1.0 / (rotation.1 - rotation.0)));
-    random_walk_functional(&w)
-}
-
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct PredictedAccelerometer {
     pub index: usize,
+    /// Served as null for a blind component (the station blanks it).
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
     pub std_mm: [f64; 3],
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
     pub expanded_mm: [f64; 3],
     pub coverage_factor: f64,
     /// Noise and bias drift only (what repeated runs scatter by).
+    #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
     pub random_std_mm: [f64; 3],
+    /// σ_max / σ_min of the design (null in JSON when infinite: a blind plan).
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<f64>))]
     pub condition: f64,
     /// Per component: false when the plan cannot see it (its figures are then not
     /// an uncertainty).
@@ -184,6 +183,7 @@ pub struct PredictedAccelerometer {
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Prediction {
     pub observable: bool,
     /// Every direction of ρ0 the plan cannot see, per accelerometer (empty when
@@ -196,7 +196,7 @@ pub struct Prediction {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum PredictError {
     #[error(transparent)]
-    Invalid(#[from] PlanError),
+    Invalid(#[from] InputError),
     #[error(transparent)]
     Unobservable(#[from] Unobservable),
 }
@@ -226,7 +226,7 @@ pub fn predict_allowing_unobservable(
     geometry: &TableGeometry,
     noise: &NoiseModel,
     type_b: &TypeBInputs,
-) -> Result<Prediction, PlanError> {
+) -> Result<Prediction, InputError> {
     plan.validate()?;
     imu.validate()?;
     noise.validate()?;

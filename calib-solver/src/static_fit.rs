@@ -7,9 +7,11 @@ use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::{G, outer_to_p};
+use crate::units::ARCSEC;
 
 /// Harmonic fit of one accelerometer at one position.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct HarmonicFit {
     /// 1-based accelerometer index.
     pub index: usize,
@@ -24,6 +26,8 @@ pub struct HarmonicFit {
     pub phase_deg: f64,
     /// Residual scatter about the fit (dof = azimuths − 3), m/s².
     pub residual_std_mps2: f64,
+    /// Degrees of freedom of the constant (null in JSON when infinite: three azimuths).
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<f64>))]
     pub dof: f64,
     /// Standard uncertainty of the constant, m/s².
     pub constant_std_mps2: f64,
@@ -86,6 +90,7 @@ pub(crate) fn harmonic_coeff_var(fit: &HarmonicFit) -> f64 {
 /// Tilt of the outer axis from the vertical: the world's up direction seen in B has
 /// horizontal components (x, z) = sin θ·(cos φ, sin φ).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct TiltEstimate {
     pub tilt_arcsec: f64,
     pub tilt_std_arcsec: f64,
@@ -132,7 +137,7 @@ pub(crate) fn estimate_tilt(obs: &[HarmonicObservation]) -> Option<TiltEstimate>
     }
     let t = cov * rhs;
     let r = t.norm();
-    let as2 = (1.0 / crate::uncertainty::ARCSEC).powi(2);
+    let as2 = (1.0 / ARCSEC).powi(2);
     let (tilt_std, dir_std) = if r > 0.0 {
         let j1 = t / r;
         let j2 = nalgebra::Vector2::new(-t.y, t.x) / (r * r);
@@ -144,12 +149,12 @@ pub(crate) fn estimate_tilt(obs: &[HarmonicObservation]) -> Option<TiltEstimate>
         (cov.trace().sqrt(), std::f64::consts::PI)
     };
     Some(TiltEstimate {
-        tilt_arcsec: r.asin() / crate::uncertainty::ARCSEC,
-        tilt_std_arcsec: tilt_std / crate::uncertainty::ARCSEC,
+        tilt_arcsec: r.asin() / ARCSEC,
+        tilt_std_arcsec: tilt_std / ARCSEC,
         direction_deg: t.y.atan2(t.x).to_degrees(),
         direction_std_deg: dir_std.to_degrees().min(180.0),
-        x_arcsec: t.x / crate::uncertainty::ARCSEC,
-        z_arcsec: t.y / crate::uncertainty::ARCSEC,
+        x_arcsec: t.x / ARCSEC,
+        z_arcsec: t.y / ARCSEC,
         covariance_arcsec2: [
             [cov[(0, 0)] * as2, cov[(0, 1)] * as2],
             [cov[(1, 0)] * as2, cov[(1, 1)] * as2],
@@ -159,6 +164,7 @@ pub(crate) fn estimate_tilt(obs: &[HarmonicObservation]) -> Option<TiltEstimate>
 
 /// Estimated sensitive vector s·e of one accelerometer.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct SensitiveAxis {
     pub index: usize,
     /// True when estimated from the static gravity directions; false = nominal axis.

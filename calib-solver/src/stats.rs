@@ -1,106 +1,22 @@
-//! Small statistics kit: Student-t quantiles (for the coverage factor), the regularised
-//! incomplete beta function behind them, and Welch–Satterthwaite.
+//! Small statistics kit: the GUM coverage factor from Student-t quantiles (over `statrs`'
+//! incomplete beta) and Welch–Satterthwaite.
 
-use std::f64::consts::PI;
+use statrs::function::beta::beta_reg;
 
 /// Coverage probability whose normal quantile is exactly 2 (2Φ(2) − 1 = erf(√2)), so the
 /// coverage factor tends to k = 2 when the effective degrees of freedom are large (GUM G.3).
 pub const COVERAGE_P: f64 = 0.954_499_736_103_642;
 
-/// ln Γ(x), x > 0 (Lanczos, g = 7, n = 9; relative error ~1e-15).
-pub fn ln_gamma(x: f64) -> f64 {
-    const C: [f64; 9] = [
-        0.999_999_999_999_809_9,
-        676.520_368_121_885_1,
-        -1_259.139_216_722_402_8,
-        771.323_428_777_653_1,
-        -176.615_029_162_140_6,
-        12.507_343_278_686_905,
-        -0.138_571_095_265_720_12,
-        9.984_369_578_019_572e-6,
-        1.505_632_735_149_311_6e-7,
-    ];
-    if x < 0.5 {
-        // Reflection.
-        return (PI / (PI * x).sin()).ln() - ln_gamma(1.0 - x);
-    }
-    let x = x - 1.0;
-    let mut a = C[0];
-    let t = x + 7.5;
-    for (i, c) in C.iter().enumerate().skip(1) {
-        a += c / (x + i as f64);
-    }
-    0.5 * (2.0 * PI).ln() + (x + 0.5) * t.ln() - t + a.ln()
-}
-
-/// Continued fraction of the incomplete beta (modified Lentz).
-fn beta_cf(a: f64, b: f64, x: f64) -> f64 {
-    const TINY: f64 = 1e-300;
-    let (qab, qap, qam) = (a + b, a + 1.0, a - 1.0);
-    let mut c = 1.0;
-    let mut d = 1.0 - qab * x / qap;
-    if d.abs() < TINY {
-        d = TINY;
-    }
-    d = 1.0 / d;
-    let mut h = d;
-    for m in 1..10_000 {
-        let m = f64::from(m);
-        let m2 = 2.0 * m;
-        let aa = m * (b - m) * x / ((qam + m2) * (a + m2));
-        d = 1.0 + aa * d;
-        if d.abs() < TINY {
-            d = TINY;
-        }
-        c = 1.0 + aa / c;
-        if c.abs() < TINY {
-            c = TINY;
-        }
-        d = 1.0 / d;
-        h *= d * c;
-        let aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2));
-        d = 1.0 + aa * d;
-        if d.abs() < TINY {
-            d = TINY;
-        }
-        c = 1.0 + aa / c;
-        if c.abs() < TINY {
-            c = TINY;
-        }
-        d = 1.0 / d;
-        let del = d * c;
-        h *= del;
-        if (del - 1.0).abs() < 1e-15 {
-            break;
-        }
-    }
-    h
-}
-
-/// Regularised incomplete beta I_x(a, b).
-pub fn inc_beta(a: f64, b: f64, x: f64) -> f64 {
-    if x <= 0.0 {
-        return 0.0;
-    }
-    if x >= 1.0 {
-        return 1.0;
-    }
-    let ln_bt = ln_gamma(a + b) - ln_gamma(a) - ln_gamma(b) + a * x.ln() + b * (1.0 - x).ln();
-    let bt = ln_bt.exp();
-    if x < (a + 1.0) / (a + b + 2.0) {
-        bt * beta_cf(a, b, x) / a
-    } else {
-        1.0 - bt * beta_cf(b, a, 1.0 - x) / b
-    }
-}
-
-/// Two-sided tail P(|T| > t) of Student's t with ν degrees of freedom (t ≥ 0).
+/// Two-sided tail P(|T| > t) of Student's t with ν degrees of freedom (t ≥ 0):
+/// I_{ν/(ν+t²)}(ν/2, 1/2), `statrs`' regularised incomplete beta.
 pub fn t_two_sided_tail(t: f64, nu: f64) -> f64 {
-    inc_beta(0.5 * nu, 0.5, nu / (nu + t * t))
+    beta_reg(0.5 * nu, 0.5, nu / (nu + t * t))
 }
 
 /// Two-sided quantile: the t with P(|T| ≤ t) = p for ν degrees of freedom (ν > 0; an
-/// infinite ν gives the normal quantile). Bisection on the incomplete beta, ~1e-12.
+/// infinite ν gives the normal quantile). Bisection on the tail, ~1e-12: `statrs`'
+/// `StudentsT::inverse_cdf` drifts for large ν (1.9996 instead of 2.0000 at ν = 10⁶, 95.45 %)
+/// and is not monotonic for ν ≪ 1.
 pub fn t_quantile_two_sided(p: f64, nu: f64) -> f64 {
     assert!(p > 0.0 && p < 1.0, "probability {p} outside (0, 1)");
     let nu = if nu.is_finite() { nu.max(1e-3) } else { 1e9 };
@@ -153,14 +69,6 @@ pub fn welch_satterthwaite(terms: impl IntoIterator<Item = (f64, f64)>) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn ln_gamma_matches_factorials() {
-        for (n, f) in [(1.0, 1.0_f64), (2.0, 1.0), (5.0, 24.0), (10.0, 362_880.0)] {
-            assert!((ln_gamma(n) - f.ln()).abs() < 1e-12, "Γ({n})");
-        }
-        assert!((ln_gamma(0.5) - PI.sqrt().ln()).abs() < 1e-12);
-    }
 
     /// Two-sided 95 % and 99 % quantiles from the standard t table.
     #[test]

@@ -7,10 +7,12 @@ use nalgebra::{Matrix3, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::{outer_to_p, spin_axis_p, w_vector};
+pub use crate::units::ARCSEC;
 
 /// Stated inputs of the Type B terms (standard uncertainties). Defaults suit a precision
 /// three-axis table; enter the table's certificate values where known.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(default, deny_unknown_fields)]
 pub struct TypeBInputs {
     /// Table angle accuracy of the middle and inner axes (each position, each axis), arcsec.
@@ -76,7 +78,7 @@ impl TypeBInputs {
         }
     }
 
-    pub fn validate(&self) -> Result<(), crate::plan::PlanError> {
+    pub fn validate(&self) -> Result<(), crate::plan::InputError> {
         let fields = [
             ("type_b.table_angle_arcsec", self.table_angle_arcsec),
             ("type_b.rate_ppm", self.rate_ppm),
@@ -89,14 +91,14 @@ impl TypeBInputs {
             ("type_b.expected_arm_mm", self.expected_arm_mm),
         ];
         if !(self.gravity_mps2.is_finite() && (9.7..=9.9).contains(&self.gravity_mps2)) {
-            return Err(crate::plan::PlanError {
+            return Err(crate::plan::InputError {
                 field: "type_b.gravity_mps2".into(),
                 message: "must be within 9.7..9.9".into(),
             });
         }
         for (f, v) in fields {
             if !(v.is_finite() && v >= 0.0) {
-                return Err(crate::plan::PlanError {
+                return Err(crate::plan::InputError {
                     field: f.into(),
                     message: "must be finite and ≥ 0".into(),
                 });
@@ -202,6 +204,18 @@ pub fn random_walk_functional(windows: &[(f64, f64, f64)]) -> f64 {
     total
 }
 
+/// Variance of Â − Â0 due to the bias random walk, per unit q² (s), for one timeline:
+/// the static windows average with weight −1/N each, the rotation window with +1.
+pub(crate) fn drift_functional(statics: &[(f64, f64)], rotation: (f64, f64)) -> f64 {
+    let n = statics.len() as f64;
+    let mut w: Vec<(f64, f64, f64)> = statics
+        .iter()
+        .map(|&(a, b)| (a, b, -1.0 / (n * (b - a))))
+        .collect();
+    w.push((rotation.0, rotation.1, 1.0 / (rotation.1 - rotation.0)));
+    random_walk_functional(&w)
+}
+
 /// Random-walk strength q² ((m/s²)²/s) estimated from consecutive revolution means of
 /// duration `rev_s`: E[(m_{j+h} − m_j)²] = 2σ_w² + q²·T·(h − 1/3) for white noise σ_w² per
 /// mean, so the slope over lags h = 1..R/2 estimates q²·T. None with fewer than 6 means.
@@ -262,8 +276,6 @@ impl TermEffects {
         self.effects.iter().map(|e| e.component_mul(e)).sum()
     }
 }
-
-pub const ARCSEC: f64 = std::f64::consts::PI / (180.0 * 3600.0);
 
 pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
     let tb = ctx.type_b;

@@ -5,7 +5,7 @@
 use calib_solver::geometry::{G, TableGeometry, gravity_p, r_bp, spin_axis_p, w_vector};
 use calib_solver::observability::{analyse, check};
 use calib_solver::{
-    Compensator, GatingError, ImuLayout, NoiseModel, Plan, Progress, RotationGate, RotationStats,
+    Compensator, GatingError, ImuLayout, NoiseModel, Plan, Push, RotationGate, RotationStats,
     StaticAccumulator, StaticStats, TypeBInputs, predict, window_samples,
 };
 use nalgebra::Vector3;
@@ -150,7 +150,7 @@ fn gate_windows_are_exact_revolutions() {
         1.0 + ((k * (t + 1.0) + 0.4).sin() - (k * t + 0.4).sin()) / k
     };
     let mut i = start;
-    while gate.push(i, &[signal(i), 0.0, 0.0]).unwrap() != Progress::Done {
+    while gate.push(i, &[signal(i), 0.0, 0.0]).unwrap() != Push::Done {
         i += 1;
     }
     assert_eq!(i, gate.last_index());
@@ -205,7 +205,7 @@ fn gate_rejects_misuse_and_early_finish() {
         })
     ));
     // A sample past the end also completes the window (the last ones were lost).
-    assert_eq!(gate.push(950, &[0.0; 3]).unwrap(), Progress::Done);
+    assert_eq!(gate.push(950, &[0.0; 3]).unwrap(), Push::Done);
     let s = gate.finish().unwrap();
     assert_eq!(s.count, 2);
     assert_eq!(s.lost, 798);
@@ -232,13 +232,10 @@ fn static_accumulator_window_and_statistics() {
     // Large offset, small scatter: shifted sums keep the variance exact.
     let x = |i: u64| 9.80665e3 + if i.is_multiple_of(2) { 1e-3 } else { -1e-3 };
     for i in 5000..5199 {
-        assert_eq!(acc.push(i, &[x(i), 1.0, -2.0]).unwrap(), Progress::Accepted);
+        assert_eq!(acc.push(i, &[x(i), 1.0, -2.0]).unwrap(), Push::Accepted);
     }
     assert!(acc.clone().finish().is_err());
-    assert_eq!(
-        acc.push(5199, &[x(5199), 1.0, -2.0]).unwrap(),
-        Progress::Done
-    );
+    assert_eq!(acc.push(5199, &[x(5199), 1.0, -2.0]).unwrap(), Push::Done);
     let s = acc.finish().unwrap();
     assert_eq!((s.count, s.lost), (200, 0));
     assert!((s.mean_mps2[0] - 9.80665e3).abs() < 1e-9);

@@ -4,8 +4,8 @@
 
 use calib_solver::geometry::{G, gravity_p, outer_to_p, spin_axis_p};
 use calib_solver::{
-    ImuLayout, NoiseModel, Plan, PositionData, Progress, RotationGate, SolveInput,
-    StaticAccumulator, TableGeometry, TypeBInputs, window_samples,
+    ImuLayout, NoiseModel, Plan, PositionData, Push, RotationGate, SolveInput, StaticAccumulator,
+    TableGeometry, TypeBInputs, window_samples,
 };
 use nalgebra::Vector3;
 use rand::SeedableRng;
@@ -107,7 +107,7 @@ pub fn run(
                 let done = if lost {
                     index >= acc.last_index()
                 } else {
-                    acc.push(index, &a).unwrap() == Progress::Done
+                    acc.push(index, &a).unwrap() == Push::Done
                 };
                 tick(&mut bias, &mut normal);
                 index += 1;
@@ -137,7 +137,7 @@ pub fn run(
             let done = if lost {
                 index >= gate.last_index()
             } else {
-                gate.push(index, &a).unwrap() == Progress::Done
+                gate.push(index, &a).unwrap() == Push::Done
             };
             tick(&mut bias, &mut normal);
             index += 1;
