@@ -117,7 +117,7 @@ pub struct StepRow {
     pub stats_json: Option<String>,
 }
 
-#[derive(Debug, Clone, FromRow, Serialize)]
+#[derive(Debug, Clone, FromRow, Serialize, utoipa::ToSchema)]
 pub struct EventRow {
     pub id: i64,
     pub at: String,
@@ -397,7 +397,7 @@ pub struct Writer {
     tx: mpsc::Sender<Write>,
 }
 
-/// Counters of the writer task, for benchmarks and the station view.
+/// Counters of the writer task, read by the ingest benchmark (the station drops them).
 #[derive(Debug, Default)]
 pub struct WriterStats {
     pub samples_written: std::sync::atomic::AtomicU64,

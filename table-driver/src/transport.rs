@@ -166,17 +166,6 @@ pub fn open_serial(path: &str, baud: u32) -> Result<SerialStream, OpenError> {
         })
 }
 
-/// True for the errors a closed pty or an unplugged adapter reads as (EIO and friends):
-/// the line is gone.
-pub fn is_disconnect(e: &std::io::Error) -> bool {
-    use std::io::ErrorKind::*;
-    e.raw_os_error() == Some(nix::errno::Errno::EIO as i32)
-        || matches!(
-            e.kind(),
-            UnexpectedEof | BrokenPipe | ConnectionReset | ConnectionAborted | NotConnected
-        )
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
