@@ -27,9 +27,7 @@ use crate::storage;
 #[serde(deny_unknown_fields)]
 pub struct CreateRun {
     pub label: Option<String>,
-    #[schema(value_type = Option<Object>)]
     pub plan: Option<Plan>,
-    #[schema(value_type = Option<Object>)]
     pub imu: Option<ImuLayout>,
     /// IMU warm-up before the first position, s of the sample clock (default: the
     /// station's `--warmup-s`).
@@ -43,9 +41,7 @@ pub struct CreateRun {
 #[derive(Debug, Clone, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PredictRequest {
-    #[schema(value_type = Option<Object>)]
     pub plan: Option<Plan>,
-    #[schema(value_type = Option<Object>)]
     pub imu: Option<ImuLayout>,
     /// Predict a rank-deficient plan too (default false: 422); the body then has
     /// `observable: false`, null figures for blind components and a `blind` list.
@@ -69,15 +65,16 @@ pub struct RunView {
     pub id: String,
     pub label: Option<String>,
     /// `pending`, `running`, `solving`, `completed`, `failed`, `aborted`, `interrupted`.
+    #[schema(value_type = crate::openapi::RunStateName)]
     pub state: String,
     pub progress: ProgressView,
     pub error: Option<String>,
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
-    #[schema(value_type = Object)]
+    #[schema(value_type = Plan)]
     pub plan: serde_json::Value,
-    #[schema(value_type = Object)]
+    #[schema(value_type = ImuLayout)]
     pub imu: serde_json::Value,
     pub warmup_s: f64,
     /// The run was started with the operator's opt-in to a rank-deficient plan.
@@ -91,6 +88,7 @@ pub struct RunView {
 pub struct RunSummary {
     pub id: String,
     pub label: Option<String>,
+    #[schema(value_type = crate::openapi::RunStateName)]
     pub state: String,
     pub created_at: String,
     pub finished_at: Option<String>,
@@ -104,9 +102,11 @@ pub struct StepView {
     pub gamma_deg: f64,
     pub beta_deg: f64,
     /// `static` or `rotation`.
+    #[schema(value_type = crate::openapi::StepKindName)]
     pub kind: String,
     pub azimuth_deg: Option<f64>,
     /// `pending`, `running` or `done`.
+    #[schema(value_type = crate::openapi::StepStateName)]
     pub state: String,
     pub first_index: Option<i64>,
     pub last_index: Option<i64>,
@@ -169,13 +169,14 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 // ---------------------------------------------------------------------------------
 // Handlers
 
-#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive")))]
+#[utoipa::path(get, path = "/healthz",
+    responses((status = 200, description = "alive", body = crate::openapi::Health)))]
 pub async fn healthz() -> Json<serde_json::Value> {
     Json(serde_json::json!({"status": "ok"}))
 }
 
 #[utoipa::path(get, path = "/api/station",
-    responses((status = 200, description = "devices, connection, counters", body = Object)))]
+    responses((status = 200, description = "devices, connection, counters", body = crate::openapi::StationView)))]
 pub async fn station(State(state): State<AppState>) -> Json<serde_json::Value> {
     let active = state.runs.active_id().await;
     let mut v = state.devices.view().await;
@@ -202,9 +203,12 @@ pub async fn list_runs(State(state): State<AppState>) -> Result<Json<Vec<RunSumm
 }
 
 #[utoipa::path(post, path = "/api/runs", request_body = CreateRun,
+    security(("bearer" = [])),
     responses(
         (status = 201, description = "run started", body = RunView),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
         (status = 401, description = "token missing or wrong", body = ErrorBody),
+        (status = 413, description = "body too large", body = ErrorBody),
         (status = 409, description = "another run is active", body = ErrorBody),
         (status = 422, description = "invalid request (field named)", body = ErrorBody)))]
 pub async fn create_run(
@@ -326,7 +330,7 @@ pub async fn get_steps(
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/log", params(("id" = String, Path)),
-    responses((status = 200, description = "the run's events", body = Object), (status = 404, body = ErrorBody)))]
+    responses((status = 200, description = "the run's events, oldest first", body = [storage::EventRow]), (status = 404, body = ErrorBody)))]
 pub async fn get_log(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -343,7 +347,7 @@ async fn ensure_run(state: &AppState, id: i64) -> Result<storage::RunRow, ApiErr
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/result", params(("id" = String, Path)),
-    responses((status = 200, description = "the calibration", body = Object),
+    responses((status = 200, description = "the calibration", body = calib_solver::Calibration),
         (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
 pub async fn get_result(
     State(state): State<AppState>,
@@ -367,6 +371,7 @@ pub async fn get_result(
 }
 
 #[utoipa::path(post, path = "/api/runs/{id}/abort", params(("id" = String, Path)),
+    security(("bearer" = [])),
     responses((status = 200, body = RunView), (status = 401, body = ErrorBody),
         (status = 404, body = ErrorBody), (status = 409, description = "not active", body = ErrorBody)))]
 pub async fn abort_run(
@@ -380,6 +385,7 @@ pub async fn abort_run(
 }
 
 #[utoipa::path(post, path = "/api/runs/{id}/resume", params(("id" = String, Path)),
+    security(("bearer" = [])),
     responses((status = 200, body = RunView), (status = 401, body = ErrorBody),
         (status = 404, body = ErrorBody), (status = 409, description = "not resumable or another run active", body = ErrorBody)))]
 pub async fn resume_run(
@@ -435,7 +441,9 @@ pub async fn samples_csv(
 }
 
 #[utoipa::path(post, path = "/api/plan/predict", request_body = PredictRequest,
-    responses((status = 200, description = "predicted uncertainty", body = Object),
+    responses((status = 200, description = "predicted uncertainty", body = calib_solver::Prediction),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
+        (status = 413, description = "body too large", body = ErrorBody),
         (status = 422, description = "invalid or blind plan", body = ErrorBody)))]
 pub async fn predict(
     State(state): State<AppState>,

@@ -62,6 +62,8 @@ impl From<crate::storage::StorageError> for ApiError {
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct ErrorBody {
     pub error: String,
+    /// The offending field's JSON path (422), null otherwise.
+    #[schema(required = true)]
     pub field: Option<String>,
 }
 
