@@ -15,6 +15,10 @@
 //! The protocol has no request ids: after a reply timeout the next command waits until
 //! the line has been quiet for 250 ms (at most one reply timeout), discarding and logging
 //! any late reply, so that a reply up to 250 ms late never answers the wrong command.
+//!
+//! Before every command the task also discards whatever the line delivered unasked
+//! (complete lines, and a fragment of line noise without its terminator), so stale
+//! input never prefixes the reply to the next command (a run's first one included).
 
 use std::fmt;
 use std::sync::Arc;
@@ -287,6 +291,7 @@ where
             }
             self.desynced = false;
         }
+        self.drain_stale()?;
         match tokio::time::timeout(t, self.framed.send(cmd)).await {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
@@ -323,6 +328,39 @@ where
                 })
             }
         }
+    }
+
+    /// Discards the input that is already there before a command is sent: complete
+    /// lines nobody asked for and a partial line (noise without a terminator).
+    fn drain_stale(&mut self) -> Result<(), TableError> {
+        use futures::FutureExt;
+        for _ in 0..1024 {
+            match self.framed.next().now_or_never() {
+                None => break,
+                Some(Some(Ok(line))) => {
+                    tracing::warn!(?line, "table client: discarding unsolicited input");
+                }
+                Some(Some(Err(e))) => {
+                    tracing::warn!(error = %e, "table line read error: disconnected");
+                    return Err(TableError::Disconnected);
+                }
+                Some(None) => {
+                    tracing::warn!("table line closed (EOF): disconnected");
+                    return Err(TableError::Disconnected);
+                }
+            }
+        }
+        let buf = self.framed.read_buffer_mut();
+        if !buf.is_empty() {
+            tracing::warn!(
+                bytes = buf.len(),
+                text = %String::from_utf8_lossy(buf).escape_debug(),
+                "table client: discarding a partial line (line noise) before a command"
+            );
+            buf.clear();
+        }
+        self.framed.codec_mut().reset();
+        Ok(())
     }
 
     /// Pops the `ERR?` FIFO until empty (at most 10 entries) and logs it.

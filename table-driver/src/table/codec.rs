@@ -680,6 +680,11 @@ impl ClientCodec {
     pub fn new() -> Self {
         Self::default()
     }
+
+    /// Forgets a line in progress (its bytes are dropped by the caller too).
+    pub fn reset(&mut self) {
+        self.lines = LineSplitter::default();
+    }
 }
 
 impl Decoder for ClientCodec {
