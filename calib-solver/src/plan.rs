@@ -76,6 +76,14 @@ impl PlanError {
 /// Largest rate the station commands, °/s.
 pub const MAX_RATE_DPS: f64 = 1000.0;
 
+/// Smallest rate the station commands, °/s: ten times the table's at-rate tolerance
+/// (0.001 °/s, table-protocol.md), and a number the `RATE` line carries in a few
+/// characters (a rate like 1e-300 would be a 300-character line).
+pub const MIN_RATE_DPS: f64 = 0.01;
+
+/// Longest plan, seconds of the sample clock (24 h).
+pub const MAX_DURATION_S: f64 = 24.0 * 3600.0;
+
 impl Plan {
     /// The source's own experiment, kept as a preset: one level position, 20 °/s,
     /// 16 revolutions (288 s).
@@ -141,8 +149,14 @@ impl Plan {
         if !(self.settle_s.is_finite() && self.settle_s >= 0.0 && self.settle_s <= 600.0) {
             return Err(PlanError::new("plan.settle_s", "must be ≥ 0 and ≤ 600"));
         }
-        if !(self.rate_dps.is_finite() && self.rate_dps > 0.0 && self.rate_dps <= MAX_RATE_DPS) {
-            return Err(PlanError::new("plan.rate_dps", "must be > 0 and ≤ 1000"));
+        if !(self.rate_dps.is_finite()
+            && self.rate_dps >= MIN_RATE_DPS
+            && self.rate_dps <= MAX_RATE_DPS)
+        {
+            return Err(PlanError::new(
+                "plan.rate_dps",
+                "must be ≥ 0.01 (ten times the table's at-rate tolerance) and ≤ 1000",
+            ));
         }
         if !(2..=10_000).contains(&self.revolutions) {
             return Err(PlanError::new(
@@ -150,7 +164,56 @@ impl Plan {
                 "must be ≥ 2 (so per-revolution scatter exists) and ≤ 10000",
             ));
         }
+        self.check_duration(MAX_DURATION_S)?;
         Ok(())
+    }
+
+    /// Sample-clock duration of the plan's windows, s: per position, every azimuth's
+    /// settling and dwell, then the rotation's settling and revolutions (moves not
+    /// counted).
+    pub fn duration_s(&self) -> f64 {
+        let (statics, settles, rotations) = self.duration_parts_s();
+        statics + settles + rotations
+    }
+
+    /// (static dwells, settling, rotations) of [`Plan::duration_s`], s.
+    fn duration_parts_s(&self) -> (f64, f64, f64) {
+        let n = self.positions.len() as f64;
+        let az = f64::from(self.azimuths);
+        (
+            n * az * self.static_dwell_s,
+            n * (az + 1.0) * self.settle_s,
+            n * f64::from(self.revolutions) * self.revolution_s(),
+        )
+    }
+
+    /// The plan's duration if it is at most `max_s`; otherwise an error naming the
+    /// field of the largest part (dwell, settling or revolutions).
+    pub fn check_duration(&self, max_s: f64) -> Result<f64, PlanError> {
+        let (statics, settles, rotations) = self.duration_parts_s();
+        let total = statics + settles + rotations;
+        if total <= max_s {
+            return Ok(total);
+        }
+        let field = if rotations >= statics && rotations >= settles {
+            "plan.revolutions"
+        } else if statics >= settles {
+            "plan.static_dwell_s"
+        } else {
+            "plan.settle_s"
+        };
+        Err(PlanError::new(
+            field,
+            format!(
+                "makes the plan {:.1} h of sample clock (static dwells {:.1} h, settling \
+                 {:.1} h, rotations {:.1} h); at most {:.0} h",
+                total / 3600.0,
+                statics / 3600.0,
+                settles / 3600.0,
+                rotations / 3600.0,
+                max_s / 3600.0
+            ),
+        ))
     }
 
     /// Static azimuth n (0-based), degrees: α_n = n·360°/azimuths.
