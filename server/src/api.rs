@@ -150,13 +150,19 @@ pub async fn require_token(
             .headers()
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .map(str::trim);
+            .and_then(bearer_token);
         if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
             return Err(ApiError::Unauthorized);
         }
     }
     Ok(next.run(req).await)
+}
+
+/// The credentials of `Authorization: Bearer <token>`; the scheme is case-insensitive
+/// (RFC 7235).
+fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.trim_start().split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
 }
 
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
@@ -215,9 +221,17 @@ pub async fn create_run(
     Ok((StatusCode::CREATED, Json(run_view(&state, id).await?)))
 }
 
+/// Run ids are canonical decimals: `1`, never `01`, `+1` or ` 1`.
 fn parse_id(id: &str) -> Result<i64, ApiError> {
-    id.parse::<i64>()
-        .map_err(|_| ApiError::NotFound(format!("run {id:?}")))
+    let canonical = !id.is_empty()
+        && id.bytes().all(|b| b.is_ascii_digit())
+        && (id == "0" || !id.starts_with('0'));
+    match id.parse::<i64>() {
+        Ok(v) if canonical => Ok(v),
+        _ => Err(ApiError::NotFound(format!(
+            "run {id:?} (run ids are decimal numbers without sign or leading zeros)"
+        ))),
+    }
 }
 
 /// The run's body: the stored row, with live progress while it is active.
@@ -231,7 +245,8 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
     let samples_logged = if live.as_ref().is_some_and(|p| !p.state.is_terminal()) {
         None
     } else {
-        Some(storage::sample_count(&state.pool, id).await?)
+        // Kept with the run by the writer (same transaction as the samples): O(1).
+        Some(row.samples_logged)
     };
     let (run_state, error, progress) = match live {
         Some(p) => (
@@ -367,16 +382,26 @@ pub async fn get_result(
 }
 
 #[utoipa::path(post, path = "/api/runs/{id}/abort", params(("id" = String, Path)),
-    responses((status = 200, body = RunView), (status = 401, body = ErrorBody),
+    responses((status = 202, description = "abort requested: the run ends `aborted` shortly", body = RunView),
+        (status = 401, body = ErrorBody),
         (status = 404, body = ErrorBody), (status = 409, description = "not active", body = ErrorBody)))]
 pub async fn abort_run(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Json<RunView>, ApiError> {
+) -> Result<(StatusCode, Json<RunView>), ApiError> {
     let id = parse_id(&id)?;
     ensure_run(&state, id).await?;
     state.runs.abort(id).await?;
-    Ok(Json(run_view(&state, id).await?))
+    // The procedure publishes `aborted` as soon as it sees the request (the table is
+    // then stopped): give it a moment so the answer usually shows it.
+    if let Some(mut rx) = state.runs.subscribe(id).await {
+        let _ = tokio::time::timeout(
+            Duration::from_secs(1),
+            rx.wait_for(|p| p.state.is_terminal()),
+        )
+        .await;
+    }
+    Ok((StatusCode::ACCEPTED, Json(run_view(&state, id).await?)))
 }
 
 #[utoipa::path(post, path = "/api/runs/{id}/resume", params(("id" = String, Path)),
@@ -392,7 +417,7 @@ pub async fn resume_run(
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/samples.csv", params(("id" = String, Path)),
-    responses((status = 200, description = "run,step,index,ax,ay,az,gx,gy,gz,temp_c", content_type = "text/csv"),
+    responses((status = 200, description = "run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt", content_type = "text/csv"),
         (status = 404, body = ErrorBody)))]
 pub async fn samples_csv(
     State(state): State<AppState>,
@@ -402,7 +427,7 @@ pub async fn samples_csv(
     ensure_run(&state, id).await?;
     let header_line = futures::stream::once(async {
         Ok::<_, std::io::Error>(bytes::Bytes::from_static(
-            b"run,step,index,ax,ay,az,gx,gy,gz,temp_c\n",
+            b"run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt\n",
         ))
     });
     // Rows are grouped into chunks of ~256 to keep the per-chunk overhead low.
@@ -414,8 +439,8 @@ pub async fn samples_csv(
             let step = r.step.map(|v| v.to_string()).unwrap_or_default();
             let _ = writeln!(
                 s,
-                "{},{},{},{},{},{},{},{},{},{}",
-                r.run_id, step, r.idx, r.ax, r.ay, r.az, r.gx, r.gy, r.gz, r.temp_c
+                "{},{},{},{},{},{},{},{},{},{},{}",
+                r.run_id, step, r.idx, r.ax, r.ay, r.az, r.gx, r.gy, r.gz, r.temp_c, r.attempt
             );
         }
         Ok(bytes::Bytes::from(s))

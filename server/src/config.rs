@@ -132,6 +132,16 @@ pub struct Config {
     /// Largest accepted request body, bytes.
     #[arg(long, env = "STATION_BODY_LIMIT", default_value_t = 64 * 1024)]
     pub body_limit: usize,
+
+    /// A web origin (`scheme://host[:port]`) besides the station's own whose pages may
+    /// send mutating requests (repeatable; the variable takes a comma-separated list).
+    #[arg(long, env = "STATION_ALLOW_ORIGIN", value_delimiter = ',', value_parser = crate::guard::normalize_origin)]
+    pub allow_origin: Vec<String>,
+
+    /// A host name besides localhost, 127.0.0.1 and [::1] that requests may address the
+    /// station by (repeatable; comma-separated in the variable).
+    #[arg(long, env = "STATION_ALLOW_HOST", value_delimiter = ',')]
+    pub allow_host: Vec<String>,
 }
 
 fn positive_f64(s: &str) -> Result<f64, String> {

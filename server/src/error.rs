@@ -121,8 +121,14 @@ where
                 .map_err(|e| ApiError::BadRequest(format!("empty body: {e}")));
         }
         let de = &mut serde_json::Deserializer::from_slice(&bytes);
-        match serde_path_to_error::deserialize(de) {
-            Ok(v) => Ok(JsonBody(v)),
+        match serde_path_to_error::deserialize(&mut *de) {
+            Ok(v) => match de.end() {
+                Ok(()) => Ok(JsonBody(v)),
+                // `{"label": "x"} garbage`: one JSON value, nothing after it.
+                Err(e) => Err(ApiError::BadRequest(format!(
+                    "malformed JSON: {e} after the body's JSON value"
+                ))),
+            },
             Err(err) => {
                 let path = err.path().to_string();
                 let inner = err.into_inner();

@@ -10,8 +10,11 @@
 
 pub mod api;
 pub mod config;
+pub mod dblock;
 pub mod devices;
 pub mod error;
+pub mod guard;
+pub mod http;
 pub mod openapi;
 pub mod run;
 pub mod solve;
@@ -71,6 +74,9 @@ pub fn app(state: AppState) -> Router {
         .fallback(web::asset)
         .layer(DefaultBodyLimit::max(body_limit))
         .layer(tower_http::trace::TraceLayer::new_for_http())
+        .layer(guard::GuardLayer::new(guard::GuardConfig::from_config(
+            &state.config,
+        )))
         .with_state(state)
 }
 
@@ -85,6 +91,8 @@ pub struct Station {
     pub sim: Option<devices::SimSide>,
     background: Vec<tokio::task::JoinHandle<()>>,
     writer_task: tokio::task::JoinHandle<()>,
+    /// This process's hold on the database (released when the station is dropped).
+    _db_lock: Option<dblock::DbLock>,
 }
 
 impl Station {
@@ -100,6 +108,21 @@ impl Station {
         config: Config,
         sim: Option<table_driver::sim::SimConfig>,
     ) -> anyhow::Result<Station> {
+        Self::start_locked(config, sim, None).await
+    }
+
+    /// As [`Station::start_with`] with the database lock already taken (`None`: take
+    /// it now, before anything touches the database or the devices).
+    pub async fn start_locked(
+        config: Config,
+        sim: Option<table_driver::sim::SimConfig>,
+        db_lock: Option<dblock::DbLock>,
+    ) -> anyhow::Result<Station> {
+        check_config(&config)?;
+        let db_lock = match db_lock {
+            Some(l) => Some(l),
+            None => dblock::DbLock::acquire(&config.db)?,
+        };
         let pool = storage::open(&config.db)
             .await
             .with_context(|| format!("opening the database {}", config.db))?;
@@ -127,13 +150,14 @@ impl Station {
             sim: sim_side,
             background,
             writer_task,
+            _db_lock: db_lock,
         })
     }
 
     /// Ends every run (the table left stopped), the device tasks and the writer.
     pub async fn stop(self) {
         self.state.shutdown.cancel();
-        self.state.runs.wait_idle(Duration::from_secs(20)).await;
+        self.state.runs.wait_idle(Duration::from_secs(15)).await;
         let _ = self.state.devices.table_stop_all().await;
         let Station {
             state,
@@ -141,12 +165,13 @@ impl Station {
             writer_task,
             ..
         } = self;
-        let _ = state.writer.flush().await;
+        // Bounded whatever the writer is doing (a full disk, a vanished file).
+        let _ = tokio::time::timeout(Duration::from_secs(5), state.writer.flush()).await;
         for t in background {
             t.abort();
         }
         drop(state);
-        let _ = tokio::time::timeout(Duration::from_secs(10), writer_task).await;
+        let _ = tokio::time::timeout(Duration::from_secs(5), writer_task).await;
     }
 }
 
@@ -158,19 +183,38 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let token = state.shutdown.clone();
-    let router = app(state).layer(tower_http::timeout::TimeoutLayer::with_status_code(
-        axum::http::StatusCode::REQUEST_TIMEOUT,
-        Duration::from_secs(30),
-    ));
-    axum::serve(listener, router)
-        .with_graceful_shutdown(async move {
-            tokio::select! {
-                _ = shutdown => {}
-                _ = token.cancelled() => {}
-            }
-            token.cancel();
-        })
-        .await?;
+    let router = app(state)
+        .layer(tower_http::timeout::TimeoutLayer::with_status_code(
+            axum::http::StatusCode::REQUEST_TIMEOUT,
+            Duration::from_secs(30),
+        ))
+        .layer(axum::middleware::map_response(
+            |mut r: axum::response::Response| async move {
+                guard::secure_headers(r.headers_mut());
+                r
+            },
+        ));
+    http::serve(listener, router, async move {
+        tokio::select! {
+            _ = shutdown => {}
+            _ = token.cancelled() => {}
+        }
+        token.cancel();
+    })
+    .await?;
+    Ok(())
+}
+
+/// Settings no station may start with.
+fn check_config(config: &Config) -> anyhow::Result<()> {
+    if let Some(t) = &config.api_token
+        && t.trim().is_empty()
+    {
+        anyhow::bail!(
+            "--api-token (STATION_API_TOKEN) is empty: every mutating request would be \
+             refused; give a token, or leave the flag out to run without one"
+        );
+    }
     Ok(())
 }
 
@@ -224,11 +268,15 @@ pub fn main_entry() -> std::process::ExitCode {
 }
 
 async fn run_main(config: Config) -> anyhow::Result<()> {
+    check_config(&config)?;
+    // The database lock comes first: a second station on a held database exits before
+    // it binds, opens a device or touches the database.
+    let db_lock = dblock::DbLock::acquire(&config.db)?;
     let listen = config.listen;
     let listener = TcpListener::bind(listen)
         .await
         .with_context(|| format!("binding {listen}"))?;
-    let station = Station::start(config).await?;
+    let station = Station::start_locked(config, None, db_lock).await?;
     let addr = listener.local_addr()?;
     tracing::info!(
         "station ready: page and API on http://{addr}/ (table {}, IMU {}, database {})",

@@ -124,36 +124,56 @@ impl RunManager {
             .map(|a| a.progress.clone())
     }
 
-    /// Asks run `id` to stop and waits (up to a minute) until it has.
+    /// Asks run `id` to stop and returns at once; the run ends `aborted` as soon as the
+    /// procedure sees the request (the table is then stopped under control).
     pub async fn abort(&self, id: i64) -> Result<(), ApiError> {
-        let rx = {
-            let g = self.inner.lock().await;
-            match g.as_ref() {
-                Some(a) if a.id == id && !a.progress.borrow().state.is_terminal() => {
-                    a.abort.cancel();
-                    a.progress.clone()
-                }
-                _ => return Err(ApiError::Conflict(format!("run {id} is not active"))),
+        let g = self.inner.lock().await;
+        match g.as_ref() {
+            Some(a) if a.id == id && !a.progress.borrow().state.is_terminal() => {
+                a.abort.cancel();
+                Ok(())
             }
-        };
-        wait_terminal(rx, Duration::from_secs(60)).await;
-        Ok(())
-    }
-
-    /// Waits until no run is active (used at shutdown).
-    pub async fn wait_idle(&self, timeout: Duration) {
-        let rx = {
-            let g = self.inner.lock().await;
-            g.as_ref().map(|a| a.progress.clone())
-        };
-        if let Some(rx) = rx {
-            wait_terminal(rx, timeout).await;
+            _ => Err(ApiError::Conflict(format!("run {id} is not active"))),
         }
     }
-}
 
-async fn wait_terminal(mut rx: watch::Receiver<Progress>, timeout: Duration) {
-    let _ = tokio::time::timeout(timeout, rx.wait_for(|p| p.state.is_terminal())).await;
+    /// Waits until no run task is left (used at shutdown).
+    pub async fn wait_idle(&self, timeout: Duration) {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            {
+                let g = self.inner.lock().await;
+                if g.as_ref().is_none_or(|a| a.task.is_finished()) {
+                    return;
+                }
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
+
+    /// A run that has ended (its state published) may still be stopping the table and
+    /// writing its end: waits for that (at most `timeout`) so the next run is not
+    /// refused for it.
+    async fn wait_ended_task(&self, timeout: Duration) {
+        let deadline = tokio::time::Instant::now() + timeout;
+        loop {
+            {
+                let g = self.inner.lock().await;
+                match g.as_ref() {
+                    Some(a) if !a.task.is_finished() && a.progress.borrow().state.is_terminal() => {
+                    }
+                    _ => return,
+                }
+            }
+            if tokio::time::Instant::now() >= deadline {
+                return;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
+    }
 }
 
 // ---------------------------------------------------------------------------------
@@ -265,6 +285,12 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
     }
     let allow_unobservable = req.allow_unobservable.unwrap_or(false);
     let blind = validate(state, &plan, &imu, allow_unobservable)?;
+    check_duration(&plan, warmup_s)?;
+    state
+        .writer
+        .check_file()
+        .map_err(|e| ApiError::Conflict(format!("storage: {e}; restart the station")))?;
+    state.runs.wait_ended_task(ENDING_GRACE).await;
     let mut slot = state.runs.inner.lock().await;
     if let Some(a) = slot.as_ref()
         && !a.task.is_finished()
@@ -327,6 +353,11 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
 /// first incomplete step, reusing the completed positions (a partly measured position is
 /// measured again whole).
 pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
+    state
+        .writer
+        .check_file()
+        .map_err(|e| ApiError::Conflict(format!("storage: {e}; restart the station")))?;
+    state.runs.wait_ended_task(ENDING_GRACE).await;
     let mut slot = state.runs.inner.lock().await;
     if let Some(a) = slot.as_ref()
         && !a.task.is_finished()
@@ -391,6 +422,16 @@ pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
             .await?;
         }
     }
+    // The sample clock may restart with the station or the IMU: the samples of this
+    // attempt are told apart from the earlier ones by their attempt number.
+    let attempt = storage::begin_attempt(&state.pool, id).await?;
+    storage::insert_event(
+        &state.pool,
+        id,
+        "resume",
+        &format!("attempt {attempt}: resumed"),
+    )
+    .await?;
     let spec = RunSpec {
         id,
         plan,
@@ -399,6 +440,28 @@ pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
         steps,
     };
     *slot = Some(spawn(state, spec, RunState::Running));
+    Ok(())
+}
+
+/// Longest wait of a new run for the previous one to finish stopping the table.
+const ENDING_GRACE: Duration = Duration::from_secs(10);
+
+/// A plan with its warm-up over calib-solver's 24 h of sample clock is refused naming
+/// `warmup_s` (the plan alone is checked by `Plan::validate`).
+fn check_duration(plan: &Plan, warmup_s: f64) -> Result<(), ApiError> {
+    let max = calib_solver::plan::MAX_DURATION_S;
+    let total = plan.duration_s() + warmup_s;
+    if total > max {
+        return Err(ApiError::invalid(
+            "warmup_s",
+            format!(
+                "warmup_s: with its {warmup_s} s warm-up the plan takes {:.1} h of sample \
+                 clock; at most {:.0} h",
+                total / 3600.0,
+                max / 3600.0
+            ),
+        ));
+    }
     Ok(())
 }
 
@@ -461,6 +524,13 @@ enum Stop {
     },
     #[error("IMU: no sample for {0:.1} s")]
     ImuSilent(f64),
+    /// Frames kept arriving but none was valid.
+    #[error("IMU: no valid sample for {secs:.1} s: {rejected} frames rejected ({reasons})")]
+    ImuRejecting {
+        secs: f64,
+        rejected: u64,
+        reasons: String,
+    },
     #[error("IMU: the link closed (device disconnected)")]
     ImuClosed,
     #[error("window: {0}")]
@@ -552,6 +622,11 @@ struct Procedure {
     /// Sample-clock seconds of the whole plan and of the steps done, for `fraction`.
     plan_s: f64,
     done_s: f64,
+    /// The writer's failure count when the run started: any later failure ends it.
+    storage_faults: u64,
+    /// IMU counters when the last sample arrived (at most every 100 ms), so that a
+    /// silence can say how many frames were rejected meanwhile.
+    imu_counters: table_driver::imu::ImuCountersSnapshot,
 }
 
 const BATCH: usize = 1000;
@@ -584,6 +659,8 @@ impl Procedure {
             last_progress: Instant::now(),
             plan_s: 0.0,
             done_s: 0.0,
+            storage_faults: state.writer.fault_count(),
+            imu_counters: state.devices.imu_counters(),
             plan: spec.plan,
             imu: spec.imu,
             steps: spec.steps,
@@ -608,7 +685,14 @@ impl Procedure {
     }
 
     async fn execute(&mut self) {
-        let outcome = self.procedure().await;
+        let mut outcome = self.procedure().await.map_err(|e| self.explain(e));
+        if outcome.is_ok() {
+            // Everything of a completed run (its result too) is on disk, or it failed.
+            self.flush_batch().await.ok();
+            if let Err(e) = self.state.writer.flush().await {
+                outcome = Err(Stop::Storage(e));
+            }
+        }
         let (state, error) = match &outcome {
             Ok(()) => (RunState::Completed, None),
             Err(Stop::Aborted) => (RunState::Aborted, None),
@@ -619,6 +703,13 @@ impl Procedure {
             if let Some(e) = &error {
                 tracing::warn!(run = self.id, "run ends {}: {e}", state.as_str());
             }
+            // Published at once: the table may take seconds to stop (or not answer).
+            let published = error.clone();
+            self.progress.send_modify(|p| {
+                p.state = state;
+                p.error = published;
+                p.eta_s = Some(0.0);
+            });
             self.event(
                 "stop",
                 format!(
@@ -647,7 +738,12 @@ impl Procedure {
             })
             .await;
         if let Err(e) = self.state.writer.flush().await {
-            tracing::error!(run = self.id, error = %e, "could not persist the run's end");
+            tracing::error!(
+                run = self.id,
+                error = %e,
+                "could not persist the run's end yet: the writer retries it until the \
+                 database accepts writes"
+            );
         }
         tracing::info!(
             run = self.id,
@@ -888,6 +984,9 @@ impl Procedure {
     // ---- samples ----
 
     async fn log(&mut self, s: Sample) -> Result<(), Stop> {
+        if let Some(reason) = self.state.writer.fault_since(self.storage_faults) {
+            return Err(Stop::Storage(storage::StorageError::Fault(reason)));
+        }
         if self.batch_step != self.current_step && !self.batch.is_empty() {
             self.flush_batch().await?;
         }
@@ -895,6 +994,9 @@ impl Procedure {
         self.batch.push(s);
         self.last_index = Some(s.index);
         self.logged += 1;
+        if self.logged.is_multiple_of(128) {
+            self.imu_counters = self.state.devices.imu_counters();
+        }
         if self.batch.len() >= BATCH {
             self.flush_batch().await?;
         }
@@ -1207,6 +1309,40 @@ impl Procedure {
             p.step_index = step_index;
             p.eta_s = eta_s;
         });
+    }
+}
+
+impl Procedure {
+    /// An IMU silence during which frames were rejected says how many and why.
+    fn explain(&self, e: Stop) -> Stop {
+        let Stop::ImuSilent(secs) = e else {
+            return e;
+        };
+        let now = self.state.devices.imu_counters();
+        let rejected = now.rejected.saturating_sub(self.imu_counters.rejected);
+        if rejected == 0 {
+            return Stop::ImuSilent(secs);
+        }
+        let (a, b) = (
+            &now.rejected_by_reason,
+            &self.imu_counters.rejected_by_reason,
+        );
+        let reasons = [
+            ("crc", a.crc.saturating_sub(b.crc)),
+            ("checksum", a.checksum.saturating_sub(b.checksum)),
+            ("parse", a.parse.saturating_sub(b.parse)),
+            ("invalid", a.invalid.saturating_sub(b.invalid)),
+        ]
+        .iter()
+        .filter(|(_, n)| *n > 0)
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect::<Vec<_>>()
+        .join(", ");
+        Stop::ImuRejecting {
+            secs,
+            rejected,
+            reasons,
+        }
     }
 }
 

@@ -5,6 +5,15 @@
 //! channel: samples are buffered and flushed in multi-row inserts inside one
 //! transaction per batch, and the other writes (steps, events, states, results) are
 //! applied in order with them, so a step is never on disk before its samples.
+//!
+//! The writer survives its own failures (service-contract.md "storage faults end
+//! cleanly and recover"): a failed batch is rolled back, its connection closed (a new one
+//! is opened for the next batch), the reason published ([`Writer::fault_since`], which
+//! fails the active run naming it), and the batch's run states and events are kept and
+//! retried every second until the database accepts them, so a run's `failed` reaches
+//! the disk once space returns. Before every batch the writer checks that the database
+//! file is still the one it opened (device and inode): a removed or replaced file fails
+//! the batch instead of writing into a file nobody will see again.
 
 use std::path::Path;
 use std::str::FromStr;
@@ -19,7 +28,7 @@ use tokio::sync::{mpsc, oneshot};
 use tokio::task::JoinHandle;
 
 /// Columns bound per sample row.
-const SAMPLE_COLUMNS: usize = 10;
+const SAMPLE_COLUMNS: usize = 11;
 /// Rows per multi-row insert: 10 000 binds, well under SQLite's limit of 32 766.
 pub const SAMPLE_ROWS_PER_INSERT: usize = 1000;
 
@@ -38,6 +47,9 @@ pub enum StorageError {
     Json(#[from] serde_json::Error),
     #[error("the storage writer has stopped")]
     WriterGone,
+    /// A write failed; the reason as the writer published it.
+    #[error("{0}")]
+    Fault(String),
 }
 
 pub type Result<T, E = StorageError> = std::result::Result<T, E>;
@@ -89,6 +101,10 @@ pub struct RunRow {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    /// Samples logged for the run (every attempt), kept by the writer.
+    pub samples_logged: i64,
+    /// The run's current attempt (1, then one more per resume).
+    pub attempt: i64,
 }
 
 #[derive(Debug, Clone, FromRow)]
@@ -138,6 +154,8 @@ pub struct SampleRow {
     pub gy: f64,
     pub gz: f64,
     pub temp_c: f64,
+    /// The run attempt that logged it (the sample clock may restart on a resume).
+    pub attempt: i64,
 }
 
 /// A new run as accepted by the API.
@@ -209,7 +227,7 @@ pub async fn mark_interrupted(pool: &SqlitePool) -> Result<Vec<i64>> {
 pub async fn run(pool: &SqlitePool, id: i64) -> Result<Option<RunRow>> {
     Ok(sqlx::query_as::<_, RunRow>(
         "SELECT id, label, state, error, plan_json, imu_json, station_json, warmup_s, \
-         created_at, started_at, finished_at FROM runs WHERE id = ?",
+         created_at, started_at, finished_at, samples_logged, attempt FROM runs WHERE id = ?",
     )
     .bind(id)
     .fetch_optional(pool)
@@ -257,7 +275,7 @@ pub async fn result_json(pool: &SqlitePool, run_id: i64) -> Result<Option<String
 pub async fn reopen_position(pool: &SqlitePool, run_id: i64, position: i64) -> Result<u64> {
     let r = sqlx::query(
         "UPDATE steps SET state = 'pending', first_index = NULL, last_index = NULL, \
-         samples = 0, lost = 0, stats_json = NULL, finished_at = NULL \
+         samples = 0, lost = 0, stats_json = NULL, finished_at = NULL, attempt = NULL \
          WHERE run_id = ? AND position = ? AND state = 'done'",
     )
     .bind(run_id)
@@ -265,6 +283,17 @@ pub async fn reopen_position(pool: &SqlitePool, run_id: i64, position: i64) -> R
     .execute(pool)
     .await?;
     Ok(r.rows_affected())
+}
+
+/// Starts a new attempt of run `id` (a resume): its samples from now on carry the
+/// returned attempt number.
+pub async fn begin_attempt(pool: &SqlitePool, run_id: i64) -> Result<i64> {
+    let row: (i64,) =
+        sqlx::query_as("UPDATE runs SET attempt = attempt + 1 WHERE id = ? RETURNING attempt")
+            .bind(run_id)
+            .fetch_one(pool)
+            .await?;
+    Ok(row.0)
 }
 
 /// Records an event outside a run task (e.g. when a run is resumed).
@@ -305,7 +334,7 @@ fn async_stream_samples(
     futures::stream::unfold(Some((pool, 0i64)), move |state| async move {
         let (pool, after) = state?;
         let page: Result<Vec<(i64, SampleRow)>> = sqlx::query_as::<_, PagedSample>(
-            "SELECT rowid AS rid, run_id, step, idx, ax, ay, az, gx, gy, gz, temp_c \
+            "SELECT rowid AS rid, run_id, step, idx, ax, ay, az, gx, gy, gz, temp_c, attempt \
              FROM samples WHERE run_id = ? AND rowid > ? ORDER BY rowid LIMIT ?",
         )
         .bind(run_id)
@@ -395,6 +424,46 @@ pub enum Write {
 #[derive(Clone, Debug)]
 pub struct Writer {
     tx: mpsc::Sender<Write>,
+    health: std::sync::Arc<Health>,
+}
+
+/// The writer's failures, shared with its handles.
+#[derive(Debug, Default)]
+struct Health {
+    /// Failed batches so far.
+    faults: std::sync::atomic::AtomicU64,
+    /// The reason of the last one ("database or disk is full", "the database file … was
+    /// removed").
+    last: std::sync::Mutex<Option<String>>,
+    /// The database file and its (device, inode) when the writer started.
+    file: Option<(std::path::PathBuf, (u64, u64))>,
+}
+
+impl Health {
+    fn record(&self, reason: &str) {
+        *self.last.lock().unwrap_or_else(|e| e.into_inner()) = Some(reason.to_string());
+        self.faults
+            .fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// Whether the database path still names the file the writer opened.
+    fn check_file(&self) -> Result<(), String> {
+        use std::os::unix::fs::MetadataExt;
+        let Some((path, id)) = &self.file else {
+            return Ok(());
+        };
+        match std::fs::metadata(path) {
+            Ok(m) if (m.dev(), m.ino()) == *id => Ok(()),
+            Ok(_) => Err(format!(
+                "the database file {} was replaced by another file",
+                path.display()
+            )),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                Err(format!("the database file {} was removed", path.display()))
+            }
+            Err(e) => Err(format!("the database file {}: {e}", path.display())),
+        }
+    }
 }
 
 /// Counters of the writer task, for benchmarks and the station view.
@@ -406,16 +475,45 @@ pub struct WriterStats {
 }
 
 impl Writer {
-    /// Starts the writer task on its own connection of `pool`. `capacity` bounds the
-    /// channel (in messages); senders wait when it is full, so nothing is dropped.
+    /// Starts the writer task on its own connection to `pool`'s database. `capacity`
+    /// bounds the channel (in messages); senders wait when it is full, so nothing is
+    /// dropped.
     pub fn spawn(
         pool: SqlitePool,
         capacity: usize,
     ) -> (Writer, std::sync::Arc<WriterStats>, JoinHandle<()>) {
+        use std::os::unix::fs::MetadataExt;
         let (tx, rx) = mpsc::channel(capacity);
         let stats = std::sync::Arc::new(WriterStats::default());
-        let task = tokio::spawn(writer_task(pool, rx, stats.clone()));
-        (Writer { tx }, stats, task)
+        // Reconnections never create a database: a missing file is a fault to report.
+        let options = (*pool.connect_options())
+            .clone()
+            .create_if_missing(false)
+            .busy_timeout(WRITER_BUSY_TIMEOUT);
+        let path = options.get_filename().to_path_buf();
+        let file = (!is_memory(&path))
+            .then(|| std::fs::metadata(&path).ok())
+            .flatten()
+            .map(|m| (path, (m.dev(), m.ino())));
+        let health = std::sync::Arc::new(Health {
+            file,
+            ..Health::default()
+        });
+        let batcher = Batcher {
+            options,
+            conn: None,
+            pending: PendingSamples {
+                rows: Vec::with_capacity(FLUSH_ROWS),
+            },
+            ops: Vec::new(),
+            retry: Vec::new(),
+            retry_at: None,
+            attempts: std::collections::HashMap::new(),
+            stats: stats.clone(),
+            health: health.clone(),
+        };
+        let task = tokio::spawn(writer_task(batcher, rx));
+        (Writer { tx, health }, stats, task)
     }
 
     pub async fn send(&self, w: Write) -> Result<()> {
@@ -429,39 +527,80 @@ impl Writer {
         self.send(Write::Flush(tx)).await?;
         match rx.await {
             Ok(Ok(())) => Ok(()),
-            Ok(Err(e)) => Err(StorageError::Db(sqlx::Error::Protocol(e))),
+            Ok(Err(e)) => Err(StorageError::Fault(e)),
             Err(_) => Err(StorageError::WriterGone),
         }
+    }
+
+    /// Failed batches so far (a run takes this as its baseline when it starts).
+    pub fn fault_count(&self) -> u64 {
+        self.health.faults.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    /// The reason of the latest failure if a batch failed after `count` were seen.
+    pub fn fault_since(&self, count: u64) -> Option<String> {
+        (self.fault_count() > count).then(|| {
+            self.health
+                .last
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .clone()
+                .unwrap_or_else(|| "a write failed".into())
+        })
+    }
+
+    /// Whether the database file is still the one the station opened (not removed or
+    /// replaced); the error says what happened to it.
+    pub fn check_file(&self) -> Result<(), String> {
+        self.health.check_file()
     }
 }
 
 /// Rows buffered before a flush, and the longest a buffered row waits.
 const FLUSH_ROWS: usize = 8 * SAMPLE_ROWS_PER_INSERT;
 const FLUSH_AFTER: Duration = Duration::from_millis(200);
+/// How often the writes kept from a failed batch are tried again.
+const RETRY_EVERY: Duration = Duration::from_secs(1);
+/// Run states and events kept for retry at most (the oldest go first beyond).
+const RETRY_KEEP: usize = 10_000;
+/// The writer's wait for a lock held by another connection of the station.
+const WRITER_BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 
 struct PendingSamples {
     rows: Vec<(i64, Option<i64>, Sample)>,
 }
 
-async fn writer_task(
-    pool: SqlitePool,
-    mut rx: mpsc::Receiver<Write>,
+/// The writer task's state: what is buffered, what is kept from failed batches, and
+/// its connection (closed after a failure, opened again for the next batch).
+struct Batcher {
+    options: SqliteConnectOptions,
+    conn: Option<sqlx::SqliteConnection>,
+    pending: PendingSamples,
+    /// Other writes waiting to go into the same transaction as the samples before them.
+    ops: Vec<Write>,
+    /// Run states and events of failed batches, applied first in the next batch.
+    retry: Vec<Write>,
+    retry_at: Option<tokio::time::Instant>,
+    /// Current attempt of each run seen (forgotten on every state change of the run).
+    attempts: std::collections::HashMap<i64, i64>,
     stats: std::sync::Arc<WriterStats>,
-) {
-    let mut pending = PendingSamples {
-        rows: Vec::with_capacity(FLUSH_ROWS),
-    };
-    // Other writes waiting to go into the same transaction as the samples before them.
-    let mut ops: Vec<Write> = Vec::new();
+    health: std::sync::Arc<Health>,
+}
+
+async fn writer_task(mut b: Batcher, mut rx: mpsc::Receiver<Write>) {
     let mut deadline: Option<tokio::time::Instant> = None;
     // The first write failure since the last `Flush`, reported to its sender.
     let mut failed: Option<String> = None;
     loop {
-        let msg = match deadline {
+        let wake = match (deadline, b.retry_at) {
+            (Some(a), Some(r)) => Some(a.min(r)),
+            (a, r) => a.or(r),
+        };
+        let msg = match wake {
             Some(d) => tokio::select! {
                 m = rx.recv() => m,
                 _ = tokio::time::sleep_until(d) => {
-                    if let Err(e) = flush(&pool, &mut pending, &mut ops, &stats).await {
+                    if let Err(e) = b.flush().await {
                         failed.get_or_insert(e);
                     }
                     deadline = None;
@@ -471,7 +610,17 @@ async fn writer_task(
             None => rx.recv().await,
         };
         let Some(msg) = msg else {
-            let _ = flush(&pool, &mut pending, &mut ops, &stats).await;
+            let _ = b.flush().await;
+            if !b.retry.is_empty() {
+                tracing::error!(
+                    writes = b.retry.len(),
+                    "storage writer stopping with run states/events the database never took"
+                );
+            }
+            if let Some(c) = b.conn.take() {
+                let _ =
+                    tokio::time::timeout(Duration::from_secs(2), sqlx::Connection::close(c)).await;
+            }
             return;
         };
         match msg {
@@ -480,12 +629,12 @@ async fn writer_task(
                 step,
                 samples,
             } => {
-                pending
+                b.pending
                     .rows
                     .extend(samples.into_iter().map(|s| (run_id, step, s)));
             }
             Write::Flush(reply) => {
-                let r = flush(&pool, &mut pending, &mut ops, &stats).await;
+                let r = b.flush().await;
                 deadline = None;
                 let r = match failed.take() {
                     Some(e) => Err(e),
@@ -494,10 +643,16 @@ async fn writer_task(
                 let _ = reply.send(r);
                 continue;
             }
-            other => ops.push(other),
+            other => {
+                if let Write::State { run_id, .. } = &other {
+                    // A resume starts a new attempt: read it again.
+                    b.attempts.remove(run_id);
+                }
+                b.ops.push(other)
+            }
         }
-        if pending.rows.len() >= FLUSH_ROWS || ops.len() >= 64 {
-            if let Err(e) = flush(&pool, &mut pending, &mut ops, &stats).await {
+        if b.pending.rows.len() >= FLUSH_ROWS || b.ops.len() >= 64 {
+            if let Err(e) = b.flush().await {
                 failed.get_or_insert(e);
             }
             deadline = None;
@@ -507,73 +662,246 @@ async fn writer_task(
     }
 }
 
-/// Writes the buffered samples then the other writes in one transaction. A failed
-/// transaction is retried once; if it fails again the error is logged and counted
-/// (the writes are lost: the station reports it, it never hides it).
-async fn flush(
-    pool: &SqlitePool,
-    pending: &mut PendingSamples,
-    ops: &mut Vec<Write>,
-    stats: &WriterStats,
-) -> Result<(), String> {
-    use std::sync::atomic::Ordering::Relaxed;
-    if pending.rows.is_empty() && ops.is_empty() {
-        return Ok(());
+/// Whether a failed batch may succeed later unchanged: the disk or the file (full, I/O,
+/// read-only, locked, cannot open, gone), as opposed to a write the database refuses
+/// (a constraint), which is never retried.
+fn is_transient(e: &StorageError) -> bool {
+    match e {
+        StorageError::Db(sqlx::Error::Database(d)) => {
+            let code = d.code().and_then(|c| c.parse::<i64>().ok()).unwrap_or(0);
+            // SQLITE_BUSY, LOCKED, READONLY, IOERR, FULL, CANTOPEN (primary codes).
+            matches!(code & 0xff, 5 | 6 | 8 | 10 | 13 | 14)
+        }
+        StorageError::Db(
+            sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed,
+        ) => true,
+        StorageError::Db(_) => false,
+        _ => true,
     }
-    let mut last_err = None;
-    for _attempt in 0..2 {
-        match write_batch(pool, &pending.rows, ops).await {
-            Ok(()) => {
-                stats
-                    .samples_written
-                    .fetch_add(pending.rows.len() as u64, Relaxed);
-                stats.batches.fetch_add(1, Relaxed);
-                pending.rows.clear();
-                ops.clear();
-                return Ok(());
-            }
-            Err(e) => {
-                tracing::warn!(error = %e, "storage write failed, retrying");
-                last_err = Some(e);
+}
+
+/// The words of a storage error for the run's `error` ("database or disk is full").
+fn fault_reason(e: &StorageError) -> String {
+    match e {
+        StorageError::Db(sqlx::Error::Database(d)) => d.message().to_string(),
+        StorageError::Db(sqlx::Error::Io(io)) => format!("I/O error: {io}"),
+        other => other.to_string(),
+    }
+}
+
+impl Batcher {
+    /// Writes the kept writes, the buffered samples then the other writes in one
+    /// transaction. A failed transaction is rolled back, its connection closed, and
+    /// tried once more on a new connection; if it fails again the reason is published
+    /// (the active run fails naming it), the samples and step records are lost (logged
+    /// and counted: the station reports it, it never hides it) and the run states and
+    /// events are kept for the next try, every [`RETRY_EVERY`].
+    async fn flush(&mut self) -> Result<(), String> {
+        use std::sync::atomic::Ordering::Relaxed;
+        if self.pending.rows.is_empty() && self.ops.is_empty() && self.retry.is_empty() {
+            return Ok(());
+        }
+        let mut last_err = String::new();
+        let mut kind = Fault::Transient;
+        for attempt in 0..2 {
+            match self.try_batch().await {
+                Ok(()) => {
+                    self.stats
+                        .samples_written
+                        .fetch_add(self.pending.rows.len() as u64, Relaxed);
+                    self.stats.batches.fetch_add(1, Relaxed);
+                    if !self.retry.is_empty() {
+                        tracing::info!(
+                            writes = self.retry.len(),
+                            "storage accepts writes again: the run states and events kept \
+                             since the fault are on disk"
+                        );
+                    }
+                    self.pending.rows.clear();
+                    self.ops.clear();
+                    self.retry.clear();
+                    self.retry_at = None;
+                    return Ok(());
+                }
+                Err((e, fault)) => {
+                    if attempt == 0 && fault == Fault::Transient && self.retry_at.is_none() {
+                        tracing::warn!(error = %e, "storage write failed, retrying");
+                    }
+                    last_err = e;
+                    kind = fault;
+                    if fault != Fault::Transient {
+                        break;
+                    }
+                }
             }
         }
+        let was_retrying = self.retry_at.is_some();
+        if !was_retrying || !self.pending.rows.is_empty() || !self.ops.is_empty() {
+            tracing::error!(
+                error = %last_err,
+                samples = self.pending.rows.len(),
+                other = self.ops.len(),
+                "storage write failed twice: these samples and step records are lost; run \
+                 states and events are kept and retried"
+            );
+            self.stats.errors.fetch_add(1, Relaxed);
+            self.health.record(&last_err);
+        }
+        self.pending.rows.clear();
+        if kind == Fault::Refused {
+            // The database refused one of these writes: trying it again cannot help
+            // (the run states and events kept from earlier faults are tried alone).
+            self.ops.clear();
+        }
+        let kept = self
+            .ops
+            .drain(..)
+            .filter(|w| matches!(w, Write::State { .. } | Write::Event { .. }));
+        self.retry.extend(kept);
+        if self.retry.len() > RETRY_KEEP {
+            let excess = self.retry.len() - RETRY_KEEP;
+            self.retry.drain(..excess);
+        }
+        self.retry_at = (!self.retry.is_empty()).then(|| tokio::time::Instant::now() + RETRY_EVERY);
+        Err(last_err)
     }
-    let e = last_err.map(|e| e.to_string()).unwrap_or_default();
-    tracing::error!(
-        error = %e,
-        samples = pending.rows.len(),
-        other = ops.len(),
-        "storage write failed twice; these writes are lost"
-    );
-    stats.errors.fetch_add(1, Relaxed);
-    pending.rows.clear();
-    ops.clear();
-    Err(e)
+
+    /// One transaction; on failure the connection is closed.
+    async fn try_batch(&mut self) -> Result<(), (String, Fault)> {
+        self.health.check_file().map_err(|e| (e, Fault::File))?;
+        if self.conn.is_none() {
+            use sqlx::ConnectOptions;
+            let c = self
+                .options
+                .connect()
+                .await
+                .map_err(|e| (fault_reason(&StorageError::Db(e)), Fault::Transient))?;
+            self.conn = Some(c);
+        }
+        let conn = self.conn.as_mut().expect("connected");
+        let r = write_batch(
+            conn,
+            &self.retry,
+            &self.pending.rows,
+            &self.ops,
+            &mut self.attempts,
+        )
+        .await;
+        if let Err(e) = r {
+            // The connection may be left in any state (a transaction half rolled back,
+            // a lock held): close it, a new one takes the next batch.
+            if let Some(c) = self.conn.take() {
+                let _ =
+                    tokio::time::timeout(Duration::from_secs(2), sqlx::Connection::close(c)).await;
+            }
+            let kind = if is_transient(&e) {
+                Fault::Transient
+            } else {
+                Fault::Refused
+            };
+            return Err((fault_reason(&e), kind));
+        }
+        Ok(())
+    }
+}
+
+/// What kind of failure a batch met.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Fault {
+    /// The disk or the connection: may pass later unchanged.
+    Transient,
+    /// The database file is gone or replaced: not tried again at once.
+    File,
+    /// The database refused a write (a constraint): never tried again.
+    Refused,
 }
 
 async fn write_batch(
-    pool: &SqlitePool,
+    conn: &mut sqlx::SqliteConnection,
+    retry: &[Write],
     rows: &[(i64, Option<i64>, Sample)],
     ops: &[Write],
+    attempts: &mut std::collections::HashMap<i64, i64>,
 ) -> Result<()> {
-    let mut tx = pool.begin().await?;
-    insert_sample_rows(&mut tx, rows).await?;
-    for op in ops {
-        apply(&mut tx, op).await?;
+    use sqlx::Connection;
+    let mut tx = conn.begin().await?;
+    match fill_batch(&mut tx, retry, rows, ops, attempts).await {
+        Ok(()) => {
+            tx.commit().await?;
+            Ok(())
+        }
+        Err(e) => {
+            let _ = tx.rollback().await;
+            // Attempts read inside the rolled-back transaction are still right (they are
+            // not written here), but read them again anyway after a failure.
+            attempts.clear();
+            Err(e)
+        }
     }
-    tx.commit().await?;
+}
+
+async fn fill_batch(
+    conn: &mut sqlx::SqliteConnection,
+    retry: &[Write],
+    rows: &[(i64, Option<i64>, Sample)],
+    ops: &[Write],
+    attempts: &mut std::collections::HashMap<i64, i64>,
+) -> Result<()> {
+    for op in retry {
+        apply(&mut *conn, op).await?;
+    }
+    // Rows of a batch mostly belong to one run: count them per run in arrival order.
+    let mut per_run: Vec<(i64, i64)> = Vec::new();
+    for (run_id, _, _) in rows {
+        match per_run.last_mut() {
+            Some((r, n)) if r == run_id => *n += 1,
+            _ => match per_run.iter_mut().find(|(r, _)| r == run_id) {
+                Some((_, n)) => *n += 1,
+                None => per_run.push((*run_id, 1)),
+            },
+        }
+    }
+    for (run_id, _) in &per_run {
+        if !attempts.contains_key(run_id) {
+            let a: Option<(i64,)> = sqlx::query_as("SELECT attempt FROM runs WHERE id = ?")
+                .bind(run_id)
+                .fetch_optional(&mut *conn)
+                .await?;
+            attempts.insert(*run_id, a.map_or(1, |a| a.0));
+        }
+    }
+    insert_rows(&mut *conn, rows, attempts).await?;
+    for (run_id, n) in &per_run {
+        sqlx::query("UPDATE runs SET samples_logged = samples_logged + ? WHERE id = ?")
+            .bind(n)
+            .bind(run_id)
+            .execute(&mut *conn)
+            .await?;
+    }
+    for op in ops {
+        apply(&mut *conn, op).await?;
+    }
     Ok(())
 }
 
-/// Multi-row inserts of samples, [`SAMPLE_ROWS_PER_INSERT`] rows per statement.
+/// Multi-row inserts of samples, [`SAMPLE_ROWS_PER_INSERT`] rows per statement (as
+/// attempt 1; `runs.samples_logged` is the writer's, not updated here).
 pub async fn insert_sample_rows(
     conn: &mut sqlx::SqliteConnection,
     rows: &[(i64, Option<i64>, Sample)],
 ) -> Result<()> {
+    insert_rows(conn, rows, &std::collections::HashMap::new()).await
+}
+
+async fn insert_rows(
+    conn: &mut sqlx::SqliteConnection,
+    rows: &[(i64, Option<i64>, Sample)],
+    attempts: &std::collections::HashMap<i64, i64>,
+) -> Result<()> {
     const _: () = assert!(SAMPLE_ROWS_PER_INSERT * SAMPLE_COLUMNS < 32766);
     for chunk in rows.chunks(SAMPLE_ROWS_PER_INSERT) {
         let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(
-            "INSERT INTO samples (run_id, step, idx, ax, ay, az, gx, gy, gz, temp_c) ",
+            "INSERT INTO samples (run_id, step, idx, ax, ay, az, gx, gy, gz, temp_c, attempt) ",
         );
         qb.push_values(chunk, |mut b, (run_id, step, s)| {
             b.push_bind(*run_id)
@@ -585,7 +913,8 @@ pub async fn insert_sample_rows(
                 .push_bind(s.gyro_radps[0])
                 .push_bind(s.gyro_radps[1])
                 .push_bind(s.gyro_radps[2])
-                .push_bind(s.temperature_c);
+                .push_bind(s.temperature_c)
+                .push_bind(attempts.get(run_id).copied().unwrap_or(1));
         });
         qb.build().persistent(true).execute(&mut *conn).await?;
     }
@@ -604,7 +933,8 @@ async fn apply(conn: &mut sqlx::SqliteConnection, op: &Write) -> Result<()> {
         Write::StepDone { run_id, step } => {
             sqlx::query(
                 "UPDATE steps SET state = 'done', first_index = ?, last_index = ?, samples = ?, \
-                 lost = ?, stats_json = ?, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') \
+                 lost = ?, stats_json = ?, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), \
+                 attempt = (SELECT attempt FROM runs WHERE id = steps.run_id) \
                  WHERE run_id = ? AND idx = ?",
             )
             .bind(step.first_index)
@@ -744,6 +1074,59 @@ mod tests {
         assert!(writer.flush().await.is_err());
         assert_eq!(stats.errors.load(std::sync::atomic::Ordering::Relaxed), 1);
         writer.flush().await.unwrap();
+        drop(writer);
+        task.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn the_writer_keeps_the_sample_count_and_attempt_with_the_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let pool = open(&format!("sqlite://{}/t.db", dir.path().display()))
+            .await
+            .unwrap();
+        let run_id = insert_run(&pool, &new_run()).await.unwrap();
+        let (writer, _stats, task) = Writer::spawn(pool.clone(), 4);
+        let send = |from: u64| Write::Samples {
+            run_id,
+            step: Some(0),
+            samples: (from..from + 1500).map(sample).collect(),
+        };
+        writer.send(send(0)).await.unwrap();
+        writer.flush().await.unwrap();
+        assert_eq!(
+            run(&pool, run_id).await.unwrap().unwrap().samples_logged,
+            1500
+        );
+        // A resume: the same indices again, as attempt 2.
+        assert_eq!(begin_attempt(&pool, run_id).await.unwrap(), 2);
+        writer
+            .send(Write::State {
+                run_id,
+                state: "running".into(),
+                error: None,
+                started: true,
+                finished: false,
+            })
+            .await
+            .unwrap();
+        writer.send(send(0)).await.unwrap();
+        writer.flush().await.unwrap();
+        let row = run(&pool, run_id).await.unwrap().unwrap();
+        assert_eq!(row.samples_logged, 3000);
+        assert_eq!(sample_count(&pool, run_id).await.unwrap(), 3000);
+        let rows: Vec<SampleRow> = samples(&pool, run_id)
+            .map(|r| r.unwrap())
+            .collect::<Vec<_>>()
+            .await;
+        let ids: std::collections::HashSet<_> =
+            rows.iter().map(|r| (r.step, r.idx, r.attempt)).collect();
+        assert_eq!(
+            ids.len(),
+            3000,
+            "no two samples share step, index and attempt"
+        );
+        assert_eq!(rows[0].attempt, 1);
+        assert_eq!(rows[2999].attempt, 2);
         drop(writer);
         task.await.unwrap();
     }

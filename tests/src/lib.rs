@@ -47,7 +47,17 @@ impl InProcess {
     pub async fn start_with(extra: &[&str], sim: SimConfig) -> Result<InProcess> {
         let dir = tempfile::tempdir()?;
         let db = format!("sqlite://{}/station.db", dir.path().display());
-        let mut args = vec!["server", "--db", &db, "--listen", "127.0.0.1:0"];
+        Self::start_on(&db, extra, sim, dir).await
+    }
+
+    /// Starts a station on the database `db` (a URL); `dir` is kept until shutdown.
+    pub async fn start_on(
+        db: &str,
+        extra: &[&str],
+        sim: SimConfig,
+        dir: tempfile::TempDir,
+    ) -> Result<InProcess> {
+        let mut args = vec!["server", "--db", db, "--listen", "127.0.0.1:0"];
         args.extend_from_slice(extra);
         let config = Config::parse_from_env_free(args);
         let token = config.api_token.clone();
@@ -252,7 +262,7 @@ pub fn csv_rows(csv: &str) -> usize {
     let mut lines = csv.lines();
     assert_eq!(
         lines.next(),
-        Some("run,step,index,ax,ay,az,gx,gy,gz,temp_c"),
+        Some("run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt"),
         "CSV header"
     );
     lines.filter(|l| !l.is_empty()).count()

@@ -142,7 +142,8 @@ async fn short_plan_completes_within_2u_with_live_events_and_csv() {
     assert!(rows > windowed, "moves and settling are logged too");
     let first = csv.lines().nth(1).unwrap();
     assert!(first.starts_with(&format!("{id},")), "{first}");
-    assert_eq!(first.split(',').count(), 10);
+    assert_eq!(first.split(',').count(), 11);
+    assert!(first.ends_with(",1"), "first attempt: {first}");
 
     let (_, list) = api.get("/api/runs").await.unwrap();
     assert_eq!(list[0]["id"], id.as_str());
@@ -166,9 +167,8 @@ async fn abort_mid_rotation_stops_the_table_and_keeps_samples() {
         .post(&format!("/api/runs/{id}/abort"), None)
         .await
         .unwrap();
-    assert_eq!(status, 200, "{body}");
-    assert_eq!(body["state"], "aborted", "{body}");
-    let run = api.run(&id).await.unwrap();
+    assert_eq!(status, 202, "abort accepted at once: {body}");
+    let run = api.wait_end(&id, Duration::from_secs(10)).await.unwrap();
     assert_eq!(run["state"], "aborted");
     let logged = run["samples_logged"].as_i64().unwrap();
     assert!(logged > 10_000, "samples kept: {logged}");

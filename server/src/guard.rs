@@ -1,0 +1,431 @@
+//! The HTTP guard (service-contract.md "The HTTP surface is the lab's, not the web's"):
+//! one tower layer in front of every route that keeps requests a foreign web page makes
+//! the technician's browser send away from the table.
+//!
+//! In order, before any handler runs:
+//! 1. On a loopback listen address (or whenever `--allow-host` is given) a `Host` other
+//!    than `localhost`, `127.0.0.1`, `[::1]` (any port) or an `--allow-host` name gets
+//!    `403` (DNS rebinding), whatever the method.
+//! 2. A `POST`, `PUT`, `PATCH` or `DELETE` with `Sec-Fetch-Site: cross-site`, or with an
+//!    `Origin` that is neither the station's own (`http://` + the `Host` it was addressed
+//!    to; on loopback any loopback name with that port) nor an `--allow-origin` URL, gets
+//!    `403`.
+//! 3. Such a request with a `Content-Type` other than `application/json`, or with a body
+//!    and no `Content-Type`, gets `415`. A body-less request without `Content-Type`
+//!    (`curl -X POST …/abort`) passes.
+//!
+//! Every response (the refusals too) carries `X-Content-Type-Options: nosniff`,
+//! `X-Frame-Options: DENY`, a `Content-Security-Policy` (same-origin scripts, styles,
+//! fetches; `frame-ancestors 'none'`; no forms, no plugins) that the embedded page
+//! satisfies, `Referrer-Policy: no-referrer` and `Cross-Origin-Resource-Policy:
+//! same-origin`. Refusals use the station's error body `{"error": …, "field": null}`.
+//! Requests without `Origin` (curl, Python) pass rule 2 unchanged.
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::task::{Context, Poll};
+
+use axum::Json;
+use axum::extract::Request;
+use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use tower::{Layer, Service};
+
+use crate::error::ErrorBody;
+
+/// The page's Content-Security-Policy: everything from the station itself, nothing
+/// inline, no framing, no plugins, no form submissions.
+pub const CONTENT_SECURITY_POLICY: &str = "default-src 'self'; script-src 'self'; \
+     style-src 'self'; img-src 'self' data:; connect-src 'self'; object-src 'none'; \
+     base-uri 'none'; form-action 'none'; frame-ancestors 'none'";
+
+/// What the guard allows beyond the station's own origin and host names.
+#[derive(Debug, Clone, Default)]
+pub struct GuardConfig {
+    /// The `--listen` address: the `Host` rule applies when it is a loopback address.
+    pub listen: Option<SocketAddr>,
+    /// `--allow-origin` values, normalised (`scheme://host[:port]`, lower case).
+    pub allow_origins: Vec<String>,
+    /// `--allow-host` names, lower case, without port.
+    pub allow_hosts: Vec<String>,
+}
+
+impl GuardConfig {
+    pub fn from_config(c: &crate::Config) -> GuardConfig {
+        GuardConfig {
+            listen: Some(c.listen),
+            allow_origins: c
+                .allow_origin
+                .iter()
+                .filter_map(|o| normalize_origin(o).ok())
+                .collect(),
+            allow_hosts: c
+                .allow_host
+                .iter()
+                .map(|h| h.trim().trim_end_matches('.').to_ascii_lowercase())
+                .filter(|h| !h.is_empty())
+                .collect(),
+        }
+    }
+
+    fn host_rule_applies(&self) -> bool {
+        self.listen.is_some_and(|l| l.ip().is_loopback()) || !self.allow_hosts.is_empty()
+    }
+}
+
+/// `--allow-origin` value parser: `scheme://host[:port]` (no path), normalised.
+pub fn normalize_origin(s: &str) -> Result<String, String> {
+    let t = s.trim().trim_end_matches('/').to_ascii_lowercase();
+    let Some((scheme, rest)) = t.split_once("://") else {
+        return Err(format!(
+            "expected an origin like http://host:port, got {s:?}"
+        ));
+    };
+    if !matches!(scheme, "http" | "https") || rest.is_empty() || rest.contains(['/', '?', '#']) {
+        return Err(format!(
+            "expected an origin like http://host:port (no path), got {s:?}"
+        ));
+    }
+    let (host, port) = split_host_port(rest);
+    let default_port = if scheme == "https" { 443 } else { 80 };
+    Ok(match port {
+        Some(p) if p != default_port => format!("{scheme}://{host}:{p}"),
+        _ => format!("{scheme}://{host}"),
+    })
+}
+
+/// `host[:port]` → (host lower-cased, port); IPv6 literals keep their brackets.
+fn split_host_port(s: &str) -> (String, Option<u16>) {
+    let s = s.trim();
+    if s.starts_with('[') {
+        if let Some(end) = s.find(']') {
+            let host = s[..=end].to_ascii_lowercase();
+            let port = s[end + 1..].strip_prefix(':').and_then(|p| p.parse().ok());
+            return (host, port);
+        }
+        return (s.to_ascii_lowercase(), None);
+    }
+    match s.rsplit_once(':') {
+        Some((h, p)) if !h.contains(':') => (h.to_ascii_lowercase(), p.parse().ok()),
+        _ => (s.to_ascii_lowercase(), None),
+    }
+}
+
+fn is_loopback_name(host: &str) -> bool {
+    matches!(
+        host.trim_end_matches('.'),
+        "localhost" | "127.0.0.1" | "[::1]"
+    )
+}
+
+/// The tower layer (apply it outermost).
+#[derive(Debug, Clone)]
+pub struct GuardLayer {
+    cfg: Arc<GuardConfig>,
+}
+
+impl GuardLayer {
+    pub fn new(cfg: GuardConfig) -> Self {
+        Self { cfg: Arc::new(cfg) }
+    }
+}
+
+impl<S> Layer<S> for GuardLayer {
+    type Service = Guard<S>;
+
+    fn layer(&self, inner: S) -> Guard<S> {
+        Guard {
+            inner,
+            cfg: self.cfg.clone(),
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Guard<S> {
+    inner: S,
+    cfg: Arc<GuardConfig>,
+}
+
+impl<S> Service<Request> for Guard<S>
+where
+    S: Service<Request, Response = Response> + Send + 'static,
+    S::Future: Send + 'static,
+{
+    type Response = Response;
+    type Error = S::Error;
+    type Future = Pin<Box<dyn Future<Output = Result<Response, S::Error>> + Send>>;
+
+    fn poll_ready(&mut self, cx: &mut Context<'_>) -> Poll<Result<(), Self::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: Request) -> Self::Future {
+        match check(&self.cfg, req.method(), req.headers()) {
+            Err((status, message)) => {
+                tracing::warn!(
+                    method = %req.method(),
+                    path = req.uri().path(),
+                    status = status.as_u16(),
+                    "refused: {message}"
+                );
+                let mut resp = (
+                    status,
+                    Json(ErrorBody {
+                        error: message,
+                        field: None,
+                    }),
+                )
+                    .into_response();
+                secure_headers(resp.headers_mut());
+                Box::pin(async move { Ok(resp) })
+            }
+            Ok(()) => {
+                let fut = self.inner.call(req);
+                Box::pin(async move {
+                    let mut resp = fut.await?;
+                    secure_headers(resp.headers_mut());
+                    Ok(resp)
+                })
+            }
+        }
+    }
+}
+
+/// Adds the protective headers (keeping any a handler set itself).
+pub fn secure_headers(h: &mut HeaderMap) {
+    let set = |h: &mut HeaderMap, name: header::HeaderName, value: &'static str| {
+        if !h.contains_key(&name) {
+            h.insert(name, HeaderValue::from_static(value));
+        }
+    };
+    set(h, header::X_CONTENT_TYPE_OPTIONS, "nosniff");
+    set(h, header::X_FRAME_OPTIONS, "DENY");
+    set(h, header::CONTENT_SECURITY_POLICY, CONTENT_SECURITY_POLICY);
+    set(h, header::REFERRER_POLICY, "no-referrer");
+    set(
+        h,
+        header::HeaderName::from_static("cross-origin-resource-policy"),
+        "same-origin",
+    );
+}
+
+/// The guard's decision for one request.
+pub fn check(
+    cfg: &GuardConfig,
+    method: &Method,
+    h: &HeaderMap,
+) -> Result<(), (StatusCode, String)> {
+    let forbidden = |m: String| Err((StatusCode::FORBIDDEN, m));
+    let host = match h.get(header::HOST) {
+        Some(v) => match v.to_str() {
+            Ok(s) => Some(split_host_port(s)),
+            Err(_) => return forbidden("the Host header is not readable text".into()),
+        },
+        None => None,
+    };
+    if cfg.host_rule_applies()
+        && let Some((name, _)) = &host
+    {
+        let bare = name.trim_end_matches('.');
+        let listen_ip = cfg
+            .listen
+            .filter(|l| !l.ip().is_unspecified())
+            .map(|l| match l.ip() {
+                std::net::IpAddr::V6(ip) => format!("[{ip}]"),
+                ip => ip.to_string(),
+            });
+        let ok = is_loopback_name(bare)
+            || cfg.allow_hosts.iter().any(|a| a == bare)
+            || listen_ip.as_deref() == Some(bare);
+        if !ok {
+            return forbidden(format!(
+                "Host {bare:?} is not this station's (localhost, 127.0.0.1, [::1]); \
+                 start the station with --allow-host {bare} to serve it under that name"
+            ));
+        }
+    }
+    let mutating = matches!(
+        *method,
+        Method::POST | Method::PUT | Method::PATCH | Method::DELETE
+    );
+    if !mutating {
+        return Ok(());
+    }
+    if let Some(site) = h.get("sec-fetch-site")
+        && site.as_bytes().eq_ignore_ascii_case(b"cross-site")
+    {
+        return forbidden(
+            "cross-site request refused: only the station's own page may change it".into(),
+        );
+    }
+    if let Some(origin) = h.get(header::ORIGIN) {
+        let origin = origin.to_str().unwrap_or("").trim();
+        if !origin_allowed(cfg, origin, host.as_ref()) {
+            return forbidden(format!(
+                "request from origin {origin:?} refused: only the station's own page \
+                 (or an --allow-origin URL) may change it"
+            ));
+        }
+    }
+    match h.get(header::CONTENT_TYPE) {
+        Some(ct) => {
+            let ct = ct.to_str().unwrap_or("");
+            let essence = ct.split(';').next().unwrap_or("").trim();
+            if !essence.eq_ignore_ascii_case("application/json") {
+                return Err((
+                    StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                    format!("Content-Type {ct:?} refused: the station takes application/json"),
+                ));
+            }
+        }
+        None => {
+            let has_body = h
+                .get(header::CONTENT_LENGTH)
+                .and_then(|v| v.to_str().ok())
+                .is_some_and(|v| v.trim() != "0")
+                || h.contains_key(header::TRANSFER_ENCODING);
+            if has_body {
+                return Err((
+                    StatusCode::UNSUPPORTED_MEDIA_TYPE,
+                    "a request body needs Content-Type: application/json".into(),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn origin_allowed(cfg: &GuardConfig, origin: &str, host: Option<&(String, Option<u16>)>) -> bool {
+    let Ok(origin) = normalize_origin(origin) else {
+        // `null` (sandboxed frames, file: pages) and anything unparsable.
+        return false;
+    };
+    if cfg.allow_origins.contains(&origin) {
+        return true;
+    }
+    let Some((host_name, host_port)) = host else {
+        return false;
+    };
+    let Some(rest) = origin.strip_prefix("http://") else {
+        return false;
+    };
+    let (o_name, o_port) = split_host_port(rest);
+    let (o_port, h_port) = (o_port.unwrap_or(80), host_port.unwrap_or(80));
+    if o_port != h_port {
+        return false;
+    }
+    let o_bare = o_name.trim_end_matches('.');
+    let h_bare = host_name.trim_end_matches('.');
+    o_bare == h_bare || (is_loopback_name(o_bare) && is_loopback_name(h_bare))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn headers(pairs: &[(&str, &str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(
+                header::HeaderName::from_bytes(k.as_bytes()).unwrap(),
+                HeaderValue::from_str(v).unwrap(),
+            );
+        }
+        h
+    }
+
+    fn loopback() -> GuardConfig {
+        GuardConfig {
+            listen: Some("127.0.0.1:8080".parse().unwrap()),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn origins_are_normalised() {
+        assert_eq!(
+            normalize_origin("HTTP://Lab.Example:80/").unwrap(),
+            "http://lab.example"
+        );
+        assert_eq!(
+            normalize_origin("https://x:8443").unwrap(),
+            "https://x:8443"
+        );
+        assert!(normalize_origin("lab.example").is_err());
+        assert!(normalize_origin("http://x/path").is_err());
+        assert!(normalize_origin("null").is_err());
+    }
+
+    #[test]
+    fn own_origin_passes_foreign_does_not() {
+        let c = loopback();
+        let post = Method::POST;
+        let own = headers(&[
+            ("host", "127.0.0.1:8080"),
+            ("origin", "http://127.0.0.1:8080"),
+        ]);
+        assert!(check(&c, &post, &own).is_ok());
+        let other_loopback = headers(&[
+            ("host", "127.0.0.1:8080"),
+            ("origin", "http://localhost:8080"),
+        ]);
+        assert!(check(&c, &post, &other_loopback).is_ok());
+        let other_port = headers(&[
+            ("host", "127.0.0.1:8080"),
+            ("origin", "http://localhost:3000"),
+        ]);
+        assert_eq!(check(&c, &post, &other_port).unwrap_err().0, 403);
+        let null = headers(&[("host", "127.0.0.1:8080"), ("origin", "null")]);
+        assert_eq!(check(&c, &post, &null).unwrap_err().0, 403);
+        let mut allowed = loopback();
+        allowed.allow_origins = vec!["https://lims.lab".into()];
+        let lims = headers(&[("host", "127.0.0.1:8080"), ("origin", "https://lims.lab")]);
+        assert!(check(&allowed, &post, &lims).is_ok());
+        // A GET from anywhere is fine (the browser's same-origin policy hides the answer).
+        let get = headers(&[
+            ("host", "localhost:8080"),
+            ("origin", "http://evil.example"),
+        ]);
+        assert!(check(&c, &Method::GET, &get).is_ok());
+    }
+
+    #[test]
+    fn rebinding_hosts_are_refused_on_loopback_only() {
+        let h = headers(&[("host", "evil.example:8080")]);
+        assert_eq!(check(&loopback(), &Method::GET, &h).unwrap_err().0, 403);
+        let mut c = loopback();
+        c.allow_hosts = vec!["evil.example".into()];
+        assert!(check(&c, &Method::GET, &h).is_ok());
+        let open = GuardConfig {
+            listen: Some("0.0.0.0:8080".parse().unwrap()),
+            ..Default::default()
+        };
+        assert!(check(&open, &Method::GET, &h).is_ok());
+        let v6 = headers(&[("host", "[::1]:8080")]);
+        assert!(check(&loopback(), &Method::GET, &v6).is_ok());
+    }
+
+    #[test]
+    fn content_types() {
+        let c = loopback();
+        let post = Method::POST;
+        let form = headers(&[
+            ("host", "localhost"),
+            ("content-type", "application/x-www-form-urlencoded"),
+            ("content-length", "0"),
+        ]);
+        assert_eq!(check(&c, &post, &form).unwrap_err().0, 415);
+        let bare_body = headers(&[("host", "localhost"), ("content-length", "2")]);
+        assert_eq!(check(&c, &post, &bare_body).unwrap_err().0, 415);
+        let empty = headers(&[("host", "localhost"), ("content-length", "0")]);
+        assert!(check(&c, &post, &empty).is_ok());
+        let json = headers(&[
+            ("host", "localhost"),
+            ("content-type", "Application/JSON; charset=utf-8"),
+        ]);
+        assert!(check(&c, &post, &json).is_ok());
+    }
+}
