@@ -9,6 +9,7 @@ import { refreshHistory, startHistory } from "./js/history.js";
 import { initNewRun, refreshPrediction } from "./js/newrun.js";
 import { initRun, leaveRun, onRunChange, showRun } from "./js/run.js";
 import { onStation, refreshStation, startStation, station } from "./js/station.js";
+import { initTable } from "./js/table.js";
 
 const VIEWS = ["view-new", "view-run", "view-history"];
 let shownRun = null;
@@ -91,6 +92,7 @@ onRunChange(() => {
   refreshHistory();
   refreshStation();
 });
+initTable();
 startStation();
 startHistory();
 window.addEventListener("hashchange", () => {

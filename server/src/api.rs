@@ -180,6 +180,9 @@ pub async fn station(State(state): State<AppState>) -> Json<serde_json::Value> {
     let active = state.runs.active_id().await;
     let mut v = state.devices.view().await;
     v["active_run"] = active.map_or(serde_json::Value::Null, |id| id.to_string().into());
+    // The wiring in force (`--table-geometry`) and the park position.
+    v["geometry"] = serde_json::to_value(crate::run::geometry(&state)).unwrap_or_default();
+    v["table"]["park_deg"] = serde_json::json!(state.config.park_deg.0);
     Json(v)
 }
 

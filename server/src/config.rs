@@ -132,6 +132,21 @@ pub struct Config {
     /// Largest accepted request body, bytes.
     #[arg(long, env = "STATION_BODY_LIMIT", default_value_t = 64 * 1024)]
     pub body_limit: usize,
+
+    /// The table's wiring (TOML: `[outer]`/`[middle]`/`[inner]` with `controller_axis`,
+    /// `sign`, `zero_offset_deg`); default: axes 1, 2, 3 as calibration-method.md's.
+    #[arg(long, env = "STATION_TABLE_GEOMETRY", value_name = "FILE")]
+    pub table_geometry: Option<crate::table_geometry::GeometryFile>,
+
+    /// Controller angles of axes 1, 2, 3 where a completed run and
+    /// `POST /api/table/park` leave the table, deg.
+    #[arg(
+        long,
+        env = "STATION_PARK_DEG",
+        default_value = "0,0,0",
+        allow_hyphen_values = true
+    )]
+    pub park_deg: crate::table_api::ParkDeg,
 }
 
 fn positive_f64(s: &str) -> Result<f64, String> {

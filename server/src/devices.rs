@@ -6,12 +6,19 @@
 //! the channel (never dropping), to the active run. With no run attached it consumes
 //! and discards; a built-in simulator at "max" speed is then paced to real time, so an
 //! idle station does not spin the simulator at full CPU.
+//!
+//! Serial devices come and go (`service-contract.md` "Devices come and go"): the
+//! station starts with a device absent or unopenable, shows why (`connected: false`,
+//! `error`), and tries again every [`RETRY`]; a link that drops (EOF, EIO) goes back to
+//! retrying, so re-pointing a `/dev/serial/by-id/…` link reconnects. A run in progress
+//! when a device drops ends `failed`: its table handle is pinned to the connection it
+//! started on, and the IMU pump closes its sample channel.
 
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use table_driver::imu::reader::{ImuReader, LastSample, spawn_reader};
+use table_driver::imu::reader::{LastSample, spawn_reader_with};
 use table_driver::imu::{ImuConfig, ImuCounters, ImuCountersSnapshot, Sample};
 use table_driver::table::{AxisSel, TableHandle};
 use table_driver::transport::DeviceSpec;
@@ -56,7 +63,12 @@ pub struct Devices {
     /// When the station view last queried the table (it queries at most every
     /// [`VIEW_REFRESH`], however many pages poll).
     last_refresh: Arc<Mutex<Option<std::time::Instant>>>,
+    /// Why the IMU is not connected (`None` while it is).
+    imu_error: Arc<Mutex<Option<String>>>,
 }
+
+/// How often an absent, unopenable or dropped serial device is tried again.
+pub const RETRY: Duration = Duration::from_secs(1);
 
 /// The station view's table refresh period.
 const VIEW_REFRESH: Duration = Duration::from_millis(250);
@@ -88,41 +100,56 @@ impl Devices {
             );
         }
         let mut background = Vec::new();
-        let (table_io, imu_io, sim_side): (BoxIo, BoxIo, _) = if table_sim {
+        let (table, table_task, imu_open, sim_side): (_, _, ImuOpener, _) = if table_sim {
             let (t, i, side) = spawn_sim(config, sim, imu_config)?;
-            (t, i, Some(side))
+            let (table, task) = table_driver::table::spawn(t);
+            let identity = tokio::time::timeout(Duration::from_secs(5), table.identify())
+                .await
+                .map_err(|_| anyhow::anyhow!("built-in simulator: no answer to *IDN? within 5 s"))?
+                .context("built-in simulator: *IDN?")?;
+            tracing::info!(%identity, "table controller connected");
+            let mut once = Some(i);
+            let open = Box::new(move || {
+                once.take()
+                    .ok_or_else(|| "the built-in simulator's IMU link closed".to_string())
+            });
+            (table, task, open as ImuOpener, Some(side))
         } else {
-            let tio = open("--table", &config.table, config.table_baud)?;
-            let iio = open("--imu", &config.imu, config.imu_baud)?;
-            (tio, iio, None)
+            let (path, baud) = serial_path("--table", &config.table, config.table_baud)?;
+            let (table, task) = table_driver::table::spawn_reconnecting(
+                move || {
+                    open_serial(&path, baud)
+                        .map(|io| Box::new(io) as Box<dyn table_driver::table::LineIo>)
+                },
+                table_driver::table::ClientConfig::default(),
+                RETRY,
+            );
+            let (path, baud) = serial_path("--imu", &config.imu, config.imu_baud)?;
+            let open = Box::new(move || open_serial(&path, baud).map(|io| Box::new(io) as BoxIo));
+            (table, task, open as ImuOpener, None)
         };
-        let (table, table_task) = table_driver::table::spawn(table_io);
         background.push(tokio::spawn(async move {
             let _ = table_task.await;
         }));
-        let reader = spawn_reader(imu_io, imu_config, 4096);
-        let identity = tokio::time::timeout(Duration::from_secs(5), table.identify())
-            .await
-            .map_err(|_| {
-                anyhow::anyhow!(
-                    "table controller at {}: no answer to *IDN? within 5 s",
-                    config.table
-                )
-            })?
-            .with_context(|| format!("table controller at {}: *IDN?", config.table))?;
-        tracing::info!(%identity, "table controller connected");
 
         let (sink_tx, sink_rx) = watch::channel(None);
+        let sink_tx = Arc::new(sink_tx);
         let live = Arc::new(Mutex::new(None));
-        let ImuReader {
-            samples,
-            counters,
-            last_sample,
-            ..
-        } = reader;
+        let counters = Arc::new(ImuCounters::new());
+        counters.set_disconnected();
+        let (last_tx, last_sample) = watch::channel(None);
+        let imu_error = Arc::new(Mutex::new(Some("not opened yet".to_string())));
         let pace = (table_sim && config.sim_speed == Speed::Max).then_some(config.imu_rate);
-        background.push(tokio::spawn(pump(
-            samples,
+        background.push(tokio::spawn(imu_link(
+            ImuLink {
+                open: imu_open,
+                reconnect: !table_sim,
+                config: imu_config,
+                counters: counters.clone(),
+                last: last_tx,
+                sink_tx: sink_tx.clone(),
+                error: imu_error.clone(),
+            },
             sink_rx,
             live.clone(),
             pace,
@@ -138,8 +165,9 @@ impl Devices {
                 imu_counters: counters,
                 last_decoded: last_sample,
                 live,
-                sink: Arc::new(sink_tx),
+                sink: sink_tx,
                 last_refresh: Arc::new(Mutex::new(None)),
+                imu_error,
             },
             sim_side,
             background,
@@ -171,6 +199,43 @@ impl Devices {
 
     pub fn live_json(&self) -> serde_json::Value {
         serde_json::to_value(self.live()).unwrap_or_default()
+    }
+
+    /// Why the IMU is not connected, or `None` while it is.
+    pub fn imu_error(&self) -> Option<String> {
+        if self.imu_counters.is_disconnected() {
+            Some(
+                self.imu_error
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .clone()
+                    .unwrap_or_else(|| "disconnected".into()),
+            )
+        } else {
+            None
+        }
+    }
+
+    /// `Err` naming the first device that is disconnected, and why.
+    pub fn check_connected(&self) -> Result<(), String> {
+        if !self.table.is_connected() {
+            let why = self
+                .table
+                .snapshot()
+                .last_error
+                .unwrap_or_else(|| "disconnected".into());
+            return Err(format!(
+                "the table controller ({}) is disconnected: {why}",
+                self.table_spec
+            ));
+        }
+        if let Some(why) = self.imu_error() {
+            return Err(format!(
+                "the IMU ({}) is disconnected: {why}",
+                self.imu_spec
+            ));
+        }
+        Ok(())
     }
 
     /// STOP ALL (ABORT if that fails), for shutdown.
@@ -238,6 +303,7 @@ impl Devices {
             "imu": {
                 "spec": self.imu_spec,
                 "connected": !counters.disconnected,
+                "error": self.imu_error(),
                 "format": self.imu_config.format.as_str(),
                 "rate_hz": self.imu_config.rate_hz,
                 "gyro": self.imu_config.gyro.as_str(),
@@ -254,14 +320,89 @@ pub trait Io: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'sta
 impl<T: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static> Io for T {}
 type BoxIo = Box<dyn Io>;
 
-fn open(flag: &str, spec: &DeviceSpec, default_baud: u32) -> anyhow::Result<BoxIo> {
+/// Opens one device line; the error is what the station shows (`error`).
+type ImuOpener = Box<dyn FnMut() -> Result<BoxIo, String> + Send>;
+
+fn serial_path(flag: &str, spec: &DeviceSpec, default_baud: u32) -> anyhow::Result<(String, u32)> {
     match spec {
-        DeviceSpec::Serial { path, baud } => {
-            let io = table_driver::transport::open_serial(path, baud.unwrap_or(default_baud))
-                .with_context(|| format!("{flag} {spec}"))?;
-            Ok(Box::new(io))
-        }
+        DeviceSpec::Serial { path, baud } => Ok((path.clone(), baud.unwrap_or(default_baud))),
         DeviceSpec::Sim => bail!("{flag} sim: not a serial device"),
+    }
+}
+
+/// Opens a serial line; the error reads `open PATH: reason`.
+fn open_serial(path: &str, baud: u32) -> Result<impl Io, String> {
+    table_driver::transport::open_serial(path, baud)
+        .map_err(|e| format!("open {path}: {}", e.source))
+}
+
+/// The IMU line's settings and shared state, for [`imu_link`].
+struct ImuLink {
+    open: ImuOpener,
+    reconnect: bool,
+    config: ImuConfig,
+    counters: Arc<ImuCounters>,
+    last: watch::Sender<Option<LastSample>>,
+    sink_tx: Arc<watch::Sender<Sink>>,
+    error: Arc<Mutex<Option<String>>>,
+}
+
+/// Owns the IMU line: opens it (again every [`RETRY`] while absent or after it drops,
+/// for a serial device), runs a reader on it and pumps its samples. When the line drops
+/// the active run's sample channel is closed (the run ends `failed`).
+async fn imu_link(
+    mut link: ImuLink,
+    mut sink: watch::Receiver<Sink>,
+    live: Arc<Mutex<Option<LiveView>>>,
+    pace_hz: Option<f64>,
+    shutdown: CancellationToken,
+) {
+    let set_error = |e: Option<String>| {
+        *link.error.lock().unwrap_or_else(|p| p.into_inner()) = e;
+    };
+    let mut last_logged: Option<String> = None;
+    loop {
+        let why = match (link.open)() {
+            Ok(io) => {
+                let (samples, task) = spawn_reader_with(
+                    io,
+                    link.config,
+                    4096,
+                    link.counters.clone(),
+                    link.last.clone(),
+                );
+                set_error(None);
+                last_logged = None;
+                tracing::info!("IMU connected");
+                pump(samples, &mut sink, live.clone(), pace_hz, shutdown.clone()).await;
+                if shutdown.is_cancelled() {
+                    return;
+                }
+                // The run (if any) must not go on with samples from another connection.
+                link.sink_tx.send_replace(None);
+                let why = match task.await {
+                    Ok(table_driver::imu::reader::ReaderEnd::Disconnected(e)) => {
+                        format!("link lost: {e}")
+                    }
+                    _ => "link lost: the line closed (EOF)".to_string(),
+                };
+                link.counters.set_disconnected();
+                why
+            }
+            Err(why) => why,
+        };
+        if last_logged.as_deref() != Some(why.as_str()) {
+            tracing::warn!("IMU not connected: {why}");
+            last_logged = Some(why.clone());
+        }
+        set_error(Some(why));
+        if !link.reconnect {
+            return;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep(RETRY) => {}
+            _ = shutdown.cancelled() => return,
+        }
     }
 }
 
@@ -281,6 +422,13 @@ fn spawn_sim(
         }
         (None, None) => table_driver::sim::SimConfig::default(),
     };
+    // The built-in table is wired as `--table-geometry` says unless its own
+    // description wires it (`[table.wiring]`).
+    if cfg.table.wiring.is_none()
+        && let Some(g) = &config.table_geometry
+    {
+        cfg.set_wiring(g.wiring);
+    }
     cfg.format = imu_config.format;
     cfg.rate_hz = imu_config.rate_hz;
     cfg.gyro = imu_config.gyro;
@@ -304,12 +452,12 @@ const LIVE_EVERY: Duration = Duration::from_millis(100);
 
 async fn pump(
     mut samples: mpsc::Receiver<Sample>,
-    mut sink: watch::Receiver<Sink>,
+    sink: &mut watch::Receiver<Sink>,
     live: Arc<Mutex<Option<LiveView>>>,
     pace_hz: Option<f64>,
     shutdown: CancellationToken,
 ) {
-    let mut current: Sink = None;
+    let mut current: Sink = sink.borrow_and_update().clone();
     let mut sums = LiveSums::default();
     let mut last_publish = Instant::now();
     // (wall time, sample index) at which the idle pacing started.

@@ -6,7 +6,8 @@
 //! - [`storage`]: SQLite (all SQL) and the writer task.
 //! - [`devices`]: the table client and the IMU pump task (live stats, forwarding).
 //! - [`run`]: the run manager and the procedure task.
-//! - [`api`], [`web`], [`openapi`]: HTTP.
+//! - [`api`], [`table_api`] (manual table control), [`web`], [`openapi`]: HTTP.
+//! - [`table_geometry`]: `--table-geometry`, the table's wiring.
 
 pub mod api;
 pub mod config;
@@ -16,6 +17,8 @@ pub mod openapi;
 pub mod run;
 pub mod solve;
 pub mod storage;
+pub mod table_api;
+pub mod table_geometry;
 pub mod web;
 
 use std::future::Future;
@@ -59,6 +62,12 @@ pub fn app(state: AppState) -> Router {
         .route("/api/runs/{id}/abort", post(api::abort_run))
         .route("/api/runs/{id}/resume", post(api::resume_run))
         .route("/api/plan/predict", post(api::predict))
+        .route("/api/table/move", post(table_api::table_move))
+        .route("/api/table/rate", post(table_api::table_rate))
+        .route("/api/table/stop", post(table_api::table_stop))
+        .route("/api/table/home", post(table_api::table_home))
+        .route("/api/table/park", post(table_api::table_park))
+        .route("/api/table/clear", post(table_api::table_clear))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
@@ -206,6 +215,11 @@ pub fn main_entry() -> std::process::ExitCode {
                 .unwrap_or_else(|_| "info,sqlx=warn,tower_http=warn".into()),
         )
         .with_writer(std::io::stderr)
+        // Colours only for a person at a terminal (not in a log file or a pipe).
+        .with_ansi(
+            std::io::IsTerminal::is_terminal(&std::io::stderr())
+                && std::env::var_os("NO_COLOR").is_none(),
+        )
         .init();
     let rt = match tokio::runtime::Runtime::new() {
         Ok(rt) => rt,

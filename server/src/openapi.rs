@@ -39,5 +39,7 @@ use crate::api;
 pub struct ApiDoc;
 
 pub async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
-    Json(ApiDoc::openapi())
+    let mut doc = ApiDoc::openapi();
+    doc.merge(crate::table_api::TableApiDoc::openapi());
+    Json(doc)
 }

@@ -140,6 +140,18 @@ impl RunManager {
         Ok(())
     }
 
+    /// Runs `f` while no run is active, holding the run slot so that none starts
+    /// meanwhile (manual table commands); `Err` with the active run's id otherwise.
+    pub async fn when_idle<T>(&self, f: impl Future<Output = T>) -> Result<T, i64> {
+        let g = self.inner.lock().await;
+        if let Some(a) = g.as_ref()
+            && !a.task.is_finished()
+        {
+            return Err(a.id);
+        }
+        Ok(f.await)
+    }
+
     /// Waits until no run is active (used at shutdown).
     pub async fn wait_idle(&self, timeout: Duration) {
         let rx = {
@@ -159,9 +171,9 @@ async fn wait_terminal(mut rx: watch::Receiver<Progress>, timeout: Duration) {
 // ---------------------------------------------------------------------------------
 // Starting and resuming
 
-/// The table geometry the station uses (the spec's default).
-fn geometry() -> TableGeometry {
-    TableGeometry::default()
+/// The table geometry the station uses: `--table-geometry`'s, else the spec's default.
+pub fn geometry(state: &AppState) -> TableGeometry {
+    crate::table_geometry::configured(&state.config)
 }
 
 /// Checks a plan and layout as `POST /api/runs` does: ranges (naming the field), the
@@ -191,7 +203,7 @@ pub fn validate(
             format!("plan.rate_dps gives fewer than 4 samples per revolution at {rate_hz} Hz"),
         ));
     }
-    match calib_solver::observability::check(plan, imu, &geometry()) {
+    match calib_solver::observability::check(plan, imu, &geometry(state)) {
         Ok(_) => Ok(Vec::new()),
         Err(e) if allow_unobservable => Ok(e.blind),
         Err(e) => Err(ApiError::Invalid {
@@ -265,6 +277,10 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
     }
     let allow_unobservable = req.allow_unobservable.unwrap_or(false);
     let blind = validate(state, &plan, &imu, allow_unobservable)?;
+    state
+        .devices
+        .check_connected()
+        .map_err(ApiError::Unavailable)?;
     let mut slot = state.runs.inner.lock().await;
     if let Some(a) = slot.as_ref()
         && !a.task.is_finished()
@@ -280,7 +296,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         "imu_format": state.config.imu_format,
         "imu_rate_hz": state.config.imu_rate,
         "imu_gyro": state.config.imu_gyro,
-        "geometry": geometry(),
+        "geometry": geometry(state),
         "allow_unobservable": allow_unobservable,
     });
     let steps = plan_steps(&plan);
@@ -339,6 +355,10 @@ pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
     let row = storage::run(&state.pool, id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
+    state
+        .devices
+        .check_connected()
+        .map_err(ApiError::Unavailable)?;
     if row.state != "interrupted" && row.state != "failed" {
         return Err(ApiError::Conflict(format!(
             "run {id} is {}; only an interrupted or failed run can be resumed",
@@ -565,10 +585,11 @@ impl Procedure {
         samples: mpsc::Receiver<Sample>,
     ) -> Self {
         let rate_hz = state.config.imu_rate;
-        let table = state.devices.table.clone();
+        // Pinned: a table unplugged and replugged under the run fails it.
+        let table = state.devices.table.pinned();
         let mut p = Procedure {
             id: spec.id,
-            geometry: geometry(),
+            geometry: geometry(&state),
             warmup_s: spec.warmup_s,
             rate_hz,
             table,
@@ -704,6 +725,7 @@ impl Procedure {
             self.finish_step(&step, stats).await?;
         }
         self.current_step = None;
+        self.park().await?;
         self.solve().await
     }
 
@@ -824,8 +846,44 @@ impl Procedure {
             .controller_deg(az, step.beta_deg, step.gamma_deg);
         let inner = Self::controller_axis(self.geometry.inner.controller_axis);
         let middle = Self::controller_axis(self.geometry.middle.controller_axis);
-        self.move_axis(inner, c[inner.index()]).await?;
-        self.move_axis(middle, c[middle.index()]).await?;
+        self.move_axis(inner, command_deg(inner, c[inner.index()]))
+            .await?;
+        self.move_axis(middle, command_deg(middle, c[middle.index()]))
+            .await?;
+        Ok(())
+    }
+
+    /// Leaves the table parked once every step is done: every axis to `--park-deg`
+    /// (controller angles), in position.
+    async fn park(&mut self) -> Result<(), Stop> {
+        let park = self.state.config.park_deg.0;
+        self.publish_label("parking the table".into());
+        for axis in Axis::ALL {
+            let t = self.table.clone();
+            self.table_op(
+                format!("MODE {} POS", axis.number()),
+                t.set_mode(axis, Mode::Pos),
+            )
+            .await?;
+        }
+        let t = self.table.clone();
+        let vel = self.state.config.move_dps;
+        let timeout = self.motion_timeout(360.0);
+        let moves = async move {
+            futures::future::try_join_all(
+                Axis::ALL.map(|a| t.move_to(a, park[a.index()], Some(vel), timeout)),
+            )
+            .await
+            .map(|_| ())
+        };
+        let [a1, a2, a3] = park;
+        self.table_op(format!("park at {a1}°, {a2}°, {a3}°"), moves)
+            .await?;
+        self.event(
+            "table",
+            format!("table parked at {a1}°, {a2}°, {a3}° (controller angles)"),
+        )
+        .await;
         Ok(())
     }
 
@@ -988,7 +1046,7 @@ impl Procedure {
             .geometry
             .controller_deg(az, step.beta_deg, step.gamma_deg);
         let outer = self.outer();
-        self.move_axis(outer, c[outer.index()].rem_euclid(360.0))
+        self.move_axis(outer, command_deg(outer, c[outer.index()]))
             .await?;
         let first = self.settle(0.0).await?;
         let n = calib_solver::plan::window_samples(self.plan.static_dwell_s, self.rate_hz);
@@ -1210,6 +1268,17 @@ impl Procedure {
     }
 }
 
+/// A controller angle as the protocol reports that axis: axis 1 in [0, 360), axes 2
+/// and 3 in (−180, 180] (a wiring's sign and zero offset can leave either range).
+fn command_deg(axis: Axis, deg: f64) -> f64 {
+    if axis == Axis::Outer {
+        deg.rem_euclid(360.0)
+    } else {
+        let w = (deg + 180.0).rem_euclid(360.0) - 180.0;
+        if w == -180.0 { 180.0 } else { w }
+    }
+}
+
 async fn next_sample(rx: &mut mpsc::Receiver<Sample>, timeout_s: f64) -> Result<Sample, Stop> {
     match tokio::time::timeout(Duration::from_secs_f64(timeout_s), rx.recv()).await {
         Ok(Some(s)) => Ok(s),
@@ -1226,7 +1295,8 @@ pub fn predict(
     allow_unobservable: bool,
 ) -> Result<serde_json::Value, ApiError> {
     validate(state, plan, imu, allow_unobservable)?;
-    crate::solve::predict(state, plan, imu, &geometry()).map_err(|e| ApiError::invalid("plan", e))
+    crate::solve::predict(state, plan, imu, &geometry(state))
+        .map_err(|e| ApiError::invalid("plan", e))
 }
 
 #[cfg(test)]

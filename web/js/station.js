@@ -81,7 +81,7 @@ export function countersList(c) {
     ["frames", "Frames", c.frames, "samples accepted (each delivered to the station)"],
     ["rejected", "Rejected", c.rejected, "frames refused (CRC, checksum, parse, invalid)"],
     ["lost", "Lost", c.lost, "sample-clock slots with no frame (sequence gaps)"],
-    ["consumer_full", "Consumer full", c.consumer_full, "times the station's sample queue was full and the reader waited (back-pressure; nothing is dropped)"],
+    ["consumer_full", "Reader waits (queue full)", c.consumer_full, "\"consumer full\": times the IMU reader found the station's sample queue full and waited for it (back-pressure: nothing is dropped). It counts while the station is idle or busy too; not a fault. Lost samples show under Lost."],
     ["skipped_headers", "Other messages", c.skipped_headers, "other recognised messages skipped (KVH Format B/C/BIT, other $VN)"],
     ["discarded_bytes", "Discarded bytes", c.discarded_bytes, "bytes dropped while resynchronising (garbage, partial frames)"],
     ["device_errors", "Device errors", c.device_errors, "$VNERR reports from the IMU"],
@@ -116,8 +116,13 @@ function renderImu(m) {
       live && Array.isArray(live.accel_mps2)
         ? [el("dt", {}, "Accel, m/s²"), el("dd", { class: "num" }, live.accel_mps2.map((v) => fmt(v, 4)).join("  "))]
         : null,
+      live && Array.isArray(live.gyro_radps)
+        ? [el("dt", {}, "Gyro, °/s"), el("dd", { class: "num", id: "imu-live-gyro" }, live.gyro_radps.map((v) => fmt((v * 180) / Math.PI, 3)).join("  "))]
+        : null,
+      live && isNum(live.temperature_c) ? [el("dt", {}, "Temperature"), el("dd", { class: "num", id: "imu-live-temp" }, `${fmt(live.temperature_c, 1)} °C`)] : null,
     ),
     el("dl", { class: "kv counters", id: "imu-counters" }, countersList(m.counters)),
+    el("p", { class: "muted small" }, "Reader waits count back-pressure (the station briefly busy), not lost data."),
   );
 }
 
@@ -133,7 +138,7 @@ function render(s) {
   );
   const problems = [];
   if (t.connected === false) problems.push(`The table controller (${t.spec || "?"}) is disconnected${t.error ? `: ${t.error}` : ""}.`);
-  if (m.connected === false || (m.counters && m.counters.disconnected)) problems.push(`The IMU (${m.spec || "?"}) is disconnected: no samples are arriving.`);
+  if (m.connected === false || (m.counters && m.counters.disconnected)) problems.push(`The IMU (${m.spec || "?"}) is disconnected: no samples are arriving${m.error ? ` (${m.error})` : ""}.`);
   const faults = (t.axes || []).filter((a) => a.fault).map((a) => a.axis);
   if (faults.length) problems.push(`Table axis ${faults.join(", ")} reports a fault.`);
   banner(problems);

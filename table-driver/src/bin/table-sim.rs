@@ -33,6 +33,10 @@ struct Args {
     /// Print the effective configuration as TOML to stderr.
     #[arg(long)]
     print_config: bool,
+    /// Wire the table as this file says: the station's `--table-geometry` format
+    /// (`[outer]`/`[middle]`/`[inner]` with `controller_axis`, `sign`, `zero_offset_deg`).
+    #[arg(long, value_name = "FILE")]
+    table_geometry: Option<PathBuf>,
 
     #[arg(long)]
     seed: Option<u64>,
@@ -128,6 +132,11 @@ fn build_config(args: &Args) -> Result<SimConfig, String> {
         if let Some(v) = src {
             *dst = v;
         }
+    }
+    if let Some(p) = &args.table_geometry {
+        let w =
+            table_driver::table::Wiring::load(p).map_err(|e| format!("--table-geometry {e}"))?;
+        cfg.set_wiring(w);
     }
     if args.ideal_imu {
         cfg.imu = cfg.imu.ideal();

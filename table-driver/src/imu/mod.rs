@@ -295,6 +295,11 @@ impl ImuCounters {
         self.disconnected.store(true, Ordering::Release);
     }
 
+    /// Marks the stream as (re)connected.
+    pub fn set_connected(&self) {
+        self.disconnected.store(false, Ordering::Release);
+    }
+
     pub fn is_disconnected(&self) -> bool {
         self.disconnected.load(Ordering::Acquire)
     }

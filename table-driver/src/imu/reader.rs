@@ -62,19 +62,40 @@ pub fn spawn_reader<R>(io: R, config: ImuConfig, capacity: usize) -> ImuReader
 where
     R: AsyncRead + Unpin + Send + 'static,
 {
-    if let Err(e) = config.validate() {
-        panic!("spawn_reader: {e}");
-    }
-    let (tx, rx) = mpsc::channel(capacity);
     let counters = Arc::new(ImuCounters::new());
     let (last_tx, last_rx) = watch::channel(None);
-    let task = tokio::spawn(run(io, config, tx, counters.clone(), last_tx));
+    let (samples, task) = spawn_reader_with(io, config, capacity, counters.clone(), last_tx);
     ImuReader {
-        samples: rx,
+        samples,
         counters,
         last_sample: last_rx,
         task,
     }
+}
+
+/// As [`spawn_reader`], counting into `counters` and publishing the last sample on
+/// `last` that outlive this connection (a station that reopens a replugged IMU keeps
+/// one set of counters; `disconnected` is cleared when this reader starts).
+///
+/// # Panics
+/// As [`spawn_reader`].
+pub fn spawn_reader_with<R>(
+    io: R,
+    config: ImuConfig,
+    capacity: usize,
+    counters: Arc<ImuCounters>,
+    last: watch::Sender<Option<LastSample>>,
+) -> (mpsc::Receiver<Sample>, JoinHandle<ReaderEnd>)
+where
+    R: AsyncRead + Unpin + Send + 'static,
+{
+    if let Err(e) = config.validate() {
+        panic!("spawn_reader: {e}");
+    }
+    let (tx, rx) = mpsc::channel(capacity);
+    counters.set_connected();
+    let task = tokio::spawn(run(io, config, tx, counters, last));
+    (rx, task)
 }
 
 /// Rejections are logged one by one at first, then every 1000th, so that a broken line

@@ -204,6 +204,30 @@ impl SimConfig {
         Ok(cfg)
     }
 
+    /// Wires the simulated table as `wiring` says. Per-axis limits still at their
+    /// defaults follow the roles (the fast, continuous outer axis's limits go to the
+    /// controller axis wired as outer); limits set explicitly stay as they are.
+    pub fn set_wiring(&mut self, wiring: crate::table::Wiring) {
+        let d = TableConfig::default();
+        let roles = wiring.roles();
+        let follow = |arr: [f64; 3], def: [f64; 3]| {
+            if arr != def {
+                return arr;
+            }
+            let mut out = def;
+            for (role, m) in roles.iter().enumerate() {
+                out[usize::from(m.controller_axis.clamp(1, 3) - 1)] = def[role];
+            }
+            out
+        };
+        let t = &mut self.table;
+        t.max_rate_dps = follow(t.max_rate_dps, d.max_rate_dps);
+        t.max_accel_dps2 = follow(t.max_accel_dps2, d.max_accel_dps2);
+        t.default_vel_dps = follow(t.default_vel_dps, d.default_vel_dps);
+        t.default_accel_dps2 = follow(t.default_accel_dps2, d.default_accel_dps2);
+        t.wiring = Some(wiring);
+    }
+
     /// What a station must be told to read this simulator's IMU stream.
     pub fn imu_config(&self) -> ImuConfig {
         ImuConfig {
@@ -223,6 +247,9 @@ pub struct TableTruth {
     pub inner_offset_deg: f64,
     pub rate_scale_error: f64,
     pub gravity_mps2: f64,
+    /// Which controller axis drives which gimbal (the default when not configured).
+    #[serde(default)]
+    pub wiring: crate::table::Wiring,
 }
 
 /// What the simulator really is: what a test compares the station's result against.
@@ -253,6 +280,7 @@ impl SimTruth {
                 inner_offset_deg: t.inner_offset_deg,
                 rate_scale_error: t.rate_scale_error,
                 gravity_mps2: t.gravity_mps2,
+                wiring: t.wiring.unwrap_or_default(),
             },
         }
     }

@@ -20,6 +20,10 @@
 //!   entry when full.
 //! - Imperfections: the outer axis is tilted ([`BaseAttitude`]); true β, γ = reported +
 //!   offset; the true outer-axis rate (and angle increment) = reported × (1 + ε).
+//! - Wiring ([`TableConfig::wiring`], the contract's "table's wiring"): which controller
+//!   axis drives which gimbal, with sign and zero offset (gimbal = sign·(controller −
+//!   zero)). The axis wired as outer is the continuous one (what "axis 1" says above);
+//!   the other two are the limited ones. Per-axis limits stay per controller axis.
 
 use std::collections::VecDeque;
 
@@ -27,6 +31,7 @@ use serde::{Deserialize, Serialize};
 
 use super::kinematics::{BaseAttitude, GimbalState, STANDARD_GRAVITY};
 use crate::table::codec::{Axis, AxisSel, Command, ErrorCode, Mode, Reply, Status};
+use crate::table::wiring::Wiring;
 
 /// In position: |position − target| below this, deg (`table-protocol.md`).
 pub const IN_POSITION_DEG: f64 = 0.001;
@@ -71,6 +76,10 @@ pub struct TableConfig {
     pub abort_decel_dps2: f64,
     /// Longest physics sub-step, s.
     pub max_substep_s: f64,
+    /// How the controller axes drive the gimbals (`[table.wiring.outer]` etc., the
+    /// contract's `--table-geometry` format); none: axes 1, 2, 3 as the method's.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub wiring: Option<Wiring>,
 }
 
 impl Default for TableConfig {
@@ -90,6 +99,7 @@ impl Default for TableConfig {
             default_accel_dps2: [90.0, 60.0, 60.0],
             abort_decel_dps2: 1000.0,
             max_substep_s: 1e-3,
+            wiring: None,
         }
     }
 }
@@ -159,6 +169,11 @@ impl TableConfig {
                 );
             }
         }
+        if let Some(w) = &self.wiring
+            && let Err(e) = w.validate()
+        {
+            return err("wiring", e.to_string());
+        }
         if self.identity.split(',').count() != 4
             || self.identity.len() > 100
             || !self.identity.is_ascii()
@@ -202,7 +217,8 @@ struct AxisState {
     pos: f64,
     vel: f64,
     acc: f64,
-    /// Axis 1 only: true angle, deg, integrated with the rate error.
+    /// The outer (continuous) axis: true angle, deg, integrated with the rate error
+    /// (the others: the reported angle).
     true_pos: f64,
     motion: Motion,
     /// Sim time since which the in-position / at-rate condition holds.
@@ -284,12 +300,11 @@ impl TableModel {
     /// axes 2, 3 in (−180, 180].
     pub fn reported_angle_deg(&self, axis: Axis) -> f64 {
         let p = self.axes[axis.index()].pos;
-        match axis {
-            Axis::Outer => {
-                let r = p.rem_euclid(360.0);
-                if r >= 360.0 { 0.0 } else { r }
-            }
-            _ => wrap_180(p),
+        if self.is_continuous(axis.index()) {
+            let r = p.rem_euclid(360.0);
+            if r >= 360.0 { 0.0 } else { r }
+        } else {
+            wrap_180(p)
         }
     }
 
@@ -302,25 +317,40 @@ impl TableModel {
         self.axes[axis.index()].mode
     }
 
-    /// True mechanical state (rad, rad/s, rad/s²) with the imperfections applied.
+    /// The wiring in force (the method's default when none is configured).
+    pub fn wiring(&self) -> Wiring {
+        self.cfg.wiring.unwrap_or_default()
+    }
+
+    /// Whether controller axis index `i` (0-based) is the continuous (outer) one.
+    fn is_continuous(&self, i: usize) -> bool {
+        i == self.wiring().outer_index()
+    }
+
+    /// True mechanical state (rad, rad/s, rad/s²) of the gimbals α, β, γ, with the
+    /// wiring and the imperfections applied.
     pub fn gimbal_state(&self) -> GimbalState {
         let k = 1.0 + self.cfg.rate_scale_error;
-        let [a1, a2, a3] = &self.axes;
+        let w = self.wiring();
+        let axis =
+            |m: crate::table::wiring::AxisWiring| &self.axes[usize::from(m.controller_axis - 1)];
+        let (o, m, i) = (axis(w.outer), axis(w.middle), axis(w.inner));
+        let (so, sm, si) = (w.outer.sign, w.middle.sign, w.inner.sign);
         GimbalState {
             angle_rad: [
-                a1.true_pos.to_radians(),
-                (a2.pos + self.cfg.middle_offset_deg).to_radians(),
-                (a3.pos + self.cfg.inner_offset_deg).to_radians(),
+                (so * (o.true_pos - w.outer.zero_offset_deg)).to_radians(),
+                (sm * (m.pos - w.middle.zero_offset_deg) + self.cfg.middle_offset_deg).to_radians(),
+                (si * (i.pos - w.inner.zero_offset_deg) + self.cfg.inner_offset_deg).to_radians(),
             ],
             rate_rads: [
-                (k * a1.vel).to_radians(),
-                a2.vel.to_radians(),
-                a3.vel.to_radians(),
+                (so * k * o.vel).to_radians(),
+                (sm * m.vel).to_radians(),
+                (si * i.vel).to_radians(),
             ],
             accel_rads2: [
-                (k * a1.acc).to_radians(),
-                a2.acc.to_radians(),
-                a3.acc.to_radians(),
+                (so * k * o.acc).to_radians(),
+                (sm * m.acc).to_radians(),
+                (si * i.acc).to_radians(),
             ],
         }
     }
@@ -376,6 +406,7 @@ impl TableModel {
         let k = 1.0 + self.cfg.rate_scale_error;
         let limit = self.cfg.tilt_limit_deg;
         let abort = self.cfg.abort_decel_dps2;
+        let outer = self.wiring().outer_index();
         let mut limit_hit = false;
         for (i, a) in self.axes.iter_mut().enumerate() {
             if !a.enabled {
@@ -411,8 +442,10 @@ impl TableModel {
             }
             let dp = 0.5 * (v0 + v1) * dt;
             a.pos += dp;
-            if i == 0 {
+            if i == outer {
                 a.true_pos += k * dp;
+            } else {
+                a.true_pos = a.pos;
             }
             a.vel = v1;
             a.acc = (v1 - v0) / dt;
@@ -420,8 +453,10 @@ impl TableModel {
                 Motion::Move { target, .. }
                     if (target - a.pos).abs() < 1e-9 && a.vel.abs() < 1e-7 =>
                 {
-                    if i == 0 {
+                    if i == outer {
                         a.true_pos += k * (target - a.pos);
+                    } else {
+                        a.true_pos = target;
                     }
                     a.pos = target;
                     a.vel = 0.0;
@@ -445,7 +480,7 @@ impl TableModel {
                 }
                 _ => {}
             }
-            if i > 0 && a.pos.abs() > limit && a.pos * a.vel > 0.0 && !a.limit {
+            if i != outer && a.pos.abs() > limit && a.pos * a.vel > 0.0 && !a.limit {
                 a.limit = true;
                 limit_hit = true;
             }
@@ -559,6 +594,7 @@ impl TableModel {
                 Reply::ok()
             }
             Command::Home(sel) => {
+                let outer = self.wiring().outer_index();
                 let axes = sel.axes();
                 if axes.iter().any(|ax| !self.axes[ax.index()].enabled) {
                     return ErrorCode::AxisDisabled.reply();
@@ -569,7 +605,7 @@ impl TableModel {
                     a.mode = Mode::Pos;
                     a.homed = false;
                     a.homing = true;
-                    let target = if i == 0 {
+                    let target = if i == outer {
                         a.pos + wrap_180(-a.pos)
                     } else {
                         0.0
@@ -598,6 +634,7 @@ impl TableModel {
             Command::QueryMode(ax) => Reply::Ok(self.axes[ax.index()].mode.as_str().into()),
             Command::MoveAbs { axis, deg, vel_dps } => {
                 let i = axis.index();
+                let continuous = self.is_continuous(i);
                 let a = &self.axes[i];
                 if a.mode != Mode::Pos {
                     return ErrorCode::WrongMode.reply();
@@ -605,17 +642,19 @@ impl TableModel {
                 if !a.enabled {
                     return ErrorCode::AxisDisabled.reply();
                 }
-                let in_range = match axis {
-                    Axis::Outer => deg.abs() <= 360.0,
-                    _ => deg.abs() <= self.cfg.tilt_limit_deg,
+                let in_range = if continuous {
+                    deg.abs() <= 360.0
+                } else {
+                    deg.abs() <= self.cfg.tilt_limit_deg
                 };
                 let vel = vel_dps.unwrap_or(self.cfg.default_vel_dps[i]);
                 if !(in_range && vel > 0.0 && vel <= self.cfg.max_rate_dps[i]) {
                     return ErrorCode::OutOfRange.reply();
                 }
-                let target = match axis {
-                    Axis::Outer => a.pos + wrap_180(deg - a.pos),
-                    _ => deg,
+                let target = if continuous {
+                    a.pos + wrap_180(deg - a.pos)
+                } else {
+                    deg
                 };
                 let acc = self.cfg.default_accel_dps2[i];
                 let a = &mut self.axes[i];

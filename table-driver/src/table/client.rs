@@ -12,6 +12,13 @@
 //! - Every `POS?`/`VEL?`/`STAT?`/`MODE?`/`*IDN?` answer updates a [`TableSnapshot`]
 //!   (`watch`), read cheaply with [`TableHandle::snapshot`].
 //!
+//! - [`spawn_reconnecting`] owns the opening of the line too: it retries a device that
+//!   is absent or unopenable (and one whose link dropped) every `retry` period, so a
+//!   replugged adapter reconnects on its own; meanwhile every call is `Disconnected` and
+//!   the snapshot says why (`last_error`). A [`TableHandle::pinned`] handle only ever
+//!   talks to the connection current when it was made (a run must not carry on, unaware,
+//!   on a table that was unplugged and replugged under it).
+//!
 //! The protocol has no request ids: after a reply timeout the next command waits until
 //! the line has been quiet for 250 ms (at most one reply timeout), discarding and logging
 //! any late reply, so that a reply up to 250 ms late never answers the wrong command.
@@ -129,6 +136,8 @@ pub struct TableSnapshot {
     pub last_error: Option<String>,
     /// The last fault (`#` reply or `#` entry of the error FIFO) since `CLR`.
     pub last_fault: Option<(u16, String)>,
+    /// Number of the current connection (1 for the first; counts reconnections).
+    pub link: u64,
 }
 
 impl Default for TableSnapshot {
@@ -139,12 +148,15 @@ impl Default for TableSnapshot {
             axes: Default::default(),
             last_error: None,
             last_fault: None,
+            link: 1,
         }
     }
 }
 
 struct Request {
     cmd: Command,
+    /// Only for this connection (see [`TableHandle::pinned`]).
+    pin: Option<u64>,
     reply: oneshot::Sender<Result<Reply, TableError>>,
 }
 
@@ -154,6 +166,7 @@ pub struct TableHandle {
     tx: mpsc::Sender<Request>,
     cfg: Arc<ClientConfig>,
     snapshot: Arc<watch::Sender<TableSnapshot>>,
+    pin: Option<u64>,
 }
 
 impl fmt::Debug for TableHandle {
@@ -186,6 +199,8 @@ where
         cfg: cfg.clone(),
         snapshot: snap_tx.clone(),
         desynced: false,
+        link: 1,
+        gone: None,
     };
     let join = tokio::spawn(task.run(rx));
     (
@@ -193,9 +208,118 @@ where
             tx,
             cfg,
             snapshot: snap_tx,
+            pin: None,
         },
         join,
     )
+}
+
+/// A table line of any kind (serial port, pty, duplex), boxed.
+pub trait LineIo: AsyncRead + AsyncWrite + Unpin + Send + 'static {}
+impl<T: AsyncRead + AsyncWrite + Unpin + Send + 'static> LineIo for T {}
+
+/// Starts a client task that opens the line itself with `open` (its error text is shown
+/// as the snapshot's `last_error`), identifies the controller (`*IDN?`), and, whenever
+/// opening or identifying fails or the line drops, tries again after `retry`. The task
+/// ends when every handle is dropped.
+pub fn spawn_reconnecting<F>(
+    open: F,
+    cfg: ClientConfig,
+    retry: Duration,
+) -> (TableHandle, JoinHandle<()>)
+where
+    F: FnMut() -> Result<Box<dyn LineIo>, String> + Send + 'static,
+{
+    let (tx, rx) = mpsc::channel(cfg.queue.max(1));
+    let snap_tx = Arc::new(watch::Sender::new(TableSnapshot {
+        connected: false,
+        link: 0,
+        last_error: Some("not opened yet".into()),
+        ..TableSnapshot::default()
+    }));
+    let cfg = Arc::new(cfg);
+    let join = tokio::spawn(supervise(open, cfg.clone(), snap_tx.clone(), rx, retry));
+    (
+        TableHandle {
+            tx,
+            cfg,
+            snapshot: snap_tx,
+            pin: None,
+        },
+        join,
+    )
+}
+
+async fn supervise<F>(
+    mut open: F,
+    cfg: Arc<ClientConfig>,
+    snapshot: Arc<watch::Sender<TableSnapshot>>,
+    mut rx: mpsc::Receiver<Request>,
+    retry: Duration,
+) where
+    F: FnMut() -> Result<Box<dyn LineIo>, String> + Send + 'static,
+{
+    let mut link = 0u64;
+    let mut last_logged: Option<String> = None;
+    loop {
+        let why = match open() {
+            Err(reason) => reason,
+            Ok(io) => {
+                link += 1;
+                let mut task = ClientTask {
+                    framed: Framed::new(io, ClientCodec::new()),
+                    cfg: cfg.clone(),
+                    snapshot: snapshot.clone(),
+                    desynced: false,
+                    link,
+                    gone: None,
+                };
+                match task.exchange(Command::Identify).await {
+                    Ok(Reply::Ok(data)) => {
+                        let identity = Identity::parse(&data).ok();
+                        tracing::info!(idn = %data, link, "table controller connected");
+                        last_logged = None;
+                        snapshot.send_modify(|s| {
+                            s.connected = true;
+                            s.link = link;
+                            s.identity = identity;
+                            s.last_error = None;
+                        });
+                        match task.serve(&mut rx).await {
+                            Served::HandlesGone => return,
+                            Served::Disconnected(why) => why,
+                        }
+                    }
+                    Ok(other) => format!("the controller answered {other} to *IDN?"),
+                    Err(e) => format!("no usable answer to *IDN?: {e}"),
+                }
+            }
+        };
+        if last_logged.as_deref() != Some(why.as_str()) {
+            tracing::warn!("table controller not connected: {why} (retrying every {retry:?})");
+            last_logged = Some(why.clone());
+        }
+        snapshot.send_modify(|s| {
+            s.connected = false;
+            s.last_error = Some(why.clone());
+        });
+        let until = Instant::now() + retry;
+        loop {
+            tokio::select! {
+                req = rx.recv() => match req {
+                    None => return,
+                    Some(r) => { let _ = r.reply.send(Err(TableError::Disconnected)); }
+                },
+                _ = tokio::time::sleep_until(until) => break,
+            }
+        }
+    }
+}
+
+/// How [`ClientTask::serve`] ended.
+enum Served {
+    HandlesGone,
+    Disconnected(String),
 }
 
 /// The line is dead.
@@ -207,6 +331,10 @@ struct ClientTask<T> {
     snapshot: Arc<watch::Sender<TableSnapshot>>,
     /// A reply timed out: a late one may still arrive and must not answer the next.
     desynced: bool,
+    /// Number of this connection ([`TableSnapshot::link`]).
+    link: u64,
+    /// Why the line went away, once it has.
+    gone: Option<String>,
 }
 
 /// Quiet time that ends the discarding of late replies after a reply timeout (at most
@@ -218,13 +346,33 @@ where
     T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
     async fn run(mut self, mut rx: mpsc::Receiver<Request>) {
+        let why = match self.serve(&mut rx).await {
+            Served::HandlesGone => return,
+            Served::Disconnected(why) => why,
+        };
+        self.snapshot.send_modify(|s| {
+            s.connected = false;
+            s.last_error = Some(why);
+        });
+        rx.close();
+        while let Ok(req) = rx.try_recv() {
+            let _ = req.reply.send(Err(TableError::Disconnected));
+        }
+    }
+
+    /// Answers requests on this line until it goes away or every handle is dropped.
+    async fn serve(&mut self, rx: &mut mpsc::Receiver<Request>) -> Served {
         loop {
             tokio::select! {
                 req = rx.recv() => {
                     let Some(req) = req else {
                         tracing::debug!("table client: all handles dropped");
-                        return;
+                        return Served::HandlesGone;
                     };
+                    if req.pin.is_some_and(|p| p != self.link) {
+                        let _ = req.reply.send(Err(TableError::Disconnected));
+                        continue;
+                    }
                     let result = self.exchange(req.cmd).await;
                     let gone = matches!(result, Err(TableError::Disconnected));
                     let failed = matches!(result, Ok(Reply::Rejected { .. } | Reply::Fault { .. }));
@@ -242,6 +390,7 @@ where
                     }
                     Some(Err(e)) => {
                         tracing::warn!(error = %e, "table line read error: disconnected");
+                        self.gone = Some(format!("link lost: read error: {e}"));
                         break;
                     }
                     None => {
@@ -251,11 +400,11 @@ where
                 },
             }
         }
-        self.snapshot.send_modify(|s| s.connected = false);
-        rx.close();
-        while let Ok(req) = rx.try_recv() {
-            let _ = req.reply.send(Err(TableError::Disconnected));
-        }
+        Served::Disconnected(
+            self.gone
+                .take()
+                .unwrap_or_else(|| "link lost: the line closed (EOF)".into()),
+        )
     }
 
     /// Sends one command and reads its reply.
@@ -277,6 +426,7 @@ where
                     }
                     Ok(Some(Err(e))) => {
                         tracing::warn!(error = %e, "table line read error: disconnected");
+                        self.gone = Some(format!("link lost: read error: {e}"));
                         return Err(TableError::Disconnected);
                     }
                     Ok(None) => {
@@ -291,6 +441,7 @@ where
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
                 tracing::warn!(error = %e, %cmd, "table line write error: disconnected");
+                self.gone = Some(format!("link lost: write error: {e}"));
                 return Err(TableError::Disconnected);
             }
             Err(_) => {
@@ -308,6 +459,7 @@ where
             Ok(Some(Ok(Err(e)))) => Err(TableError::Protocol(format!("reply to {cmd}: {e}"))),
             Ok(Some(Err(e))) => {
                 tracing::warn!(error = %e, %cmd, "table line read error: disconnected");
+                self.gone = Some(format!("link lost: read error: {e}"));
                 Err(TableError::Disconnected)
             }
             Ok(None) => {
@@ -430,9 +582,18 @@ impl TableHandle {
         self.snapshot.subscribe()
     }
 
-    /// False once the line has disconnected (or the task ended).
+    /// False while the line is disconnected (or once the task ended).
     pub fn is_connected(&self) -> bool {
         self.snapshot.borrow().connected && !self.tx.is_closed()
+    }
+
+    /// A handle bound to the current connection: once that line has dropped, its calls
+    /// are `Disconnected` even after the table reconnects (a run holds one of these).
+    pub fn pinned(&self) -> TableHandle {
+        TableHandle {
+            pin: Some(self.snapshot.borrow().link),
+            ..self.clone()
+        }
     }
 
     /// Sends one command and returns its reply line as it came (`!`/`#` included).
@@ -445,7 +606,11 @@ impl TableHandle {
         }
         let (tx, rx) = oneshot::channel();
         self.tx
-            .send(Request { cmd, reply: tx })
+            .send(Request {
+                cmd,
+                pin: self.pin,
+                reply: tx,
+            })
             .await
             .map_err(|_| TableError::Disconnected)?;
         rx.await.unwrap_or(Err(TableError::Disconnected))

@@ -4,8 +4,11 @@
 
 pub mod client;
 pub mod codec;
+pub mod wiring;
 
 pub use client::{
-    AxisSnapshot, ClientConfig, Identity, TableError, TableHandle, TableSnapshot, spawn, spawn_with,
+    AxisSnapshot, ClientConfig, Identity, LineIo, TableError, TableHandle, TableSnapshot, spawn,
+    spawn_reconnecting, spawn_with,
 };
 pub use codec::{Axis, AxisSel, Command, ErrorCode, Mode, Reply, Status};
+pub use wiring::{AxisWiring, Wiring, WiringError};

@@ -2,13 +2,49 @@
 //! `table_driver::sim::pty::spawn_on_ptys` that `table-sim` serves). Prints
 //! `TABLE=<path>`, `IMU=<path>` and `TRUTH=<json>` on stdout, then serves until killed.
 //! Built in this package so that the tests can spawn it (`CARGO_BIN_EXE_pty-sim`).
+//!
+//! Options (all optional): `--table-geometry FILE` (wire the table as the station's
+//! `--table-geometry` file says), `--ideal-imu` (a perfect IMU), `--table-link PATH` and
+//! `--imu-link PATH` (symlinks to the ptys, replaced if they exist).
 
 use std::io::Write;
+use std::path::PathBuf;
 
 #[tokio::main]
 async fn main() -> std::process::ExitCode {
-    let cfg = table_driver::sim::SimConfig::default();
-    let sim = match table_driver::sim::pty::spawn_on_ptys(cfg, None, None) {
+    let mut cfg = table_driver::sim::SimConfig::default();
+    let (mut table_link, mut imu_link) = (None::<PathBuf>, None::<PathBuf>);
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = || args.next().map(PathBuf::from);
+        match a.as_str() {
+            "--table-geometry" => {
+                let Some(p) = value() else {
+                    eprintln!("pty-sim: --table-geometry needs a FILE");
+                    return std::process::ExitCode::FAILURE;
+                };
+                match table_driver::table::Wiring::load(&p) {
+                    Ok(w) => cfg.set_wiring(w),
+                    Err(e) => {
+                        eprintln!("pty-sim: --table-geometry {e}");
+                        return std::process::ExitCode::FAILURE;
+                    }
+                }
+            }
+            "--ideal-imu" => cfg.imu = cfg.imu.ideal(),
+            "--table-link" => table_link = value(),
+            "--imu-link" => imu_link = value(),
+            other => {
+                eprintln!("pty-sim: unknown argument {other:?}");
+                return std::process::ExitCode::FAILURE;
+            }
+        }
+    }
+    let sim = match table_driver::sim::pty::spawn_on_ptys(
+        cfg,
+        table_link.as_deref(),
+        imu_link.as_deref(),
+    ) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("pty-sim: {e}");

@@ -1,0 +1,401 @@
+//! The table outside a run (`service-contract.md` "The table outside a run"): manual
+//! move, rate, stop, home and park over REST, plus `--park-deg`.
+//!
+//! Every command goes through the station's one table client task (the same
+//! `TableHandle` runs use), so nothing else talks to the controller meanwhile. Each
+//! handler holds the run slot while it talks to the table ([`crate::run::RunManager::when_idle`]),
+//! so a run cannot start in the middle of a manual command. Replies: `202` once the
+//! controller accepted every line (progress shows in `GET /api/station`), `409` while a
+//! run is active (stop excepted: it aborts the run), `422` for a bad body or a refusal
+//! (the controller's `!`/`#` text quoted), `503` while the table is disconnected.
+
+use std::fmt;
+use std::str::FromStr;
+
+use axum::Json;
+use axum::extract::State;
+use axum::http::StatusCode;
+use serde::{Deserialize, Serialize};
+use table_driver::table::{Axis, AxisSel, Command, Mode, TableError, TableHandle};
+use utoipa::ToSchema;
+
+use crate::AppState;
+use crate::error::{ApiError, ErrorBody, JsonBody};
+
+/// `--park-deg A1,A2,A3`: controller angles of axes 1, 2, 3 where a completed run, and
+/// `POST /api/table/park`, leave the table.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParkDeg(pub [f64; 3]);
+
+impl Default for ParkDeg {
+    fn default() -> Self {
+        ParkDeg([0.0; 3])
+    }
+}
+
+impl FromStr for ParkDeg {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let bad = || format!("{s:?}: expected three angles A1,A2,A3 in degrees, e.g. 0,0,0");
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|_| bad())?;
+        match v[..] {
+            [a, b, c] => {
+                for (i, x) in [a, b, c].iter().enumerate() {
+                    if !(x.is_finite() && x.abs() <= 360.0) {
+                        return Err(format!(
+                            "{s:?}: the angle of axis {} must be within ±360°",
+                            i + 1
+                        ));
+                    }
+                }
+                Ok(ParkDeg([a, b, c]))
+            }
+            _ => Err(bad()),
+        }
+    }
+}
+
+impl fmt::Display for ParkDeg {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let [a, b, c] = self.0;
+        write!(f, "{a},{b},{c}")
+    }
+}
+
+// ---------------------------------------------------------------------------------
+// Bodies
+
+/// `POST /api/table/move`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct MoveRequest {
+    /// Controller axis 1..3.
+    pub axis: u8,
+    /// Target controller angle, deg.
+    pub deg: f64,
+    /// Move velocity, deg/s (default: the controller's).
+    pub vel_dps: Option<f64>,
+}
+
+/// `POST /api/table/rate`.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RateRequest {
+    /// Controller axis 1..3.
+    pub axis: u8,
+    /// Rate, deg/s (signed).
+    pub dps: f64,
+    /// Acceleration to reach it, deg/s² (default: the controller's).
+    pub acc_dps2: Option<f64>,
+}
+
+/// `POST /api/table/stop` and `/home`: one axis, or every axis when absent.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AxisRequest {
+    pub axis: Option<u8>,
+}
+
+/// `POST /api/table/park`: no fields.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ParkRequest {}
+
+/// `202` body: what the controller accepted.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Accepted {
+    /// The command lines sent, in order, each answered `%`.
+    pub commands: Vec<String>,
+    /// The run this stop aborted, if one was active.
+    pub aborted_run: Option<String>,
+}
+
+// ---------------------------------------------------------------------------------
+// Helpers
+
+fn axis(n: u8) -> Result<Axis, ApiError> {
+    Axis::from_number(n)
+        .ok_or_else(|| ApiError::invalid("axis", format!("axis {n}: must be 1, 2 or 3")))
+}
+
+fn axis_sel(n: Option<u8>) -> Result<AxisSel, ApiError> {
+    Ok(match n {
+        Some(n) => AxisSel::One(axis(n)?),
+        None => AxisSel::All,
+    })
+}
+
+/// A table error as the HTTP reply of a manual command.
+fn table_error(cmd: &Command, e: TableError) -> ApiError {
+    match e {
+        TableError::Rejected { code, text } => ApiError::Invalid {
+            field: None,
+            message: format!("the table refused {cmd}: !{code},{text}"),
+        },
+        TableError::Fault { code, text } => ApiError::Invalid {
+            field: None,
+            message: format!(
+                "the table refused {cmd}: #{code},{text} (a latched fault: clear it with \
+                 POST /api/table/clear once its cause is removed)"
+            ),
+        },
+        TableError::InvalidArgument(m) => ApiError::Invalid {
+            field: None,
+            message: m,
+        },
+        TableError::Disconnected => ApiError::Unavailable("the table is disconnected".into()),
+        other => ApiError::Unavailable(format!("table: {cmd}: {other}")),
+    }
+}
+
+fn require_connected(table: &TableHandle) -> Result<(), ApiError> {
+    if table.is_connected() {
+        return Ok(());
+    }
+    let why = table
+        .snapshot()
+        .last_error
+        .unwrap_or_else(|| "disconnected".into());
+    Err(ApiError::Unavailable(format!(
+        "the table is disconnected: {why}"
+    )))
+}
+
+/// Sends `cmds` in order, stopping at the first that is not accepted.
+async fn send_all(table: &TableHandle, cmds: &[Command]) -> Result<Vec<String>, ApiError> {
+    let mut sent = Vec::with_capacity(cmds.len());
+    for cmd in cmds {
+        table.command(*cmd).await.map_err(|e| table_error(cmd, e))?;
+        sent.push(cmd.to_string());
+    }
+    Ok(sent)
+}
+
+/// Sends `cmds` while no run is active (`409` otherwise).
+async fn manual(
+    state: &AppState,
+    cmds: Vec<Command>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    let table = state.devices.table.clone();
+    require_connected(&table)?;
+    let sent = state
+        .runs
+        .when_idle(async { send_all(&table, &cmds).await })
+        .await
+        .map_err(|id| {
+            ApiError::Conflict(format!(
+                "run {id} is active: the table is the run's until it ends (POST /api/table/stop aborts it)"
+            ))
+        })??;
+    tracing::info!(commands = ?sent, "manual table command");
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(Accepted {
+            commands: sent,
+            aborted_run: None,
+        }),
+    ))
+}
+
+fn finite(field: &str, v: f64) -> Result<(), ApiError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(ApiError::invalid(
+            field,
+            format!("{field} must be a finite number"),
+        ))
+    }
+}
+
+// ---------------------------------------------------------------------------------
+// Handlers
+
+#[utoipa::path(post, path = "/api/table/move", request_body = MoveRequest,
+    responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 409, description = "a run is active", body = ErrorBody),
+        (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
+        (status = 503, description = "table disconnected", body = ErrorBody)))]
+pub async fn table_move(
+    State(state): State<AppState>,
+    JsonBody(req): JsonBody<MoveRequest>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    let a = axis(req.axis)?;
+    finite("deg", req.deg)?;
+    if let Some(v) = req.vel_dps {
+        finite("vel_dps", v)?;
+    }
+    manual(
+        &state,
+        vec![
+            Command::Enable(a.into()),
+            Command::SetMode(a, Mode::Pos),
+            Command::MoveAbs {
+                axis: a,
+                deg: req.deg,
+                vel_dps: req.vel_dps,
+            },
+        ],
+    )
+    .await
+}
+
+#[utoipa::path(post, path = "/api/table/rate", request_body = RateRequest,
+    responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 409, description = "a run is active", body = ErrorBody),
+        (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
+        (status = 503, description = "table disconnected", body = ErrorBody)))]
+pub async fn table_rate(
+    State(state): State<AppState>,
+    JsonBody(req): JsonBody<RateRequest>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    let a = axis(req.axis)?;
+    finite("dps", req.dps)?;
+    if let Some(v) = req.acc_dps2 {
+        finite("acc_dps2", v)?;
+    }
+    manual(
+        &state,
+        vec![
+            Command::Enable(a.into()),
+            Command::SetMode(a, Mode::Rate),
+            Command::Rate {
+                axis: a,
+                dps: req.dps,
+                acc_dps2: req.acc_dps2,
+            },
+        ],
+    )
+    .await
+}
+
+#[utoipa::path(post, path = "/api/table/stop", request_body = AxisRequest,
+    responses((status = 202, description = "stopping (and the active run aborted)", body = Accepted),
+        (status = 401, body = ErrorBody),
+        (status = 422, description = "bad body", body = ErrorBody),
+        (status = 503, description = "table disconnected", body = ErrorBody)))]
+pub async fn table_stop(
+    State(state): State<AppState>,
+    JsonBody(req): JsonBody<AxisRequest>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    let sel = axis_sel(req.axis)?;
+    let table = state.devices.table.clone();
+    // The stop first (a controlled stop right now), then the run's own abort.
+    let cmd = Command::Stop(sel);
+    let sent = if table.is_connected() {
+        Some(table.command(cmd).await.map_err(|e| table_error(&cmd, e)))
+    } else {
+        None
+    };
+    let active = state.runs.active_id().await;
+    if let Some(id) = active {
+        tracing::warn!(
+            run = id,
+            "POST /api/table/stop during run {id}: aborting it"
+        );
+        // Already ended (a race) is fine: the table is stopped either way.
+        let _ = state.runs.abort(id).await;
+    }
+    match sent {
+        Some(Ok(_)) => {}
+        Some(Err(e)) => return Err(e),
+        None => require_connected(&table)?,
+    }
+    tracing::info!(%cmd, "manual table stop");
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(Accepted {
+            commands: vec![cmd.to_string()],
+            aborted_run: active.map(|id| id.to_string()),
+        }),
+    ))
+}
+
+#[utoipa::path(post, path = "/api/table/home", request_body = AxisRequest,
+    responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 409, description = "a run is active", body = ErrorBody),
+        (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
+        (status = 503, description = "table disconnected", body = ErrorBody)))]
+pub async fn table_home(
+    State(state): State<AppState>,
+    JsonBody(req): JsonBody<AxisRequest>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    let sel = axis_sel(req.axis)?;
+    manual(&state, vec![Command::Enable(sel), Command::Home(sel)]).await
+}
+
+#[utoipa::path(post, path = "/api/table/park", request_body = ParkRequest,
+    responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 409, description = "a run is active", body = ErrorBody),
+        (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
+        (status = 503, description = "table disconnected", body = ErrorBody)))]
+pub async fn table_park(
+    State(state): State<AppState>,
+    JsonBody(_req): JsonBody<ParkRequest>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    let park = state.config.park_deg.0;
+    let vel = state.config.move_dps;
+    let mut cmds = vec![Command::Enable(AxisSel::All)];
+    for a in Axis::ALL {
+        cmds.push(Command::SetMode(a, Mode::Pos));
+    }
+    for a in Axis::ALL {
+        cmds.push(Command::MoveAbs {
+            axis: a,
+            deg: park[a.index()],
+            vel_dps: Some(vel),
+        });
+    }
+    manual(&state, cmds).await
+}
+
+#[utoipa::path(post, path = "/api/table/clear",
+    responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 409, description = "a run is active", body = ErrorBody),
+        (status = 503, description = "table disconnected", body = ErrorBody)))]
+pub async fn table_clear(
+    State(state): State<AppState>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    manual(&state, vec![Command::Clear]).await
+}
+
+/// The manual-control routes' part of the OpenAPI document (merged into
+/// [`crate::openapi::ApiDoc`]'s).
+#[derive(utoipa::OpenApi)]
+#[openapi(
+    paths(
+        table_move,
+        table_rate,
+        table_stop,
+        table_home,
+        table_park,
+        table_clear
+    ),
+    components(schemas(MoveRequest, RateRequest, AxisRequest, ParkRequest, Accepted))
+)]
+pub struct TableApiDoc;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn park_deg_parses_three_angles_and_names_the_problem() {
+        assert_eq!("0,0,0".parse::<ParkDeg>(), Ok(ParkDeg([0.0; 3])));
+        assert_eq!(
+            " 90, -45 ,10.5".parse::<ParkDeg>(),
+            Ok(ParkDeg([90.0, -45.0, 10.5]))
+        );
+        assert_eq!(ParkDeg([90.0, -45.0, 10.5]).to_string(), "90,-45,10.5");
+        for bad in ["", "1,2", "1,2,3,4", "a,b,c", "0,0,nan"] {
+            assert!(bad.parse::<ParkDeg>().is_err(), "{bad}");
+        }
+        let e = "0,400,0".parse::<ParkDeg>().unwrap_err();
+        assert!(e.contains("axis 2"), "{e}");
+    }
+}

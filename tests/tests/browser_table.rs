@@ -1,0 +1,208 @@
+//! The table panel in a real browser (headless Chromium over the DevTools protocol, as
+//! `browser.rs`), on a station whose built-in table is rewired by `--table-geometry`
+//! (outer = controller axis 3): the wiring shown; move an axis from its angle field;
+//! Spin asks first (Cancel spins nothing, Spin spins); Esc stops the table; Park; the
+//! STOP button stays in view wherever the page is scrolled; controls disabled with the
+//! reason during a run, and the header STOP aborting that run; disabled again, saying
+//! why, when the table's link drops.
+
+#[allow(dead_code)] // the shared CDP client has more than this test uses
+mod browser_cdp;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail, ensure};
+use browser_cdp::Chromium;
+use serde_json::json;
+use station_tests::{InProcess, short_plan};
+
+const T: Duration = Duration::from_secs(30);
+
+fn artifact(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("artifacts")
+        .join(name)
+}
+
+fn fail_on_page_errors(b: &Chromium, when: &str) -> Result<()> {
+    if !b.errors.is_empty() {
+        let list: Vec<String> = b
+            .errors
+            .iter()
+            .map(|e| format!("  {}: {}", e.kind, e.text))
+            .collect();
+        bail!("the page reported errors {when}:\n{}", list.join("\n"));
+    }
+    Ok(())
+}
+
+#[test]
+fn technician_moves_spins_stops_and_parks_the_table_from_the_page() -> Result<()> {
+    browser_cdp::chromium_path()?;
+    let dir = tempfile::tempdir()?;
+    let geo = dir.path().join("geometry.toml");
+    std::fs::write(
+        &geo,
+        "[outer]\ncontroller_axis = 3\n[inner]\ncontroller_axis = 1\nzero_offset_deg = 10\n",
+    )?;
+    let rt = tokio::runtime::Runtime::new()?;
+    let station = rt.block_on(InProcess::start(&[
+        "--table-geometry",
+        geo.to_str().context("path")?,
+        "--park-deg",
+        "0,5,0",
+    ]))?;
+    let outcome = (|| {
+        let mut b = Chromium::launch(1366, 800)?;
+        let r = drive(&mut b, &station, &rt);
+        if r.is_err() {
+            let _ = b.screenshot(&artifact("browser-table-failure.png"));
+            eprintln!("chromium stderr (tail):\n{}", b.stderr_tail());
+        }
+        r
+    })();
+    rt.block_on(station.shutdown());
+    outcome
+}
+
+fn text(b: &mut Chromium, sel: &str) -> Result<String> {
+    let s = serde_json::to_string(sel)?;
+    Ok(b.eval(&format!(
+        "(document.querySelector({s}) || {{}}).textContent || ''"
+    ))?
+    .as_str()
+    .unwrap_or_default()
+    .to_string())
+}
+
+fn drive(b: &mut Chromium, st: &InProcess, rt: &tokio::runtime::Runtime) -> Result<()> {
+    b.navigate(&format!("{}/", st.base))?;
+    b.wait_for(
+        "the page's script to start",
+        "document.body && document.body.dataset.ready === 'true'",
+        T,
+    )?;
+    b.wait_for(
+        "the table panel's live angles",
+        "/\\d/.test(document.querySelector('[data-testid=table-axis-3-angle]').textContent)",
+        T,
+    )?;
+    // The wiring in force, and which controller axis is which.
+    let outer = text(b, "#table-geometry dd[data-role=outer]")?;
+    ensure!(outer.contains("controller axis 3"), "wiring shown: {outer}");
+    let inner = text(b, "#table-geometry dd[data-role=inner]")?;
+    ensure!(
+        inner.contains("zero 10.000°"),
+        "inner zero offset shown: {inner}"
+    );
+    ensure!(
+        text(b, "#axis-3-role")?.contains("outer"),
+        "axis 3 labelled outer"
+    );
+    ensure!(
+        text(b, ".hint")?.contains("Esc") || text(b, "#table-panel .hint")?.contains("Esc"),
+        "the Esc shortcut is documented on the page"
+    );
+
+    // Move axis 2 from its field.
+    b.type_into("#axis-2-deg", "25")?;
+    b.click("#axis-2-move")?;
+    b.wait_for(
+        "axis 2 at 25°",
+        "document.querySelector('[data-testid=table-axis-2-angle]').textContent.startsWith('25.000')",
+        T,
+    )?;
+
+    // Spin asks first: Cancel spins nothing.
+    b.type_into("#axis-3-dps", "15")?;
+    b.click("#axis-3-spin")?;
+    b.wait_for(
+        "the spin confirmation",
+        "document.querySelector('#spin-dialog').open",
+        T,
+    )?;
+    let what = text(b, "#spin-what")?;
+    ensure!(what.contains("axis 3") && what.contains("15.00"), "{what}");
+    b.click("#spin-cancel")?;
+    b.wait_for(
+        "the spin cancelled",
+        "!document.querySelector('#spin-dialog').open && document.querySelector('#table-status').textContent.includes('cancelled')",
+        T,
+    )?;
+    b.pump(Duration::from_millis(1500))?;
+    let rate = rt.block_on(st.api().get("/api/station"))?.1["table"]["axes"][2]["rate_dps"].clone();
+    ensure!(rate == json!(0.0), "Cancel must not spin: {rate}");
+    // Spin confirmed.
+    b.click("#axis-3-spin")?;
+    b.wait_for(
+        "the spin confirmation",
+        "document.querySelector('#spin-dialog').open",
+        T,
+    )?;
+    b.click("#spin-confirm")?;
+    b.wait_for(
+        "axis 3 at 15 °/s",
+        "document.querySelector('[data-testid=table-axis-3-rate]').textContent === '15.00 °/s'",
+        T,
+    )?;
+    // The STOP button is in view with the page scrolled to its end.
+    let in_view = b.eval(
+        "(() => { window.scrollTo(0, document.body.scrollHeight); const r = document.querySelector('#table-stop-all').getBoundingClientRect(); return r.top >= 0 && r.bottom <= innerHeight && r.height >= 44; })()",
+    )?;
+    ensure!(
+        in_view == json!(true),
+        "STOP not in view when scrolled down"
+    );
+    // Esc stops the table.
+    b.press_key("body", "Escape")?;
+    b.wait_for(
+        "axis 3 stopped by Esc",
+        "document.querySelector('[data-testid=table-axis-3-rate]').textContent === '0.00 °/s'",
+        T,
+    )?;
+
+    // Park: every axis to --park-deg.
+    b.click("#table-park")?;
+    b.wait_for(
+        "parked",
+        "document.querySelector('[data-testid=table-axis-2-angle]').textContent.startsWith('5.000') && document.querySelector('[data-testid=table-axis-3-angle]').textContent.startsWith('0.000')",
+        T,
+    )?;
+    b.screenshot(&artifact("browser-table.png"))?;
+
+    // During a run: controls disabled with the reason; the header STOP aborts the run.
+    let id = rt.block_on(st.api().start_run(&json!({"plan": short_plan()})))?;
+    let reason = b.wait_for(
+        "the controls disabled during the run",
+        "(() => { const n = document.querySelector('#table-disabled'); return !n.hidden && document.querySelector('#axis-2-move').disabled && n.textContent; })()",
+        T,
+    )?;
+    ensure!(
+        reason
+            .as_str()
+            .is_some_and(|r| r.contains(&format!("run {id}"))),
+        "{reason}"
+    );
+    b.click("#table-stop-all")?;
+    let run = rt.block_on(st.api().wait_end(&id, Duration::from_secs(60)))?;
+    ensure!(run["state"] == "aborted", "STOP aborts the run: {run}");
+    b.wait_for(
+        "the controls enabled again",
+        "!document.querySelector('#axis-2-move').disabled",
+        T,
+    )?;
+
+    // The link drops: disabled, saying so.
+    st.faults.drop_table_link();
+    let reason = b.wait_for(
+        "the controls disabled while disconnected",
+        "(() => { const n = document.querySelector('#table-disabled'); return !n.hidden && document.querySelector('#axis-1-move').disabled && n.textContent; })()",
+        T,
+    )?;
+    ensure!(
+        reason.as_str().is_some_and(|r| r.contains("disconnected")),
+        "{reason}"
+    );
+    fail_on_page_errors(b, "while driving the table panel")
+}

@@ -1,0 +1,271 @@
+//! The table outside a run, over REST on the built-in simulator (`service-contract.md`
+//! "The table outside a run"): move, rate, stop, home, park; 202 / 409 / 422 / 503;
+//! the token; stop aborting a run; a completed run leaving the table parked.
+
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use station_tests::{Api, InProcess, short_plan};
+
+const WAIT: Duration = Duration::from_secs(60);
+const RUN_TIMEOUT: Duration = Duration::from_secs(240);
+
+/// Polls `GET /api/station` until `pred` holds for it.
+async fn wait_station(api: &Api, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    let deadline = Instant::now() + WAIT;
+    loop {
+        let (status, v) = api.get("/api/station").await.unwrap();
+        assert_eq!(status, 200, "{v}");
+        if pred(&v) {
+            return v;
+        }
+        assert!(Instant::now() < deadline, "{what}: not reached; last {v}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+fn axis(v: &Value, n: usize) -> &Value {
+    &v["table"]["axes"][n - 1]
+}
+
+fn angle(v: &Value, n: usize) -> f64 {
+    axis(v, n)["angle_deg"].as_f64().unwrap_or(f64::NAN)
+}
+
+/// Angular distance, deg (axis 1 reports in [0, 360)).
+fn near(a: f64, b: f64, tol: f64) -> bool {
+    let d = (a - b).rem_euclid(360.0);
+    d.min(360.0 - d) < tol
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn manual_move_rate_stop_home_and_park_over_rest() {
+    let st = InProcess::start(&["--park-deg", "120,-10,15"])
+        .await
+        .unwrap();
+    let api = st.api();
+
+    // Move: position mode + MOVEABS, 202 at once, progress in /api/station.
+    let (status, v) = api
+        .post(
+            "/api/table/move",
+            Some(&json!({"axis": 2, "deg": 30.0, "vel_dps": 30})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+    let cmds = v["commands"].to_string();
+    assert!(
+        cmds.contains("MODE 2 POS") && cmds.contains("MOVEABS 2"),
+        "{v}"
+    );
+    let v = wait_station(&api, "axis 2 at 30°", |v| {
+        near(angle(v, 2), 30.0, 0.01) && axis(v, 2)["in_position"] == true
+    })
+    .await;
+    assert_eq!(axis(&v, 2)["mode"], "POS", "{v}");
+    // The simulator's real middle gimbal went there too.
+    let beta = st.monitor.gimbal_state().angle_rad[1].to_degrees();
+    assert!((beta - 30.0).abs() < 0.05, "true β {beta}");
+
+    // A value the controller refuses: 422 quoting its text.
+    let (status, v) = api
+        .post("/api/table/move", Some(&json!({"axis": 2, "deg": 300.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert!(
+        v["error"].as_str().unwrap().contains("!3,OUT OF RANGE"),
+        "{v}"
+    );
+
+    // Rate: rate mode + RATE; at rate shows.
+    let (status, v) = api
+        .post(
+            "/api/table/rate",
+            Some(&json!({"axis": 1, "dps": 20.0, "acc_dps2": 40})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+    assert!(v["commands"].to_string().contains("RATE 1 20"), "{v}");
+    wait_station(&api, "axis 1 at 20 °/s", |v| {
+        axis(v, 1)["at_rate"] == true
+            && (axis(v, 1)["rate_dps"].as_f64().unwrap_or(0.0) - 20.0).abs() < 0.01
+    })
+    .await;
+    let (status, v) = api
+        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 9000.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("!3,"), "{v}");
+
+    // Stop one axis: a controlled stop, the axis comes to rest.
+    let (status, v) = api
+        .post("/api/table/stop", Some(&json!({"axis": 1})))
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+    assert_eq!(v["aborted_run"], Value::Null, "{v}");
+    wait_station(&api, "axis 1 at rest", |v| {
+        axis(v, 1)["rate_dps"].as_f64() == Some(0.0) && axis(v, 1)["moving"] == false
+    })
+    .await;
+
+    // Home one axis.
+    let (status, v) = api
+        .post("/api/table/home", Some(&json!({"axis": 2})))
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+    wait_station(&api, "axis 2 homed at 0", |v| {
+        near(angle(v, 2), 0.0, 0.01) && axis(v, 2)["in_position"] == true
+    })
+    .await;
+
+    // Park: every axis to --park-deg (controller angles).
+    let (status, v) = api.post("/api/table/park", Some(&json!({}))).await.unwrap();
+    assert_eq!(status, 202, "{v}");
+    let v = wait_station(&api, "parked", |v| {
+        near(angle(v, 1), 120.0, 0.01)
+            && near(angle(v, 2), -10.0, 0.01)
+            && near(angle(v, 3), 15.0, 0.01)
+            && (1..=3).all(|n| axis(v, n)["in_position"] == true)
+    })
+    .await;
+    assert_eq!(v["table"]["park_deg"], json!([120.0, -10.0, 15.0]), "{v}");
+    // Stop of every axis with an empty body.
+    let (status, v) = api.post("/api/table/stop", None).await.unwrap();
+    assert_eq!(status, 202, "{v}");
+    assert!(v["commands"].to_string().contains("STOP ALL"), "{v}");
+
+    // Bad bodies name the field.
+    for (path, body, words) in [
+        ("/api/table/move", json!({"axis": 4, "deg": 1.0}), "axis"),
+        ("/api/table/move", json!({"axis": 1}), "deg"),
+        (
+            "/api/table/move",
+            json!({"axis": 1, "deg": 1, "speed": 3}),
+            "speed",
+        ),
+        ("/api/table/rate", json!({"axis": 0, "dps": 1.0}), "axis"),
+        ("/api/table/rate", json!({"axis": 1, "dps": "fast"}), "dps"),
+        ("/api/table/stop", json!({"axis": 7}), "axis"),
+        ("/api/table/home", json!({"axis": "x"}), "axis"),
+        ("/api/table/park", json!({"deg": 3}), "deg"),
+    ] {
+        let (status, v) = api.post(path, Some(&body)).await.unwrap();
+        assert_eq!(status, 422, "{path} {body}: {v}");
+        assert!(
+            v["error"].as_str().unwrap().contains(words),
+            "{path} {body}: {v}"
+        );
+    }
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn manual_commands_need_the_token_conflict_with_a_run_and_stop_aborts_it() {
+    let st = InProcess::start(&["--api-token", "s3cret"]).await.unwrap();
+    let api = st.api();
+    let anon = Api::new(st.base.clone());
+    for path in [
+        "/api/table/move",
+        "/api/table/rate",
+        "/api/table/stop",
+        "/api/table/home",
+        "/api/table/park",
+    ] {
+        let (status, v) = anon
+            .post(path, Some(&json!({"axis": 1, "deg": 5.0, "dps": 5.0})))
+            .await
+            .unwrap();
+        assert_eq!(status, 401, "{path}: {v}");
+    }
+
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, |v| v["state"] == "running")
+        .await
+        .unwrap();
+    for (path, body) in [
+        ("/api/table/move", json!({"axis": 2, "deg": 10.0})),
+        ("/api/table/rate", json!({"axis": 1, "dps": 10.0})),
+        ("/api/table/home", json!({})),
+        ("/api/table/park", json!({})),
+    ] {
+        let (status, v) = api.post(path, Some(&body)).await.unwrap();
+        assert_eq!(status, 409, "{path}: {v}");
+        assert!(v["error"].as_str().unwrap().contains(&id), "{path}: {v}");
+    }
+    // Stop is accepted during a run, and aborts it.
+    let (status, v) = api.post("/api/table/stop", Some(&json!({}))).await.unwrap();
+    assert_eq!(status, 202, "{v}");
+    assert_eq!(v["aborted_run"], json!(id), "{v}");
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "aborted", "{run}");
+    wait_station(&api, "table at rest", |v| {
+        (1..=3).all(|n| axis(v, n)["rate_dps"].as_f64() == Some(0.0))
+    })
+    .await;
+    // The table is the technician's again.
+    let (status, v) = api
+        .post("/api/table/move", Some(&json!({"axis": 3, "deg": 5.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+
+    // Disconnected: 503 for manual commands and for a run, naming the table.
+    st.faults.drop_table_link();
+    wait_station(&api, "table disconnected", |v| {
+        v["table"]["connected"] == false
+    })
+    .await;
+    let (_, v) = api.get("/api/station").await.unwrap();
+    assert!(
+        v["table"]["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("link lost")),
+        "the station says why: {v}"
+    );
+    for (path, body) in [
+        ("/api/table/move", json!({"axis": 2, "deg": 10.0})),
+        ("/api/table/stop", json!({})),
+        ("/api/table/park", json!({})),
+    ] {
+        let (status, v) = api.post(path, Some(&body)).await.unwrap();
+        assert_eq!(status, 503, "{path}: {v}");
+    }
+    let (status, v) = api
+        .post("/api/runs", Some(&json!({"plan": short_plan()})))
+        .await
+        .unwrap();
+    assert_eq!(status, 503, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("table"), "{v}");
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_completed_run_leaves_the_table_parked() {
+    let st = InProcess::start(&["--park-deg", "90,10,-20"])
+        .await
+        .unwrap();
+    let api = st.api();
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "completed", "{run}");
+    let (_, v) = api.get("/api/station").await.unwrap();
+    for (n, want) in [(1, 90.0), (2, 10.0), (3, -20.0)] {
+        assert!(near(angle(&v, n), want, 0.01), "axis {n}: {v}");
+        assert_eq!(axis(&v, n)["in_position"], true, "axis {n}: {v}");
+    }
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    assert!(
+        log.as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e["message"].as_str().unwrap().contains("table parked")),
+        "{log}"
+    );
+    st.shutdown().await;
+}
