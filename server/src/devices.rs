@@ -67,6 +67,9 @@ pub struct Devices {
     imu_error: Arc<Mutex<Option<String>>>,
 }
 
+/// A device's `error` before its first open attempt ended (the table client's too).
+const NOT_YET: &str = "not opened yet";
+
 /// How often an absent, unopenable or dropped serial device is tried again.
 pub const RETRY: Duration = Duration::from_secs(1);
 
@@ -134,11 +137,12 @@ impl Devices {
 
         let (sink_tx, sink_rx) = watch::channel(None);
         let sink_tx = Arc::new(sink_tx);
+        let first_try = table.clone();
         let live = Arc::new(Mutex::new(None));
         let counters = Arc::new(ImuCounters::new());
         counters.set_disconnected();
         let (last_tx, last_sample) = watch::channel(None);
-        let imu_error = Arc::new(Mutex::new(Some("not opened yet".to_string())));
+        let imu_error = Arc::new(Mutex::new(Some(NOT_YET.to_string())));
         let pace = (table_sim && config.sim_speed == Speed::Max).then_some(config.imu_rate);
         background.push(tokio::spawn(imu_link(
             ImuLink {
@@ -155,6 +159,21 @@ impl Devices {
             pace,
             shutdown,
         )));
+        // Give both devices their first try (up to 5 s) so that a station whose devices
+        // are present reports them connected once it is ready; absent ones keep retrying.
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            let table_tried = first_try.snapshot().last_error.as_deref() != Some(NOT_YET);
+            let imu_tried = imu_error
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .as_deref()
+                != Some(NOT_YET);
+            if table_tried && imu_tried {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        }
         Ok((
             Devices {
                 simulated: table_sim,

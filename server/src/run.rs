@@ -846,10 +846,8 @@ impl Procedure {
             .controller_deg(az, step.beta_deg, step.gamma_deg);
         let inner = Self::controller_axis(self.geometry.inner.controller_axis);
         let middle = Self::controller_axis(self.geometry.middle.controller_axis);
-        self.move_axis(inner, command_deg(inner, c[inner.index()]))
-            .await?;
-        self.move_axis(middle, command_deg(middle, c[middle.index()]))
-            .await?;
+        self.move_axis(inner, wrap_180(c[inner.index()])).await?;
+        self.move_axis(middle, wrap_180(c[middle.index()])).await?;
         Ok(())
     }
 
@@ -1268,15 +1266,22 @@ impl Procedure {
     }
 }
 
-/// A controller angle as the protocol reports that axis: axis 1 in [0, 360), axes 2
-/// and 3 in (−180, 180] (a wiring's sign and zero offset can leave either range).
+/// The outer (spun) axis's target as the protocol reports that axis: [0, 360) on
+/// controller axis 1, else (−180, 180] (a wiring's sign and zero offset can leave
+/// either range).
 fn command_deg(axis: Axis, deg: f64) -> f64 {
     if axis == Axis::Outer {
         deg.rem_euclid(360.0)
     } else {
-        let w = (deg + 180.0).rem_euclid(360.0) - 180.0;
-        if w == -180.0 { 180.0 } else { w }
+        wrap_180(deg)
     }
+}
+
+/// An angle in (−180, 180]: the middle and inner axes' range, whichever controller
+/// axes they are.
+fn wrap_180(deg: f64) -> f64 {
+    let w = (deg + 180.0).rem_euclid(360.0) - 180.0;
+    if w == -180.0 { 180.0 } else { w }
 }
 
 async fn next_sample(rx: &mut mpsc::Receiver<Sample>, timeout_s: f64) -> Result<Sample, Stop> {
