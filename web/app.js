@@ -9,6 +9,7 @@ import { refreshHistory, startHistory } from "./js/history.js";
 import { initNewRun, refreshPrediction } from "./js/newrun.js";
 import { initRun, leaveRun, onRunChange, showRun } from "./js/run.js";
 import { onStation, refreshStation, startStation, station } from "./js/station.js";
+import { startRunLog } from "./js/runlog.js";
 import { initTable } from "./js/table.js";
 
 const VIEWS = ["view-new", "view-run", "view-history"];
@@ -93,6 +94,7 @@ onRunChange(() => {
   refreshStation();
 });
 initTable();
+startRunLog();
 startStation();
 startHistory();
 window.addEventListener("hashchange", () => {

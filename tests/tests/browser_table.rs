@@ -4,7 +4,8 @@
 //! Spin asks first (Cancel spins nothing, Spin spins); Esc stops the table; Park; the
 //! STOP button stays in view wherever the page is scrolled; controls disabled with the
 //! reason during a run, and the header STOP aborting that run; disabled again, saying
-//! why, when the table's link drops.
+//! why, when the table's link drops. Also: the new-run duration says it is the time on
+//! real hardware; the IMU's live gyro rate and temperature are shown.
 
 #[allow(dead_code)] // the shared CDP client has more than this test uses
 mod browser_cdp;
@@ -105,6 +106,23 @@ fn drive(b: &mut Chromium, st: &InProcess, rt: &tokio::runtime::Runtime) -> Resu
         "the Esc shortcut is documented on the page"
     );
 
+    // The new-run form says what its duration is.
+    let note = b.wait_for(
+        "the duration note",
+        "(document.querySelector('[data-testid=duration-note]') || {}).textContent",
+        T,
+    )?;
+    ensure!(
+        note.as_str().is_some_and(|n| n.contains("real hardware") && n.contains("simulator")),
+        "{note}"
+    );
+    // Live gyro rate and temperature beside the accelerations.
+    b.wait_for(
+        "live gyro and temperature",
+        "/°C/.test((document.querySelector('#imu-live-temp') || {}).textContent || '') && !!document.querySelector('#imu-live-gyro')",
+        T,
+    )?;
+
     // Move axis 2 from its field.
     b.type_into("#axis-2-deg", "25")?;
     b.click("#axis-2-move")?;
@@ -187,6 +205,17 @@ fn drive(b: &mut Chromium, st: &InProcess, rt: &tokio::runtime::Runtime) -> Resu
     b.click("#table-stop-all")?;
     let run = rt.block_on(st.api().wait_end(&id, Duration::from_secs(60)))?;
     ensure!(run["state"] == "aborted", "STOP aborts the run: {run}");
+    // The run page shows the run's event log, the abort among it.
+    b.eval(&format!("location.hash = '#/runs/{id}'"))?;
+    let log = b.wait_for(
+        "the run's event log",
+        "(() => { const l = document.querySelector('#run-log'); return l && l.querySelector('li[data-kind=stop]') && l.textContent; })()",
+        T,
+    )?;
+    ensure!(
+        log.as_str().is_some_and(|l| l.contains("aborted") && l.contains("started")),
+        "{log}"
+    );
     b.wait_for(
         "the controls enabled again",
         "!document.querySelector('#axis-2-move').disabled",

@@ -5,6 +5,7 @@
 import { ApiError, post } from "./api.js";
 import { $, $$, debounce, digitsFor, duration, el, fill, fmt, isNum } from "./dom.js";
 import { showError } from "./errors.js";
+import { station } from "./station.js";
 
 // calib-solver's Plan::default() and Plan::source_single_axis() (calibration-method.md).
 const DEFAULT_TIMING = { azimuths: 8, static_dwell_s: 60, settle_s: 5, rate_dps: 90, revolutions: 64 };
@@ -283,6 +284,13 @@ function renderPrediction(p) {
     $("#predicted-duration"),
     duration(p.duration_s),
     el("span", { class: "muted" }, ` (if started now, done about ${ends.toLocaleTimeString(undefined, { hour: "2-digit", minute: "2-digit" })})`),
+    el(
+      "span",
+      { class: "muted small duration-note", dataset: { testid: "duration-note" } },
+      station() && station().simulated
+        ? " — the time on real hardware; the built-in simulator at its default max speed runs as fast as the station reads, typically in seconds to a few minutes here."
+        : " — the time on the table (sample clock), plus moves between positions.",
+    ),
   );
   $("#prediction-status").textContent = p.observable === false ? "Some components are not observable with this plan." : "Every component is observable with this plan.";
   $("#prediction-status").className = p.observable === false ? "warn" : "ok";
