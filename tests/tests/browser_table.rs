@@ -113,7 +113,8 @@ fn drive(b: &mut Chromium, st: &InProcess, rt: &tokio::runtime::Runtime) -> Resu
         T,
     )?;
     ensure!(
-        note.as_str().is_some_and(|n| n.contains("real hardware") && n.contains("simulator")),
+        note.as_str()
+            .is_some_and(|n| n.contains("real hardware") && n.contains("simulator")),
         "{note}"
     );
     // Live gyro rate and temperature beside the accelerations.
@@ -213,7 +214,8 @@ fn drive(b: &mut Chromium, st: &InProcess, rt: &tokio::runtime::Runtime) -> Resu
         T,
     )?;
     ensure!(
-        log.as_str().is_some_and(|l| l.contains("aborted") && l.contains("started")),
+        log.as_str()
+            .is_some_and(|l| l.contains("aborted") && l.contains("started")),
         "{log}"
     );
     b.wait_for(

@@ -196,8 +196,10 @@ async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
     drop(station);
 }
 
+/// (A station whose serial devices are absent starts and keeps retrying them, as
+/// `service-contract.md` "Devices come and go" says: see `devices_replug.rs`.)
 #[test]
-fn bad_flags_and_unreachable_devices_exit_non_zero_with_a_message() {
+fn bad_flags_exit_non_zero_with_a_message() {
     let out = Command::new(STATION)
         .args(["--imu-format", "xyz"])
         .output()
@@ -205,20 +207,4 @@ fn bad_flags_and_unreachable_devices_exit_non_zero_with_a_message() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--imu-format"), "{err}");
-
-    let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
-    let out = Command::new(STATION)
-        .args(["--listen", "127.0.0.1:0", "--db", &db])
-        .args([
-            "--table",
-            "serial:/dev/does-not-exist",
-            "--imu",
-            "serial:/dev/nor-this",
-        ])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("/dev/does-not-exist"), "{err}");
 }

@@ -162,6 +162,15 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
             "{path} {body}: {v}"
         );
     }
+    // The OpenAPI document describes the routes.
+    let (_, doc) = api.get("/api/openapi.json").await.unwrap();
+    for p in ["move", "rate", "stop", "home", "park"] {
+        let path = &doc["paths"][format!("/api/table/{p}")]["post"];
+        assert!(
+            path["responses"]["202"].is_object(),
+            "/api/table/{p}: {path}"
+        );
+    }
     st.shutdown().await;
 }
 

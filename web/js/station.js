@@ -29,13 +29,20 @@ function conn(ok) {
   return el("span", { class: ok ? "conn ok" : "conn down" }, ok ? "connected" : "disconnected");
 }
 
-function renderTable(t) {
+// The gimbal (1 outer α, 2 middle β, 3 inner γ) wired to controller axis `n`.
+function roleIndex(geometry, n) {
+  if (!geometry) return n;
+  const i = ["outer", "middle", "inner"].findIndex((r) => geometry[r] && geometry[r].controller_axis === n);
+  return i >= 0 ? i + 1 : n;
+}
+
+function renderTable(t, geometry) {
   const axes = Array.isArray(t.axes) ? t.axes : [];
   const rows = axes.map((a) =>
     el(
       "tr",
       { dataset: { axis: a.axis } },
-      el("th", { scope: "row", title: ["", "outer axis, angle α", "middle axis, angle β", "inner axis (platter), angle γ"][a.axis] || "" }, `${a.axis} `, el("span", { class: "muted" }, ["", "α", "β", "γ"][a.axis] || "")),
+      el("th", { scope: "row", title: ["", "outer axis, angle α", "middle axis, angle β", "inner axis (platter), angle γ"][roleIndex(geometry, a.axis)] || "" }, `${a.axis} `, el("span", { class: "muted" }, ["", "α", "β", "γ"][roleIndex(geometry, a.axis)] || "")),
       el("td", { class: "num", dataset: { testid: `axis-${a.axis}-angle` } }, isNum(a.angle_deg) ? `${fmt(a.angle_deg, 3)}°` : "—"),
       el("td", { class: "num" }, isNum(a.rate_dps) ? `${fmt(a.rate_dps, 2)} °/s` : "—"),
       el(
@@ -133,7 +140,7 @@ function render(s) {
   fill(
     body,
     s.simulated ? el("p", { class: "sim-badge" }, "Built-in simulator (no hardware)") : null,
-    renderTable(t),
+    renderTable(t, s.geometry),
     renderImu(m),
   );
   const problems = [];
