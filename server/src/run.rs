@@ -69,7 +69,8 @@ impl RunState {
 pub struct Progress {
     pub state: RunState,
     pub fraction: f64,
-    /// `position 3/5, azimuth 4/8`, `position 3/5, rotation`, `warm-up`, `solving`…
+    /// `position 3/5, azimuth 4/8`, `position 3/5, rotation, 64 revolutions`, `warm-up`,
+    /// `solving`…
     pub step: String,
     pub step_index: Option<i64>,
     pub steps_total: i64,
@@ -1204,7 +1205,10 @@ impl Procedure {
                     step.position, self.plan.azimuths
                 )
             }
-            _ => format!("position {}/{positions}, rotation", step.position),
+            _ => format!(
+                "position {}/{positions}, rotation, {} revolutions",
+                step.position, self.plan.revolutions
+            ),
         }
     }
 

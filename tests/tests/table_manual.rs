@@ -194,9 +194,14 @@ async fn manual_commands_need_the_token_conflict_with_a_run_and_stop_aborts_it()
     }
 
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| v["state"] == "running")
-        .await
-        .unwrap();
+    // Into the first rotation (its step says how many revolutions it turns).
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step"]
+            .as_str()
+            .is_some_and(|s| s.contains("rotation, 12 revolutions"))
+    })
+    .await
+    .unwrap();
     for (path, body) in [
         ("/api/table/move", json!({"axis": 2, "deg": 10.0})),
         ("/api/table/rate", json!({"axis": 1, "dps": 10.0})),
