@@ -84,7 +84,9 @@ impl Modify for BearerScheme {
 }
 
 pub async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
-    Json(ApiDoc::openapi())
+    let mut doc = ApiDoc::openapi();
+    doc.merge(crate::table_api::TableApiDoc::openapi());
+    Json(doc)
 }
 
 /// `GET /healthz`.

@@ -29,13 +29,20 @@ function conn(ok) {
   return el("span", { class: ok ? "conn ok" : "conn down" }, ok ? "connected" : "disconnected");
 }
 
-function renderTable(t) {
+// The gimbal (1 outer α, 2 middle β, 3 inner γ) wired to controller axis `n`.
+function roleIndex(geometry, n) {
+  if (!geometry) return n;
+  const i = ["outer", "middle", "inner"].findIndex((r) => geometry[r] && geometry[r].controller_axis === n);
+  return i >= 0 ? i + 1 : n;
+}
+
+function renderTable(t, geometry) {
   const axes = Array.isArray(t.axes) ? t.axes : [];
   const rows = axes.map((a) =>
     el(
       "tr",
       { dataset: { axis: a.axis } },
-      el("th", { scope: "row", title: ["", "outer axis, angle α", "middle axis, angle β", "inner axis (platter), angle γ"][a.axis] || "" }, `${a.axis} `, el("span", { class: "muted" }, ["", "α", "β", "γ"][a.axis] || "")),
+      el("th", { scope: "row", title: ["", "outer axis, angle α", "middle axis, angle β", "inner axis (platter), angle γ"][roleIndex(geometry, a.axis)] || "" }, `${a.axis} `, el("span", { class: "muted" }, ["", "α", "β", "γ"][roleIndex(geometry, a.axis)] || "")),
       el("td", { class: "num", dataset: { testid: `axis-${a.axis}-angle` } }, isNum(a.angle_deg) ? `${fmt(a.angle_deg, 3)}°` : "—"),
       el("td", { class: "num" }, isNum(a.rate_dps) ? `${fmt(a.rate_dps, 2)} °/s` : "—"),
       el(
@@ -81,7 +88,7 @@ export function countersList(c) {
     ["frames", "Frames", c.frames, "samples accepted (each delivered to the station)"],
     ["rejected", "Rejected", c.rejected, "frames refused (CRC, checksum, parse, invalid)"],
     ["lost", "Lost", c.lost, "sample-clock slots with no frame (sequence gaps)"],
-    ["consumer_full", "Consumer full", c.consumer_full, "times the station's sample queue was full and the reader waited (back-pressure; nothing is dropped)"],
+    ["consumer_full", "Reader waits (queue full)", c.consumer_full, "\"consumer full\": times the IMU reader found the station's sample queue full and waited for it (back-pressure: nothing is dropped). It counts while the station is idle or busy too; not a fault. Lost samples show under Lost."],
     ["skipped_headers", "Other messages", c.skipped_headers, "other recognised messages skipped (KVH Format B/C/BIT, other $VN)"],
     ["discarded_bytes", "Discarded bytes", c.discarded_bytes, "bytes dropped while resynchronising (garbage, partial frames)"],
     ["device_errors", "Device errors", c.device_errors, "$VNERR reports from the IMU"],
@@ -116,8 +123,13 @@ function renderImu(m) {
       live && Array.isArray(live.accel_mps2)
         ? [el("dt", {}, "Accel, m/s²"), el("dd", { class: "num" }, live.accel_mps2.map((v) => fmt(v, 4)).join("  "))]
         : null,
+      live && Array.isArray(live.gyro_radps)
+        ? [el("dt", {}, "Gyro, °/s"), el("dd", { class: "num", id: "imu-live-gyro" }, live.gyro_radps.map((v) => fmt((v * 180) / Math.PI, 3)).join("  "))]
+        : null,
+      live && isNum(live.temperature_c) ? [el("dt", {}, "Temperature"), el("dd", { class: "num", id: "imu-live-temp" }, `${fmt(live.temperature_c, 1)} °C`)] : null,
     ),
     el("dl", { class: "kv counters", id: "imu-counters" }, countersList(m.counters)),
+    el("p", { class: "muted small" }, "Reader waits count back-pressure (the station briefly busy), not lost data."),
   );
 }
 
@@ -128,12 +140,12 @@ function render(s) {
   fill(
     body,
     s.simulated ? el("p", { class: "sim-badge" }, "Built-in simulator (no hardware)") : null,
-    renderTable(t),
+    renderTable(t, s.geometry),
     renderImu(m),
   );
   const problems = [];
   if (t.connected === false) problems.push(`The table controller (${t.spec || "?"}) is disconnected${t.error ? `: ${t.error}` : ""}.`);
-  if (m.connected === false || (m.counters && m.counters.disconnected)) problems.push(`The IMU (${m.spec || "?"}) is disconnected: no samples are arriving.`);
+  if (m.connected === false || (m.counters && m.counters.disconnected)) problems.push(`The IMU (${m.spec || "?"}) is disconnected: no samples are arriving${m.error ? ` (${m.error})` : ""}.`);
   const faults = (t.axes || []).filter((a) => a.fault).map((a) => a.axis);
   if (faults.length) problems.push(`Table axis ${faults.join(", ")} reports a fault.`);
   banner(problems);
