@@ -8,9 +8,10 @@ import "./js/errors.js";
 import { refreshHistory, startHistory } from "./js/history.js";
 import { initNewRun, refreshPrediction } from "./js/newrun.js";
 import { initRun, leaveRun, onRunChange, showRun } from "./js/run.js";
+import { showUnit } from "./js/handover.js";
 import { onStation, refreshStation, startStation, station } from "./js/station.js";
 
-const VIEWS = ["view-new", "view-run", "view-history"];
+const VIEWS = ["view-new", "view-run", "view-history", "view-unit"];
 let shownRun = null;
 
 function show(view) {
@@ -39,7 +40,13 @@ function routeView() {
   }
   shownRun = null;
   leaveRun();
-  if (hash === "#/history") {
+  const unit = hash.match(/^#\/units\/([^/]+)$/);
+  if (unit) {
+    const serial = decodeURIComponent(unit[1]);
+    show("view-unit");
+    document.title = `Unit ${serial} · calibration station`;
+    showUnit(serial);
+  } else if (hash === "#/history") {
     show("view-history");
     document.title = "History · calibration station";
     refreshHistory();
@@ -81,6 +88,7 @@ onTokenNeeded(
     }),
 );
 $("#token-cancel").addEventListener("click", () => $("#token-dialog").close("cancel"));
+$("#print-run").addEventListener("click", () => window.print());
 
 initNewRun((run) => {
   refreshHistory();

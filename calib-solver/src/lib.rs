@@ -48,6 +48,7 @@
 //! on the sample clock (fractional boundaries by weighting, lost samples counted) until
 //! it reports [`Progress::Done`]. Finished statistics are serde for persistence.
 
+pub mod acceptance;
 pub mod accumulate;
 pub mod compensate;
 pub mod geometry;

@@ -37,6 +37,14 @@ pub struct CreateRun {
     /// The operator accepts a rank-deficient plan (default false: refused with 422);
     /// the result then reports the blind components `observable: false`.
     pub allow_unobservable: Option<bool>,
+    /// The unit under test: `{"model", "serial"}`, both optional.
+    pub unit: Option<crate::handover::Unit>,
+    /// Who runs the calibration (stated on the certificate).
+    pub operator: Option<String>,
+    /// `{"nominal_rho_mm": [[x, y, z] per accelerometer], "tolerance_mm": t}`: the
+    /// result then carries the verdict by ILAC-G8's guarded rule.
+    #[schema(value_type = Option<Object>)]
+    pub acceptance: Option<calib_solver::acceptance::Criterion>,
 }
 
 /// `POST /api/plan/predict` body.
@@ -85,6 +93,9 @@ pub struct RunView {
     /// Samples logged to the database for this run (every attempt); null while the
     /// run is active (see `progress.samples`).
     pub samples_logged: Option<i64>,
+    /// `unit`, `operator`, `acceptance` as given with the run.
+    #[serde(flatten)]
+    pub handover: crate::handover::RunMetadata,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -94,6 +105,9 @@ pub struct RunSummary {
     pub state: String,
     pub created_at: String,
     pub finished_at: Option<String>,
+    /// `unit`, `operator`, `acceptance` as given with the run.
+    #[serde(flatten)]
+    pub handover: crate::handover::RunMetadata,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -183,12 +197,20 @@ pub async fn station(State(state): State<AppState>) -> Json<serde_json::Value> {
     Json(v)
 }
 
-#[utoipa::path(get, path = "/api/runs",
+#[utoipa::path(get, path = "/api/runs", params(crate::handover::routes::ListQuery),
     responses((status = 200, description = "runs, newest first", body = [RunSummary])))]
-pub async fn list_runs(State(state): State<AppState>) -> Result<Json<Vec<RunSummary>>, ApiError> {
+pub async fn list_runs(
+    State(state): State<AppState>,
+    axum::extract::Query(q): axum::extract::Query<crate::handover::routes::ListQuery>,
+) -> Result<Json<Vec<RunSummary>>, ApiError> {
     let rows = storage::runs(&state.pool).await?;
+    let mut meta = crate::handover::store::metadata_all(&state.pool, q.serial.as_deref()).await?;
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
+        // With `?serial=` only that unit's runs are in `meta`.
+        let Some(handover) = meta.remove(&r.id) else {
+            continue;
+        };
         let live = state.runs.progress(r.id).await;
         out.push(RunSummary {
             id: r.id.to_string(),
@@ -196,6 +218,7 @@ pub async fn list_runs(State(state): State<AppState>) -> Result<Json<Vec<RunSumm
             state: live.map_or(r.state, |p| p.state.as_str().to_string()),
             created_at: r.created_at,
             finished_at: r.finished_at,
+            handover,
         });
     }
     Ok(Json(out))
@@ -290,6 +313,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
             .and_then(|v| v["allow_unobservable"].as_bool())
             .unwrap_or(false),
         samples_logged,
+        handover: crate::handover::store::metadata(&state.pool, id).await?,
     })
 }
 
@@ -363,6 +387,7 @@ pub async fn get_result(
         .ok_or_else(|| {
             ApiError::Internal(anyhow::anyhow!("run {id} completed without a result"))
         })?;
+    let json = crate::handover::augmented_result_json(&state.pool, id, &json).await?;
     Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
 }
 
@@ -392,34 +417,55 @@ pub async fn resume_run(
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/samples.csv", params(("id" = String, Path)),
-    responses((status = 200, description = "run,step,index,ax,ay,az,gx,gy,gz,temp_c", content_type = "text/csv"),
+    responses((status = 200, description = "a `# units:` comment line, then run,step,index,ax,ay,az,gx,gy,gz,temp_c,t_s,step_kind,position,azimuth_deg (gzip with Accept-Encoding)", content_type = "text/csv"),
         (status = 404, body = ErrorBody)))]
 pub async fn samples_csv(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let id = parse_id(&id)?;
-    ensure_run(&state, id).await?;
-    let header_line = futures::stream::once(async {
-        Ok::<_, std::io::Error>(bytes::Bytes::from_static(
-            b"run,step,index,ax,ay,az,gx,gy,gz,temp_c\n",
-        ))
-    });
+    let row = ensure_run(&state, id).await?;
+    // The sample clock the run was measured on, and each step's kind/position/azimuth.
+    let rate_hz = serde_json::from_str::<serde_json::Value>(&row.station_json)
+        .ok()
+        .and_then(|v| v["imu_rate_hz"].as_f64())
+        .unwrap_or(state.config.imu_rate);
+    let step_cols = crate::handover::step_columns(&storage::steps(&state.pool, id).await?);
+    let mut head = crate::handover::samples_csv_units(rate_hz);
+    head.push_str("run,step,index,ax,ay,az,gx,gy,gz,temp_c,t_s,step_kind,position,azimuth_deg\n");
+    let header_line =
+        futures::stream::once(async move { Ok::<_, std::io::Error>(bytes::Bytes::from(head)) });
     // Rows are grouped into chunks of ~256 to keep the per-chunk overhead low.
-    let rows = storage::samples(&state.pool, id).chunks(256).map(|chunk| {
-        use std::fmt::Write;
-        let mut s = String::with_capacity(chunk.len() * 120);
-        for r in chunk {
-            let r = r.map_err(std::io::Error::other)?;
-            let step = r.step.map(|v| v.to_string()).unwrap_or_default();
-            let _ = writeln!(
-                s,
-                "{},{},{},{},{},{},{},{},{},{}",
-                r.run_id, step, r.idx, r.ax, r.ay, r.az, r.gx, r.gy, r.gz, r.temp_c
-            );
-        }
-        Ok(bytes::Bytes::from(s))
-    });
+    let rows = storage::samples(&state.pool, id)
+        .chunks(256)
+        .map(move |chunk| {
+            use std::fmt::Write;
+            let mut s = String::with_capacity(chunk.len() * 140);
+            for r in chunk {
+                let r = r.map_err(std::io::Error::other)?;
+                let step = r.step.map(|v| v.to_string()).unwrap_or_default();
+                let cols = r
+                    .step
+                    .and_then(|k| step_cols.get(&k))
+                    .map_or(",,", String::as_str);
+                let _ = writeln!(
+                    s,
+                    "{},{},{},{},{},{},{},{},{},{},{},{cols}",
+                    r.run_id,
+                    step,
+                    r.idx,
+                    r.ax,
+                    r.ay,
+                    r.az,
+                    r.gx,
+                    r.gy,
+                    r.gz,
+                    r.temp_c,
+                    r.idx as f64 / rate_hz
+                );
+            }
+            Ok(bytes::Bytes::from(s))
+        });
     let body = axum::body::Body::from_stream(header_line.chain(rows));
     Ok((
         [

@@ -7,11 +7,15 @@
 //! - [`devices`]: the table client and the IMU pump task (live stats, forwarding).
 //! - [`run`]: the run manager and the procedure task.
 //! - [`api`], [`web`], [`openapi`]: HTTP.
+//! - [`handover`], [`certificate`]: run metadata, verdict, calibration file, unit
+//!   history, deleting; the certificate PDF.
 
 pub mod api;
+pub mod certificate;
 pub mod config;
 pub mod devices;
 pub mod error;
+pub mod handover;
 pub mod openapi;
 pub mod run;
 pub mod solve;
@@ -55,11 +59,15 @@ pub fn app(state: AppState) -> Router {
         .route("/api/runs/{id}/log", get(api::get_log))
         .route("/api/runs/{id}/events", get(api::run_events))
         .route("/api/runs/{id}/result", get(api::get_result))
-        .route("/api/runs/{id}/samples.csv", get(api::samples_csv))
+        .route(
+            "/api/runs/{id}/samples.csv",
+            get(api::samples_csv).layer(tower_http::compression::CompressionLayer::new()),
+        )
         .route("/api/runs/{id}/abort", post(api::abort_run))
         .route("/api/runs/{id}/resume", post(api::resume_run))
         .route("/api/plan/predict", post(api::predict))
         .route("/api/openapi.json", get(openapi::openapi_json))
+        .merge(handover::routes::routes())
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
             api::require_token,
@@ -104,6 +112,9 @@ impl Station {
             .await
             .with_context(|| format!("opening the database {}", config.db))?;
         let interrupted = storage::mark_interrupted(&pool).await?;
+        if let Err(e) = handover::store::prepare(&pool).await {
+            tracing::warn!(error = %e, "incremental auto-vacuum not enabled; deletes use VACUUM");
+        }
         for id in &interrupted {
             tracing::warn!(
                 run = id,

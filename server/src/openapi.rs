@@ -25,6 +25,11 @@ use crate::api;
         api::abort_run,
         api::resume_run,
         api::predict,
+        crate::handover::routes::calibration_json,
+        crate::handover::routes::certificate_pdf,
+        crate::handover::routes::repeatability,
+        crate::handover::routes::delete_run,
+        crate::handover::routes::drop_samples,
     ),
     components(schemas(
         api::CreateRun,
@@ -34,6 +39,13 @@ use crate::api;
         api::ProgressView,
         api::StepView,
         crate::error::ErrorBody,
+        crate::handover::Unit,
+        crate::handover::RunMetadata,
+        crate::handover::routes::CalibrationFile,
+        crate::handover::routes::CalibrationAccelerometer,
+        crate::handover::routes::Repeatability,
+        crate::handover::routes::RepeatabilityAccelerometer,
+        crate::handover::routes::RepeatabilityRun,
     ))
 )]
 pub struct ApiDoc;

@@ -265,6 +265,14 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
     }
     let allow_unobservable = req.allow_unobservable.unwrap_or(false);
     let blind = validate(state, &plan, &imu, allow_unobservable)?;
+    let handover = crate::handover::RunMetadata::from_request(
+        req.unit.as_ref(),
+        req.operator.as_ref(),
+        req.acceptance.as_ref(),
+        imu.accelerometers.len(),
+    )?;
+    // The table's *IDN? answer, for the certificate.
+    let table_identity = state.devices.view().await["table"]["identity"].clone();
     let mut slot = state.runs.inner.lock().await;
     if let Some(a) = slot.as_ref()
         && !a.task.is_finished()
@@ -282,6 +290,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         "imu_gyro": state.config.imu_gyro,
         "geometry": geometry(),
         "allow_unobservable": allow_unobservable,
+        "table_identity": table_identity,
     });
     let steps = plan_steps(&plan);
     let id = storage::insert_run(
@@ -296,6 +305,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         },
     )
     .await?;
+    crate::handover::store::set_metadata(&state.pool, id, &handover).await?;
     if !blind.is_empty() {
         // Accepted by the operator's opt-in: the result reports these unobservable.
         let message = format!(

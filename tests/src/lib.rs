@@ -82,6 +82,11 @@ impl InProcess {
         })
     }
 
+    /// The station's SQLite file.
+    pub fn db_path(&self) -> std::path::PathBuf {
+        self._dir.path().join("station.db")
+    }
+
     pub fn api(&self) -> Api {
         Api {
             base: self.base.clone(),
@@ -247,13 +252,14 @@ pub fn ideal_imu_sim() -> SimConfig {
     cfg
 }
 
-/// Counts the data rows of a samples.csv body (checking its header).
+/// Counts the data rows of a samples.csv body (checking its header; `#` comment
+/// lines, such as the units line, are skipped).
 pub fn csv_rows(csv: &str) -> usize {
-    let mut lines = csv.lines();
-    assert_eq!(
-        lines.next(),
-        Some("run,step,index,ax,ay,az,gx,gy,gz,temp_c"),
-        "CSV header"
+    let mut lines = csv.lines().filter(|l| !l.starts_with('#'));
+    let header = lines.next().unwrap_or_default();
+    assert!(
+        header.starts_with("run,step,index,ax,ay,az,gx,gy,gz,temp_c"),
+        "CSV header: {header}"
     );
     lines.filter(|l| !l.is_empty()).count()
 }

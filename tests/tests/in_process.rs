@@ -140,9 +140,9 @@ async fn short_plan_completes_within_2u_with_live_events_and_csv() {
         "CSV rows = logged samples"
     );
     assert!(rows > windowed, "moves and settling are logged too");
-    let first = csv.lines().nth(1).unwrap();
+    let first = csv.lines().filter(|l| !l.starts_with('#')).nth(1).unwrap();
     assert!(first.starts_with(&format!("{id},")), "{first}");
-    assert_eq!(first.split(',').count(), 10);
+    assert_eq!(first.split(',').count(), 14);
 
     let (_, list) = api.get("/api/runs").await.unwrap();
     assert_eq!(list[0]["id"], id.as_str());
@@ -269,6 +269,7 @@ async fn imu_crc_garbage_is_counted_and_excluded() {
         .unwrap();
     let idx: Vec<u64> = csv
         .lines()
+        .filter(|l| !l.starts_with('#'))
         .skip(1)
         .map(|l| l.split(',').nth(2).unwrap().parse().unwrap())
         .collect();
@@ -537,6 +538,7 @@ async fn vnimu_stream_short_plan_with_warm_up_completes() {
         .unwrap();
     let warm = csv
         .lines()
+        .filter(|l| !l.starts_with('#'))
         .skip(1)
         .filter(|l| l.split(',').nth(1) == Some(""))
         .count();

@@ -5,6 +5,7 @@
 import { ApiError, post } from "./api.js";
 import { $, $$, debounce, digitsFor, duration, el, fill, fmt, isNum } from "./dom.js";
 import { showError } from "./errors.js";
+import { readHandover, resetHandover } from "./handover.js";
 
 // calib-solver's Plan::default() and Plan::source_single_axis() (calibration-method.md).
 const DEFAULT_TIMING = { azimuths: 8, static_dwell_s: 60, settle_s: 5, rate_dps: 90, revolutions: 64 };
@@ -131,6 +132,7 @@ function showFieldError(field, message) {
   if (f.startsWith("plan.positions")) target = $("#positions-error");
   else if (f.startsWith("imu.accelerometers")) target = $("#accel-error");
   else if (f.startsWith("imu.reference_offset_mm")) target = $("#offset-error");
+  else if (f.startsWith("acceptance.nominal_rho_mm") || f === "acceptance") target = $("#nominal-error");
   else {
     input = $(`#new-run input[data-field="${CSS.escape(f)}"]`);
     if (input) target = fieldErrorNode(input);
@@ -210,8 +212,11 @@ function readRequest() {
   });
   if (!accelerometers.length) throw new FieldProblem("imu.accelerometers", "Accelerometers: add at least one");
   const label = $("#run-label").value.trim();
+  const handover = readHandover();
+  if (handover.problem) throw new FieldProblem(handover.problem.field, handover.problem.message);
   return {
     ...(label ? { label } : {}),
+    ...handover.body,
     plan: orderedPlan,
     imu: { accelerometers, reference_offset_mm: offset },
     ...(allowUnobservable() ? { allow_unobservable: true } : {}),
@@ -377,6 +382,7 @@ function resetForm() {
   applyPreset("default");
   setAccels(DEFAULT_AXES);
   for (const c of ["x", "y", "z"]) $(`#offset-${c}`).value = "0";
+  resetHandover();
   predictSoon();
 }
 
@@ -388,7 +394,7 @@ export function initNewRun(started) {
   form.addEventListener("submit", start);
   form.addEventListener("input", (ev) => {
     if (ev.target.matches(".pos-gamma, .pos-beta")) $("#plan-preset").value = "custom";
-    if (ev.target.id !== "run-label") predictSoon();
+    if (ev.target.id !== "run-label" && !ev.target.closest("#handover-fieldset")) predictSoon();
   });
   $("#plan-preset").addEventListener("change", (ev) => {
     if (ev.target.value !== "custom") applyPreset(ev.target.value);

@@ -7,6 +7,7 @@ import { $, ACTIVE, digitsFor, duration, el, fill, fmt, isNum, stateBadge, when 
 import { showError } from "./errors.js";
 import { COLORS, draw } from "./plot.js";
 import { countersList } from "./station.js";
+import { handoverResultSection, renderHandoverRun } from "./handover.js";
 
 const LIVE_POINTS = 600;
 const COMP = ["x", "y", "z"];
@@ -50,6 +51,7 @@ function renderRun(run) {
       `${plan.positions.length} position${plan.positions.length === 1 ? "" : "s"}, ${plan.azimuths} azimuths × ${plan.static_dwell_s} s, ${plan.revolutions} rev at ${plan.rate_dps} °/s`,
     );
   $("#run-times").textContent = times.join(" · ");
+  renderHandoverRun(run);
 
   const p = run.progress || {};
   const frac = isNum(p.fraction) ? Math.min(1, Math.max(0, p.fraction)) : 0;
@@ -638,6 +640,7 @@ function renderResult(result) {
   const stat = staticFitSection(result);
   fill(
     $("#result-body"),
+    handoverResultSection(result),
     el("p", { class: "hint" }, "Each value is the lever arm in the instrument frame ± its expanded uncertainty U (coverage factor k, about 95 %); σ is the combined standard uncertainty."),
     resultTable(accs, "rho_mm", "result-table", "ρ: each accelerometer's position relative to П (the instrument reference point), mm", "rho-value"),
     resultTable(accs, "rho0_mm", "result-table-o", "ρ0: relative to O (the table centre), mm", "rho0-value"),

@@ -1,0 +1,358 @@
+//! The handover's HTTP routes: `calibration.json`, `certificate.pdf`, the unit's
+//! repeatability, deleting a run and dropping a completed run's raw samples.
+
+use axum::Json;
+use axum::extract::{Path, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{delete, get};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+use utoipa::ToSchema;
+
+use super::{RunMetadata, store};
+use crate::AppState;
+use crate::error::{ApiError, ErrorBody};
+use crate::storage::{self, RunRow};
+
+/// The handover routes (merged into the API router, under its token check).
+pub fn routes() -> axum::Router<AppState> {
+    axum::Router::new()
+        .route("/api/runs/{id}", delete(delete_run))
+        .route("/api/runs/{id}/samples", delete(drop_samples))
+        .route("/api/runs/{id}/calibration.json", get(calibration_json))
+        .route("/api/runs/{id}/certificate.pdf", get(certificate_pdf))
+        .route("/api/units/{serial}/repeatability", get(repeatability))
+}
+
+/// `GET /api/runs?serial=SN`.
+#[derive(Debug, Clone, Default, Deserialize, utoipa::IntoParams)]
+pub struct ListQuery {
+    /// Only the runs of the unit with this serial number.
+    pub serial: Option<String>,
+}
+
+fn parse_id(id: &str) -> Result<i64, ApiError> {
+    id.parse::<i64>()
+        .map_err(|_| ApiError::NotFound(format!("run {id:?}")))
+}
+
+/// The run's state as the API reports it (live while it is the active run).
+pub async fn effective_state(state: &AppState, row: &RunRow) -> String {
+    match state.runs.progress(row.id).await {
+        Some(p) => p.state.as_str().to_string(),
+        None => row.state.clone(),
+    }
+}
+
+/// A completed run's row, metadata and result (augmented), or 404/409.
+pub async fn completed(
+    state: &AppState,
+    id: &str,
+) -> Result<(RunRow, RunMetadata, Value), ApiError> {
+    let id = parse_id(id)?;
+    let row = storage::run(&state.pool, id)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
+    let run_state = effective_state(state, &row).await;
+    if run_state != "completed" {
+        return Err(ApiError::Conflict(format!(
+            "run {id} is {run_state}; what it hands over exists once it is completed"
+        )));
+    }
+    let json = storage::result_json(&state.pool, id)
+        .await?
+        .ok_or_else(|| {
+            ApiError::Internal(anyhow::anyhow!("run {id} completed without a result"))
+        })?;
+    let mut result: Value = serde_json::from_str(&json).map_err(anyhow::Error::from)?;
+    let meta = store::metadata(&state.pool, id).await?;
+    super::augment_result(&mut result, &meta);
+    Ok((row, meta, result))
+}
+
+// ---------------------------------------------------------------------------------
+// calibration.json
+
+/// `calibration.json`: the file an INS loads (metres, from П).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct CalibrationFile {
+    /// `lever-arm-calibration/1`.
+    pub format: String,
+    pub run: String,
+    pub unit: super::Unit,
+    /// When the run finished (UTC, RFC 3339).
+    pub date: Option<String>,
+    /// `instrument`: the instrument frame П of the unit's drawing.
+    pub frame: String,
+    pub accelerometers: Vec<CalibrationAccelerometer>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct CalibrationAccelerometer {
+    pub index: u64,
+    /// Sensitive axis (unit vector, instrument frame).
+    pub axis: [f64; 3],
+    /// ρ from П, m.
+    pub rho_m: [f64; 3],
+    /// Expanded uncertainty of ρ, m (null: unobservable component).
+    pub expanded_m: [Option<f64>; 3],
+    pub coverage_factor: f64,
+}
+
+/// The calibration file of a completed run's result.
+pub fn calibration_file(row: &RunRow, meta: &RunMetadata, result: &Value) -> CalibrationFile {
+    let f = |v: &Value, c: usize| v[c].as_f64();
+    let accelerometers = result["accelerometers"]
+        .as_array()
+        .map(|a| a.as_slice())
+        .unwrap_or_default()
+        .iter()
+        .map(|a| CalibrationAccelerometer {
+            index: a["index"].as_u64().unwrap_or(0),
+            axis: [0, 1, 2].map(|c| f(&a["axis"], c).unwrap_or(f64::NAN)),
+            rho_m: [0, 1, 2].map(|c| f(&a["rho_mm"], c).unwrap_or(f64::NAN) / 1000.0),
+            expanded_m: [0, 1, 2].map(|c| f(&a["expanded_mm"], c).map(|u| u / 1000.0)),
+            coverage_factor: a["coverage_factor"].as_f64().unwrap_or(2.0),
+        })
+        .collect();
+    CalibrationFile {
+        format: "lever-arm-calibration/1".into(),
+        run: row.id.to_string(),
+        unit: meta.unit.clone().unwrap_or_default(),
+        date: row.finished_at.clone(),
+        frame: "instrument".into(),
+        accelerometers,
+    }
+}
+
+#[utoipa::path(get, path = "/api/runs/{id}/calibration.json", params(("id" = String, Path)),
+    responses((status = 200, description = "the file an INS loads (docs/calibration-file.md)", body = CalibrationFile),
+        (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
+pub async fn calibration_json(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let (row, meta, result) = completed(&state, &id).await?;
+    let file = calibration_file(&row, &meta, &result);
+    let body = serde_json::to_string_pretty(&file).map_err(anyhow::Error::from)?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/json".to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"run-{}-calibration.json\"", row.id),
+            ),
+        ],
+        body,
+    )
+        .into_response())
+}
+
+// ---------------------------------------------------------------------------------
+// certificate.pdf
+
+#[utoipa::path(get, path = "/api/runs/{id}/certificate.pdf", params(("id" = String, Path)),
+    responses((status = 200, description = "the calibration certificate", content_type = "application/pdf"),
+        (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
+pub async fn certificate_pdf(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let (row, meta, result) = completed(&state, &id).await?;
+    let events = storage::events(&state.pool, row.id).await?;
+    let input = crate::certificate::CertificateInput::new(&row, &meta, &result, &events);
+    let pdf = tokio::task::spawn_blocking(move || crate::certificate::render(&input))
+        .await
+        .map_err(anyhow::Error::from)?
+        .map_err(ApiError::Internal)?;
+    Ok((
+        [
+            (header::CONTENT_TYPE, "application/pdf".to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("inline; filename=\"run-{}-certificate.pdf\"", row.id),
+            ),
+        ],
+        pdf,
+    )
+        .into_response())
+}
+
+// ---------------------------------------------------------------------------------
+// Repeatability
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Repeatability {
+    pub serial: String,
+    /// The unit's completed lever-arm runs, oldest first.
+    pub runs: Vec<String>,
+    pub accelerometers: Vec<RepeatabilityAccelerometer>,
+    /// Each run's ρ and U per accelerometer (for a side-by-side view).
+    pub per_run: Vec<RepeatabilityRun>,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RepeatabilityAccelerometer {
+    pub index: u64,
+    /// Mean of ρ (from П) over the runs, mm.
+    pub mean_mm: [f64; 3],
+    /// Sample standard deviation across runs, mm; null below 2 runs.
+    pub std_mm: [Option<f64>; 3],
+    /// Runs that measured this accelerometer.
+    pub n: usize,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct RepeatabilityRun {
+    pub id: String,
+    pub label: Option<String>,
+    pub finished_at: Option<String>,
+    #[schema(value_type = Object)]
+    pub accelerometers: Value,
+}
+
+/// Mean and sample standard deviation (n − 1) per component; std null below 2 values.
+pub fn mean_std(values: &[[f64; 3]]) -> ([f64; 3], [Option<f64>; 3]) {
+    let n = values.len();
+    let mut mean = [0.0; 3];
+    let mut std = [None; 3];
+    if n == 0 {
+        return ([f64::NAN; 3], std);
+    }
+    for c in 0..3 {
+        mean[c] = values.iter().map(|v| v[c]).sum::<f64>() / n as f64;
+        if n >= 2 {
+            let ss: f64 = values.iter().map(|v| (v[c] - mean[c]).powi(2)).sum();
+            std[c] = Some((ss / (n - 1) as f64).sqrt());
+        }
+    }
+    (mean, std)
+}
+
+#[utoipa::path(get, path = "/api/units/{serial}/repeatability", params(("serial" = String, Path)),
+    responses((status = 200, body = Repeatability), (status = 404, description = "no run names this serial", body = ErrorBody)))]
+pub async fn repeatability(
+    State(state): State<AppState>,
+    Path(serial): Path<String>,
+) -> Result<Json<Repeatability>, ApiError> {
+    if !store::unit_known(&state.pool, &serial).await? {
+        return Err(ApiError::NotFound(format!("unit with serial {serial:?}")));
+    }
+    let rows = store::unit_results(&state.pool, &serial).await?;
+    let mut by_index: std::collections::BTreeMap<u64, Vec<[f64; 3]>> = Default::default();
+    let mut per_run = Vec::with_capacity(rows.len());
+    for r in &rows {
+        let result: Value = serde_json::from_str(&r.result_json).map_err(anyhow::Error::from)?;
+        let mut accs = Vec::new();
+        for a in result["accelerometers"]
+            .as_array()
+            .map(|a| a.as_slice())
+            .unwrap_or_default()
+        {
+            let Some(index) = a["index"].as_u64() else {
+                continue;
+            };
+            let rho = [0, 1, 2].map(|c| a["rho_mm"][c].as_f64().unwrap_or(f64::NAN));
+            by_index.entry(index).or_default().push(rho);
+            accs.push(json!({
+                "index": index,
+                "rho_mm": a["rho_mm"],
+                "expanded_mm": a["expanded_mm"],
+            }));
+        }
+        per_run.push(RepeatabilityRun {
+            id: r.id.to_string(),
+            label: r.label.clone(),
+            finished_at: r.finished_at.clone(),
+            accelerometers: Value::Array(accs),
+        });
+    }
+    let accelerometers = by_index
+        .into_iter()
+        .map(|(index, values)| {
+            let (mean_mm, std_mm) = mean_std(&values);
+            RepeatabilityAccelerometer {
+                index,
+                mean_mm,
+                std_mm,
+                n: values.len(),
+            }
+        })
+        .collect();
+    Ok(Json(Repeatability {
+        serial,
+        runs: rows.iter().map(|r| r.id.to_string()).collect(),
+        accelerometers,
+        per_run,
+    }))
+}
+
+// ---------------------------------------------------------------------------------
+// Deleting
+
+/// Gives the freed space back to the disk; the deletion itself is done and stays done
+/// when this fails (logged: the pages are reused by later runs instead).
+async fn reclaim(state: &AppState, id: i64) {
+    match store::reclaim(&state.pool).await {
+        Ok(pages) => tracing::info!(run = id, freed_pages = pages, "space given back"),
+        Err(e) => tracing::warn!(run = id, error = %e, "deleted, but the space was not given back"),
+    }
+}
+
+#[utoipa::path(delete, path = "/api/runs/{id}", params(("id" = String, Path)),
+    responses((status = 204, description = "run, steps, events, result and samples deleted"),
+        (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, description = "the run is active", body = ErrorBody)))]
+pub async fn delete_run(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    let id = parse_id(&id)?;
+    if storage::run(&state.pool, id).await?.is_none() {
+        return Err(ApiError::NotFound(format!("run \"{id}\"")));
+    }
+    if state.runs.active_id().await == Some(id) {
+        return Err(ApiError::Conflict(format!(
+            "run {id} is active; abort it (or wait for it to end) before deleting it"
+        )));
+    }
+    if !store::delete_run(&state.pool, id).await? {
+        return Err(ApiError::NotFound(format!("run \"{id}\"")));
+    }
+    reclaim(&state, id).await;
+    tracing::info!(run = id, "run deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[utoipa::path(delete, path = "/api/runs/{id}/samples", params(("id" = String, Path)),
+    responses((status = 204, description = "raw samples deleted; result, steps, log and certificate kept"),
+        (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, description = "the run is not completed", body = ErrorBody)))]
+pub async fn drop_samples(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    let num = parse_id(&id)?;
+    let row = storage::run(&state.pool, num)
+        .await?
+        .ok_or_else(|| ApiError::NotFound(format!("run \"{num}\"")))?;
+    let run_state = effective_state(&state, &row).await;
+    if run_state != "completed" {
+        return Err(ApiError::Conflict(format!(
+            "run {num} is {run_state}; only a completed run's raw samples can be dropped \
+             (its result must exist first)"
+        )));
+    }
+    let n = store::delete_samples(&state.pool, num).await?;
+    storage::insert_event(
+        &state.pool,
+        num,
+        "samples_dropped",
+        &format!("{n} raw samples deleted on request; the result and its certificate are kept"),
+    )
+    .await?;
+    reclaim(&state, num).await;
+    tracing::info!(run = num, samples = n, "raw samples dropped");
+    Ok(StatusCode::NO_CONTENT)
+}

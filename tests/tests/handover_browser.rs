@@ -1,0 +1,251 @@
+//! What a run hands over, on the page, in a real browser (headless Chromium over the
+//! DevTools protocol, `browser_cdp`): the unit / operator / acceptance fields of the New
+//! run form (a criterion with the wrong number of rows refused next to it), the run's
+//! unit line, the verdict and goodness-of-fit words, the certificate and calibration
+//! file links, the print stylesheet (print media shows the result, not the UI), and one
+//! unit's page with its runs side by side, mean ± std equal to the API's.
+//!
+//! Any JavaScript exception, console error or failed request fails the test, except
+//! the 422 it provokes on purpose. Screenshots go to `tests/artifacts/`.
+
+#[path = "browser_cdp/mod.rs"]
+mod browser_cdp;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Result, bail, ensure};
+use browser_cdp::Chromium;
+use serde_json::{Value, json};
+use station_tests::{InProcess, ideal_imu_sim};
+
+fn artifact(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("artifacts")
+        .join(name)
+}
+
+fn fail_on_page_errors(b: &Chromium, when: &str) -> Result<()> {
+    if !b.errors.is_empty() {
+        let list: Vec<String> = b
+            .errors
+            .iter()
+            .map(|e| format!("  {}: {}", e.kind, e.text))
+            .collect();
+        bail!("the page reported errors {when}:\n{}", list.join("\n"));
+    }
+    Ok(())
+}
+
+#[test]
+fn technician_gives_unit_and_criterion_sees_verdict_prints_result_and_compares_runs() -> Result<()>
+{
+    browser_cdp::chromium_path()?;
+    let rt = tokio::runtime::Runtime::new()?;
+    let station = rt.block_on(InProcess::start_with(&[], ideal_imu_sim()))?;
+    let mut b = Chromium::launch(1366, 900)?;
+    let outcome = drive(&mut b, &station, &rt);
+    if outcome.is_err() {
+        let _ = b.screenshot(&artifact("handover-browser-failure.png"));
+        eprintln!("chromium stderr (tail):\n{}", b.stderr_tail());
+    }
+    drop(b);
+    rt.block_on(station.shutdown());
+    outcome
+}
+
+fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) -> Result<()> {
+    let api = station.api();
+    let truth = station.truth.rho0_mm();
+    let serial = "SN-7781";
+    let operator = "Ірина Шевченко";
+
+    // An earlier run of the same unit, made by a script: the unit page compares both.
+    let first = rt.block_on(api.start_run(&json!({
+        "plan": {"static_dwell_s": 1, "settle_s": 0.5, "rate_dps": 180, "revolutions": 6},
+        "unit": {"model": "KVH 1750", "serial": serial},
+    })))?;
+    let end = rt.block_on(api.wait_end(&first, Duration::from_secs(400)))?;
+    ensure!(end["state"] == "completed", "{end}");
+
+    b.navigate(&format!("{}/", station.base))?;
+    b.wait_for(
+        "the page's script to start",
+        "document.body && document.body.dataset.ready === 'true'",
+        Duration::from_secs(20),
+    )?;
+    b.type_into("#run-label", "handover from the page")?;
+    b.type_into("#dwell-s", "1")?;
+    b.type_into("#settle-s", "0.5")?;
+    b.type_into("#revolutions", "6")?;
+    b.type_into("#rate-dps", "180")?;
+    b.type_into("#unit-model", "KVH 1750")?;
+    b.type_into("#unit-serial", serial)?;
+    b.type_into("#operator", operator)?;
+    b.click("#acceptance-details summary")?;
+    // Two rows for three accelerometers: the station refuses, the page says so there.
+    b.type_into("#nominal-rho", "28 0 0\n0 36 0")?;
+    b.type_into("#tolerance-mm", "1")?;
+    b.click("#start-run")?;
+    let msg = b.wait_for(
+        "the refusal next to the nominal ρ",
+        "(() => { const e = document.querySelector('#nominal-error'); return !e.hidden && e.textContent; })()",
+        Duration::from_secs(20),
+    )?;
+    ensure!(
+        msg.as_str().is_some_and(|m| m.contains("one row")),
+        "the refusal names the problem: {msg}"
+    );
+    b.forget_errors(|e| e.text.contains("422"));
+    let rows: Vec<String> = truth
+        .iter()
+        .map(|r| format!("{} {} {}", r[0], r[1], r[2]))
+        .collect();
+    b.type_into("#nominal-rho", &rows.join("\n"))?;
+    b.click("#start-run")?;
+    let hash = b.wait_for(
+        "the run page",
+        "location.hash.startsWith('#/runs/') && location.hash",
+        Duration::from_secs(20),
+    )?;
+    let id = hash
+        .as_str()
+        .unwrap_or_default()
+        .trim_start_matches("#/runs/")
+        .to_string();
+    b.wait_for(
+        "the result with its verdict",
+        "document.querySelector('#acceptance [data-testid=verdict]') && document.querySelector('#run-state').dataset.state === 'completed'",
+        Duration::from_secs(400),
+    )?;
+    fail_on_page_errors(b, "while the run went on")?;
+
+    let (_, run) = rt.block_on(api.get(&format!("/api/runs/{id}")))?;
+    ensure!(
+        run["unit"]["serial"] == serial && run["operator"] == operator,
+        "{run}"
+    );
+    let (_, result) = rt.block_on(api.get(&format!("/api/runs/{id}/result")))?;
+    ensure!(
+        result["acceptance"]["verdict"] == "pass",
+        "{}",
+        result["acceptance"]
+    );
+
+    let page: Value = b.eval(
+        r#"(() => ({
+      meta: document.querySelector('#run-meta').textContent,
+      unit_href: (document.querySelector('#run-meta [data-testid=unit-link]') || {}).getAttribute?.('href'),
+      verdict: document.querySelector('#acceptance-h [data-testid=verdict]').dataset.verdict,
+      verdict_text: document.querySelector('#acceptance-h [data-testid=verdict]').textContent,
+      rule: document.querySelector('#acceptance-rule').textContent,
+      components: [...document.querySelectorAll('#acceptance-table tbody tr')].map(r => r.dataset.verdict),
+      fit: document.querySelector('#fit-summary').textContent,
+      fit_items: [...document.querySelectorAll('#fit-list li')].map(li => li.textContent),
+      cert: { href: document.querySelector('#download-certificate').getAttribute('href'), hidden: document.querySelector('#download-certificate').hidden },
+      cal: { href: document.querySelector('#download-calibration').getAttribute('href'), hidden: document.querySelector('#download-calibration').hidden },
+    }))()"#,
+    )?;
+    ensure!(
+        page["meta"]
+            .as_str()
+            .is_some_and(|m| m.contains(serial) && m.contains(operator) && m.contains("KVH 1750")),
+        "the run's unit line: {page}"
+    );
+    ensure!(
+        page["verdict"] == "pass" && page["verdict_text"] == "PASS",
+        "{page}"
+    );
+    ensure!(
+        page["rule"].as_str().is_some_and(|r| r.contains("ILAC-G8")),
+        "{page}"
+    );
+    ensure!(
+        page["components"].as_array().map(Vec::len) == Some(9),
+        "{page}"
+    );
+    ensure!(
+        page["fit"] == result["goodness_of_fit"]["summary"],
+        "{page}"
+    );
+    ensure!(
+        page["fit_items"].as_array().map(Vec::len) == Some(3),
+        "{page}"
+    );
+    ensure!(
+        page["cert"] == json!({"href": format!("/api/runs/{id}/certificate.pdf"), "hidden": false}),
+        "{page}"
+    );
+    ensure!(
+        page["cal"] == json!({"href": format!("/api/runs/{id}/calibration.json"), "hidden": false}),
+        "{page}"
+    );
+    // The links fetch what they name.
+    let got = b.eval(&format!(
+        "Promise.all([fetch('/api/runs/{id}/certificate.pdf').then(r => [r.status, r.headers.get('content-type')]), \
+          fetch('/api/runs/{id}/calibration.json').then(r => r.json()).then(j => j.format)])"
+    ))?;
+    ensure!(
+        got == json!([[200, "application/pdf"], "lever-arm-calibration/1"]),
+        "{got}"
+    );
+    b.screenshot(&artifact("handover-result.png"))?;
+
+    // Printing prints the result, not the UI.
+    b.call("Emulation.setEmulatedMedia", json!({"media": "print"}))?;
+    let shown = b.eval(
+        r#"(() => { const vis = s => { const e = document.querySelector(s); if (!e) return null; const st = getComputedStyle(e); return st.display !== 'none' && st.visibility !== 'hidden' && e.getClientRects().length > 0; };
+      return { result: vis('#result-table'), verdict: vis('#acceptance'), head: vis('#run-h'), meta: vis('#run-meta'),
+               top: vis('.top'), side: vis('.side'), form: vis('#view-new'), live: vis('#live'), steps: vis('#live-grid'),
+               actions: vis('#result .actions') }; })()"#,
+    )?;
+    ensure!(
+        shown
+            == json!({"result": true, "verdict": true, "head": true, "meta": true, "top": false, "side": false,
+                       "form": false, "live": false, "steps": false, "actions": false}),
+        "print media shows the result only: {shown}"
+    );
+    let pdf = b.call("Page.printToPDF", json!({"printBackground": true}))?;
+    ensure!(
+        pdf["data"].as_str().is_some_and(|d| d.len() > 1000),
+        "the page prints"
+    );
+    b.call("Emulation.setEmulatedMedia", json!({"media": ""}))?;
+
+    // One unit: both runs side by side, mean ± std as the API computes them.
+    b.click("#run-meta [data-testid=unit-link]")?;
+    b.wait_for(
+        "the unit's page",
+        "document.querySelectorAll('#unit-table tbody tr').length === 9",
+        Duration::from_secs(20),
+    )?;
+    let (_, rep) = rt.block_on(api.get(&format!("/api/units/{serial}/repeatability")))?;
+    ensure!(rep["runs"] == json!([first, id]), "{rep}");
+    let cells = b.eval(
+        "[...document.querySelectorAll('#unit-table td.mean')].map(td => [Number(td.dataset.mean), Number(td.dataset.std)])",
+    )?;
+    let heads = b.eval("document.querySelectorAll('#unit-table thead th').length")?;
+    ensure!(
+        heads == json!(2 + 2),
+        "two runs side by side: {heads} header cells"
+    );
+    for (n, cell) in cells.as_array().into_iter().flatten().enumerate() {
+        let (i, j) = (n / 3, n % 3);
+        let mean = rep["accelerometers"][i]["mean_mm"][j]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        let std = rep["accelerometers"][i]["std_mm"][j]
+            .as_f64()
+            .unwrap_or(f64::NAN);
+        ensure!(
+            (cell[0].as_f64().unwrap_or(f64::NAN) - mean).abs() < 1e-9
+                && (cell[1].as_f64().unwrap_or(f64::NAN) - std).abs() < 1e-9,
+            "accelerometer {} {}: page {cell}, API mean {mean} std {std}",
+            i + 1,
+            ["x", "y", "z"][j]
+        );
+    }
+    b.screenshot(&artifact("handover-unit.png"))?;
+    fail_on_page_errors(b, "at the end")?;
+    Ok(())
+}
