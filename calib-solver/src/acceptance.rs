@@ -171,11 +171,11 @@ pub fn evaluate(criterion: &Criterion, measured: &[Measured]) -> Acceptance {
     let t = criterion.tolerance_mm;
     let mut components = Vec::with_capacity(measured.len() * 3);
     for (i, (m, nominal)) in measured.iter().zip(&criterion.nominal_rho_mm).enumerate() {
-        for c in 0..3 {
+        for (c, axis) in AXES.iter().enumerate() {
             let deviation = m.rho_mm[c] - nominal[c];
             components.push(ComponentVerdict {
                 accelerometer: i + 1,
-                component: AXES[c].to_string(),
+                component: axis.to_string(),
                 nominal_mm: nominal[c],
                 measured_mm: m.rho_mm[c],
                 deviation_mm: deviation,

@@ -285,7 +285,7 @@ async fn three_runs_of_one_unit_verdicts_certificate_calibration_file_history_de
     );
     let (_, all) = api.get("/api/runs").await.unwrap();
     assert_eq!(all.as_array().unwrap().len(), 4);
-    assert_eq!(all[0]["unit"]["serial"], "SN-OTHER");
+    assert_eq!(all[1]["unit"]["serial"], "SN-OTHER");
 
     // Repeatability over the three runs: mean and sample std (n − 1) of ρ.
     let (status, rep) = api
@@ -404,6 +404,14 @@ async fn check_certificate(
                 })
             });
             assert!(found, "no row with ρ, ρ0, U, k = {cells:?}:\n{text}");
+            // And digit for digit as the JSON states them (the annex).
+            for key in ["rho_mm", "rho0_mm", "expanded_mm"] {
+                let exact = a[key][j].to_string();
+                assert!(
+                    text.contains(&exact),
+                    "{key}[{j}] = {exact} not in the annex:\n{text}"
+                );
+            }
         }
     }
     // "page n of m" on every page.

@@ -226,7 +226,7 @@ fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) ->
     )?;
     let heads = b.eval("document.querySelectorAll('#unit-table thead th').length")?;
     ensure!(
-        heads == json!(2 + 2),
+        heads == json!(1 + 2 + 2), // component, one per run, mean ± std, n
         "two runs side by side: {heads} header cells"
     );
     for (n, cell) in cells.as_array().into_iter().flatten().enumerate() {

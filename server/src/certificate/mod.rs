@@ -135,6 +135,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     checks_section(&mut d, c);
     plots_section(&mut d, c);
     signature_section(&mut d, c);
+    exact_values_section(&mut d, c);
 
     let id = c.id;
     let software = c.software.clone();
@@ -654,6 +655,52 @@ fn plots_section(d: &mut Doc, c: &CertificateInput) {
             }
         }
         d.y = y + h + 8.0;
+    }
+}
+
+/// The result's numbers exactly as the JSON states them (shortest round-trip form), so
+/// a reader can match the certificate against the result digit for digit.
+fn exact_values_section(d: &mut Doc, c: &CertificateInput) {
+    d.heading("Annex: the values as in the result (full precision, mm)");
+    let list = |v: &Value| -> String {
+        (0..3)
+            .map(|j| match &v[j] {
+                Value::Null => "n/o".to_string(),
+                x => x.to_string(),
+            })
+            .collect::<Vec<_>>()
+            .join("; ")
+    };
+    for a in c.result["accelerometers"]
+        .as_array()
+        .map(|a| a.as_slice())
+        .unwrap_or_default()
+    {
+        let i = num(&a["index"], 0);
+        d.paragraph(
+            &format!("Accelerometer {i}: ρ = {}", list(&a["rho_mm"])),
+            8.0,
+            false,
+        );
+        d.paragraph(
+            &format!("Accelerometer {i}: ρ0 = {}", list(&a["rho0_mm"])),
+            8.0,
+            false,
+        );
+        d.paragraph(
+            &format!("Accelerometer {i}: u = {}", list(&a["std_mm"])),
+            8.0,
+            false,
+        );
+        d.paragraph(
+            &format!(
+                "Accelerometer {i}: U = {}; k = {}",
+                list(&a["expanded_mm"]),
+                a["coverage_factor"]
+            ),
+            8.0,
+            false,
+        );
     }
 }
 

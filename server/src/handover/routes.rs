@@ -215,18 +215,17 @@ pub struct RepeatabilityRun {
 /// Mean and sample standard deviation (n − 1) per component; std null below 2 values.
 pub fn mean_std(values: &[[f64; 3]]) -> ([f64; 3], [Option<f64>; 3]) {
     let n = values.len();
-    let mut mean = [0.0; 3];
-    let mut std = [None; 3];
     if n == 0 {
-        return ([f64::NAN; 3], std);
+        return ([f64::NAN; 3], [None; 3]);
     }
-    for c in 0..3 {
-        mean[c] = values.iter().map(|v| v[c]).sum::<f64>() / n as f64;
-        if n >= 2 {
+    let mean: [f64; 3] =
+        std::array::from_fn(|c| values.iter().map(|v| v[c]).sum::<f64>() / n as f64);
+    let std = std::array::from_fn(|c| {
+        (n >= 2).then(|| {
             let ss: f64 = values.iter().map(|v| (v[c] - mean[c]).powi(2)).sum();
-            std[c] = Some((ss / (n - 1) as f64).sqrt());
-        }
-    }
+            (ss / (n - 1) as f64).sqrt()
+        })
+    });
     (mean, std)
 }
 
@@ -355,4 +354,20 @@ pub async fn drop_samples(
     reclaim(&state, num).await;
     tracing::info!(run = num, samples = n, "raw samples dropped");
     Ok(StatusCode::NO_CONTENT)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::mean_std;
+
+    #[test]
+    fn mean_and_sample_std_across_runs() {
+        let (m, s) = mean_std(&[[1.0, 2.0, 3.0], [3.0, 2.0, 5.0]]);
+        assert_eq!(m, [2.0, 2.0, 4.0]);
+        assert_eq!(s[0], Some(2f64.sqrt()));
+        assert_eq!(s[1], Some(0.0));
+        let (m, s) = mean_std(&[[1.0, 2.0, 3.0]]);
+        assert_eq!(m, [1.0, 2.0, 3.0]);
+        assert_eq!(s, [None; 3], "null below 2 runs");
+    }
 }
