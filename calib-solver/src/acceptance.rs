@@ -449,7 +449,7 @@ mod tests {
         let small = fit_check(3, 0.5, 10);
         assert_eq!(small.consistent, "too_small");
         assert_eq!(fit_check(1, 0.0, 0).consistent, "unchecked");
-        assert!(fit_summary(&[ok.clone()]).contains("consistent"));
+        assert!(fit_summary(std::slice::from_ref(&ok)).contains("consistent"));
         assert!(fit_summary(&[ok, big]).contains("accelerometer(s) 2"));
     }
 }

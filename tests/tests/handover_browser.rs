@@ -8,7 +8,9 @@
 //! Any JavaScript exception, console error or failed request fails the test, except
 //! the 422 it provokes on purpose. Screenshots go to `tests/artifacts/`.
 
+// Shared with browser.rs; this test does not use every helper.
 #[path = "browser_cdp/mod.rs"]
+#[allow(dead_code)]
 mod browser_cdp;
 
 use std::path::PathBuf;

@@ -35,10 +35,17 @@ fn ticks(lo: f64, hi: f64, n: usize) -> Vec<f64> {
 }
 
 fn tick_label(v: f64, step: f64) -> String {
+    if v == 0.0 {
+        return "0".into();
+    }
+    if step.abs() < 1e-3 {
+        // Sub-µm scatter (an ideal IMU): scientific notation says it plainly.
+        return format!("{v:.1e}");
+    }
     let mut decimals = 0usize;
-    while decimals < 8 {
+    while decimals < 6 {
         let scaled = step * 10f64.powi(decimals as i32);
-        if (scaled - scaled.round()).abs() < 1e-6 {
+        if scaled.round() != 0.0 && (scaled - scaled.round()).abs() < 1e-6 * scaled.abs() {
             break;
         }
         decimals += 1;
@@ -237,6 +244,8 @@ mod tests {
         );
         assert_eq!(tick_label(0.25, 0.25), "0.25");
         assert_eq!(tick_label(45.0, 45.0), "45");
+        assert_eq!(tick_label(-0.02, 0.01), "-0.02");
+        assert_eq!(tick_label(4e-7, 2e-7), "4.0e-7");
     }
 
     #[test]
