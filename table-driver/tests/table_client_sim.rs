@@ -46,6 +46,19 @@ fn fast_client() -> ClientConfig {
 
 const LONG: Duration = Duration::from_secs(20);
 
+/// Polls `cond` until it holds; panics naming `what` if it has not within `within`.
+/// (The simulator's clock runs on a shared, loaded CPU: never a fixed sleep, then assert.)
+async fn eventually(what: &str, within: Duration, cond: impl Fn() -> bool) {
+    let deadline = std::time::Instant::now() + within;
+    while !cond() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "{what}: not within {within:?}"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+}
+
 #[tokio::test]
 async fn identify_move_spin_stop() {
     let r = rig(SimConfig::default(), fast_client());
@@ -131,8 +144,10 @@ async fn latched_fault_during_spin_is_typed_and_table_stops() {
         }
     );
     // Stopped: the axis brakes to rest.
-    tokio::time::sleep(Duration::from_millis(200)).await;
-    assert!(r.monitor.with_table(|t| t.at_rest()));
+    eventually("the table at rest after the fault", LONG, || {
+        r.monitor.with_table(|t| t.at_rest())
+    })
+    .await;
     r.table.clear().await.unwrap();
     r.table.spin(Axis::Outer, 30.0, None, LONG).await.unwrap();
 }
@@ -146,9 +161,13 @@ async fn fault_while_waiting_in_position_is_read_from_the_fifo() {
         },
         fast_client(),
     );
-    let faults = r.faults.clone();
+    // The fault comes once the move is under way (the client then waits in position).
+    let (faults, monitor) = (r.faults.clone(), r.monitor.clone());
     tokio::spawn(async move {
-        tokio::time::sleep(Duration::from_millis(150)).await;
+        eventually("the inner axis moving", LONG, || {
+            monitor.with_table(|t| t.reported_rate_dps(Axis::Inner) != 0.0)
+        })
+        .await;
         faults.latch_fault(ErrorCode::EStop);
     });
     let t0 = std::time::Instant::now();
@@ -165,8 +184,10 @@ async fn fault_while_waiting_in_position_is_read_from_the_fifo() {
         }
     );
     assert!(t0.elapsed() < Duration::from_secs(2));
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    assert!(r.monitor.with_table(|t| t.at_rest()));
+    eventually("the table at rest after the E-STOP", LONG, || {
+        r.monitor.with_table(|t| t.at_rest())
+    })
+    .await;
     let snap = r.table.snapshot();
     assert!(snap.last_error.unwrap().contains("E-STOP"));
     assert_eq!(snap.last_fault, Some((23, "E-STOP".to_string())));
@@ -222,15 +243,13 @@ async fn wait_timeout_stops_the_table() {
         "{:?}",
         t0.elapsed()
     );
-    // STOP ALL was sent: the axis is braking or at rest, not still heading for 90°.
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let (rate, pos) = r.monitor.with_table(|t| {
-        (
-            t.reported_rate_dps(Axis::Middle),
-            t.reported_angle_deg(Axis::Middle),
-        )
-    });
-    assert_eq!(rate, 0.0);
+    // STOP ALL was sent: the axis brakes to rest, well short of 90°.
+    eventually("the middle axis at rest after the timeout", LONG, || {
+        r.monitor
+            .with_table(|t| t.reported_rate_dps(Axis::Middle) == 0.0)
+    })
+    .await;
+    let pos = r.monitor.with_table(|t| t.reported_angle_deg(Axis::Middle));
     assert!(pos < 10.0, "{pos}");
 }
 
@@ -281,7 +300,12 @@ async fn dropped_link_gives_disconnected_and_the_controller_stops() {
         let t = r.table.clone();
         tokio::spawn(async move { t.move_to(Axis::Middle, 100.0, Some(5.0), LONG).await })
     };
-    tokio::time::sleep(Duration::from_millis(50)).await;
+    // The link drops while the client waits for the move.
+    eventually("the middle axis moving", LONG, || {
+        r.monitor
+            .with_table(|t| t.reported_rate_dps(Axis::Middle) != 0.0)
+    })
+    .await;
     r.faults.drop_table_link();
     let t0 = std::time::Instant::now();
     let err = waiter.await.unwrap().unwrap_err();
@@ -294,8 +318,10 @@ async fn dropped_link_gives_disconnected_and_the_controller_stops() {
     assert!(!r.table.is_connected());
     assert!(!r.table.snapshot().connected);
     // The controller's link-loss watchdog brakes the spin.
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    assert!(r.monitor.with_table(|t| t.at_rest()));
+    eventually("the table at rest after the link drop", LONG, || {
+        r.monitor.with_table(|t| t.at_rest())
+    })
+    .await;
 }
 
 #[tokio::test]
