@@ -3,6 +3,7 @@
 
 use std::time::{Duration, Instant};
 
+use eventsource_stream::Eventsource;
 use futures::StreamExt;
 use serde_json::{Value, json};
 use station_tests::{
@@ -12,39 +13,20 @@ use station_tests::{
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
 
-/// Reads an SSE stream until its `end` event; returns (progress events, end body).
+/// Reads an SSE stream until its `end` event; returns (progress events, end body). The
+/// stream is parsed by an SSE client (`eventsource-stream`): a malformed event, a data
+/// field that is not JSON or an event of another name fails the test.
 async fn read_sse(resp: reqwest::Response) -> (Vec<Value>, Option<Value>) {
-    let mut stream = resp.bytes_stream();
-    let mut buf = String::new();
+    let mut events = resp.bytes_stream().eventsource();
     let mut progress = Vec::new();
-    while let Some(chunk) = stream.next().await {
-        let Ok(chunk) = chunk else { break };
-        buf.push_str(&String::from_utf8_lossy(&chunk));
-        while let Some(i) = buf.find("\n\n") {
-            let block: String = buf.drain(..i + 2).collect();
-            let mut event = "message";
-            let mut data = String::new();
-            for line in block.lines() {
-                if let Some(e) = line.strip_prefix("event:") {
-                    event = if e.trim() == "end" {
-                        "end"
-                    } else if e.trim() == "progress" {
-                        "progress"
-                    } else {
-                        "other"
-                    };
-                } else if let Some(d) = line.strip_prefix("data:") {
-                    data.push_str(d.trim_start());
-                }
-            }
-            let Ok(v) = serde_json::from_str::<Value>(&data) else {
-                continue;
-            };
-            match event {
-                "progress" => progress.push(v),
-                "end" => return (progress, Some(v)),
-                _ => {}
-            }
+    while let Some(ev) = events.next().await {
+        let ev = ev.expect("a well-formed SSE event");
+        let v: Value = serde_json::from_str(&ev.data)
+            .unwrap_or_else(|e| panic!("SSE `{}` data is not JSON ({e}): {}", ev.event, ev.data));
+        match ev.event.as_str() {
+            "progress" => progress.push(v),
+            "end" => return (progress, Some(v)),
+            other => panic!("unexpected SSE event `{other}`: {}", ev.data),
         }
     }
     (progress, None)
@@ -285,8 +267,9 @@ async fn imu_crc_garbage_is_counted_and_excluded() {
     st.shutdown().await;
 }
 
+/// A rank-deficient plan gets 422 from both a run and a prediction, naming what is blind.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn requests_are_validated_and_a_second_run_conflicts() {
+async fn blind_plan_is_refused_naming_the_accelerometer_and_direction() {
     let st = InProcess::start(&[]).await.unwrap();
     let api = st.api();
 
@@ -305,6 +288,14 @@ async fn requests_are_validated_and_a_second_run_conflicts() {
     assert!(msg.contains("along ("), "names the direction: {msg}");
     let (status, v) = api.post("/api/plan/predict", Some(&printed)).await.unwrap();
     assert_eq!(status, 422, "{v}");
+    st.shutdown().await;
+}
+
+/// An empty prediction request predicts the spec's default plan.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn default_plan_is_predicted_for_three_accelerometers() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
 
     let (status, v) = api
         .post("/api/plan/predict", Some(&json!({})))
@@ -317,6 +308,14 @@ async fn requests_are_validated_and_a_second_run_conflicts() {
         "default plan takes long: {v}"
     );
     assert_eq!(v["accelerometers"].as_array().unwrap().len(), 3);
+    st.shutdown().await;
+}
+
+/// Out of range, wrong type, unknown field: 422 naming the field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn invalid_fields_get_422_naming_the_field() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
 
     // Out of range, wrong type, unknown field: 422 naming the field.
     for (body, field) in [
@@ -339,6 +338,15 @@ async fn requests_are_validated_and_a_second_run_conflicts() {
         .unwrap();
     assert_eq!(status, 422, "{v}");
     assert!(v["error"].as_str().unwrap().contains("rpm"), "{v}");
+    st.shutdown().await;
+}
+
+/// A body that is not JSON gets 400 saying so; one too large gets 413.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_and_oversized_bodies_get_400_and_413() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+
     // Malformed JSON: 400 saying so.
     let r = api
         .http
@@ -365,6 +373,14 @@ async fn requests_are_validated_and_a_second_run_conflicts() {
         .await
         .unwrap();
     assert_eq!(r.status(), 413);
+    st.shutdown().await;
+}
+
+/// One active run per station: a second start, its result, a resume all conflict (409).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_second_run_conflicts_while_one_is_active() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
 
     // One active run per station.
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
@@ -390,6 +406,14 @@ async fn requests_are_validated_and_a_second_run_conflicts() {
     assert_eq!(status, 200);
     let (status, _) = api.get("/api/runs/999").await.unwrap();
     assert_eq!(status, 404);
+    st.shutdown().await;
+}
+
+/// The page, the health check and the OpenAPI document are served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn page_health_and_openapi_are_served() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
 
     // Page, health and OpenAPI.
     let r = api.http.get(format!("{}/", api.base)).send().await.unwrap();
