@@ -197,12 +197,17 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         Duration::from_secs(20),
     )?;
     // Chromium logs the refused request (422) itself; that one was provoked on purpose.
-    b.pump(Duration::from_millis(200))?;
-    b.forget_errors(|e| {
+    let refused_predict = |e: &browser_cdp::PageError| {
         e.kind == "browser log error"
             && e.text.contains("422")
             && e.text.contains("/api/plan/predict")
-    });
+    };
+    b.wait_for_error(
+        "the refused prediction (422)",
+        refused_predict,
+        Duration::from_secs(10),
+    )?;
+    b.forget_errors(refused_predict);
     b.click("#reset-form")?;
     b.wait_for(
         "the default plan's prediction again",
@@ -527,9 +532,13 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
             .is_some_and(|t| t.contains(&format!("Run {id} is active"))),
         "the banner points at the active run: {banner}"
     );
-    b.pump(Duration::from_millis(200))?;
     // Chromium logs the refused requests itself: the first start's 401 before the
-    // token was given, and the second run's 409.
+    // token was given, and (last) the second run's 409.
+    b.wait_for_error(
+        "the refused second run (409)",
+        |e| e.kind == "browser log error" && e.text.contains("/api/runs") && e.text.contains("409"),
+        Duration::from_secs(10),
+    )?;
     b.forget_errors(|e| {
         e.kind == "browser log error"
             && e.text.contains("/api/runs")
@@ -555,11 +564,11 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         "!document.querySelector('#abort-dialog').open",
         Duration::from_secs(5),
     )?;
-    b.pump(Duration::from_millis(500))?;
-    ensure!(
-        b.eval("document.querySelector('#run-state').dataset.state")? == "running",
-        "cancelling the dialog leaves the run running"
-    );
+    b.holds_for(
+        "cancelling the dialog leaves the run running",
+        "document.querySelector('#run-state').dataset.state === 'running'",
+        Duration::from_millis(500),
+    )?;
     b.click("#abort-run")?;
     b.wait_for(
         "the confirmation dialog",

@@ -430,6 +430,39 @@ impl Chromium {
         Ok(())
     }
 
+    /// Waits (reading events) until an error `seen` accepts has been recorded: Chromium
+    /// reports a refused request asynchronously, after the page has already shown it.
+    pub fn wait_for_error(
+        &mut self,
+        what: &str,
+        seen: impl Fn(&PageError) -> bool,
+        timeout: Duration,
+    ) -> Result<()> {
+        let deadline = Instant::now() + timeout;
+        while !self.errors.iter().any(&seen) {
+            if Instant::now() > deadline {
+                bail!("timed out after {timeout:?} waiting for the browser to report {what}");
+            }
+            self.pump(Duration::from_millis(20))?;
+        }
+        Ok(())
+    }
+
+    /// Fails unless `expr` stays truthy for the whole of `hold` (checked every 50 ms).
+    pub fn holds_for(&mut self, what: &str, expr: &str, hold: Duration) -> Result<()> {
+        let end = Instant::now() + hold;
+        loop {
+            let v = self.eval(expr)?;
+            if v.is_null() || v == json!(false) || v == json!("") || v == json!(0) {
+                bail!("{what} stopped holding ({expr} gave {v})");
+            }
+            if Instant::now() > end {
+                return Ok(());
+            }
+            self.pump(Duration::from_millis(50))?;
+        }
+    }
+
     /// Forgets the recorded errors `expected` accepts (a 4xx the test provoked on purpose).
     pub fn forget_errors(&mut self, expected: impl Fn(&PageError) -> bool) -> usize {
         let before = self.errors.len();
