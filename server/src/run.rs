@@ -703,9 +703,15 @@ impl Procedure {
             if let Some(e) = &error {
                 tracing::warn!(run = self.id, "run ends {}: {e}", state.as_str());
             }
+            // The run's samples go to disk first (quick: the writer is not waiting for
+            // the table), so `samples_logged` is final once the end is visible.
+            let _ = self.flush_batch().await;
+            let _ = tokio::time::timeout(Duration::from_secs(2), self.state.writer.flush()).await;
             // Published at once: the table may take seconds to stop (or not answer).
             let published = error.clone();
+            let logged = self.logged;
             self.progress.send_modify(|p| {
+                p.samples = logged;
                 p.state = state;
                 p.error = published;
                 p.eta_s = Some(0.0);
@@ -965,7 +971,8 @@ impl Procedure {
         }
     }
 
-    /// Awaits `fut` while logging whatever samples still arrive (errors ignored).
+    /// Awaits `fut` while consuming whatever samples still arrive. The run has ended
+    /// (its end is published with its sample count): they are not logged to it.
     async fn drain_while<F: Future>(&mut self, fut: F) -> F::Output {
         tokio::pin!(fut);
         let mut imu_ok = true;
@@ -974,7 +981,7 @@ impl Procedure {
                 biased;
                 r = &mut fut => return r,
                 s = self.samples.recv(), if imu_ok => match s {
-                    Some(s) => { let _ = self.log(s).await; }
+                    Some(_) => {}
                     None => imu_ok = false,
                 },
             }

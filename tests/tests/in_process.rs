@@ -387,7 +387,7 @@ async fn requests_are_validated_and_a_second_run_conflicts() {
         .post(&format!("/api/runs/{id}/abort"), None)
         .await
         .unwrap();
-    assert_eq!(status, 200);
+    assert_eq!(status, 202, "abort accepted");
     let (status, _) = api.get("/api/runs/999").await.unwrap();
     assert_eq!(status, 404);
 
@@ -439,7 +439,7 @@ async fn api_token_is_required_on_mutating_requests() {
         .post(&format!("/api/runs/{id}/abort"), None)
         .await
         .unwrap();
-    assert_eq!(status, 200, "{v}");
+    assert_eq!(status, 202, "{v}");
     assert_eq!(v["state"], "aborted");
     st.shutdown().await;
 }
