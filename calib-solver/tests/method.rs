@@ -319,7 +319,7 @@ fn plan_json_defaults_and_validation_name_the_field() {
     };
     assert_eq!(
         bad(&|p| p.rate_dps = 0.0).to_string(),
-        "plan.rate_dps must be > 0 and ≤ 1000"
+        "plan.rate_dps must be ≥ 0.01 (ten times the table's at-rate tolerance) and ≤ 1000"
     );
     assert_eq!(bad(&|p| p.rate_dps = 2000.0).field, "plan.rate_dps");
     assert_eq!(
