@@ -104,9 +104,13 @@ pub struct RunManager {
 }
 
 impl RunManager {
+    /// The active run: not ended (a run whose end is published while it still stops
+    /// the table is not active).
     pub async fn active_id(&self) -> Option<i64> {
         let g = self.inner.lock().await;
-        g.as_ref().filter(|a| !a.task.is_finished()).map(|a| a.id)
+        g.as_ref()
+            .filter(|a| !a.task.is_finished() && !a.progress.borrow().state.is_terminal())
+            .map(|a| a.id)
     }
 
     /// Live progress of run `id` while it is the active one.
