@@ -105,9 +105,13 @@ pub struct RunManager {
 }
 
 impl RunManager {
+    /// The active run: not ended (a run whose end is published while it still stops
+    /// the table is not active).
     pub async fn active_id(&self) -> Option<i64> {
         let g = self.inner.lock().await;
-        g.as_ref().filter(|a| !a.task.is_finished()).map(|a| a.id)
+        g.as_ref()
+            .filter(|a| !a.task.is_finished() && !a.progress.borrow().state.is_terminal())
+            .map(|a| a.id)
     }
 
     /// Live progress of run `id` while it is the active one.
@@ -735,9 +739,15 @@ impl Procedure {
             if let Some(e) = &error {
                 tracing::warn!(run = self.id, "run ends {}: {e}", state.as_str());
             }
+            // The run's samples go to disk first (quick: the writer is not waiting for
+            // the table), so `samples_logged` is final once the end is visible.
+            let _ = self.flush_batch().await;
+            let _ = tokio::time::timeout(Duration::from_secs(2), self.state.writer.flush()).await;
             // Published at once: the table may take seconds to stop (or not answer).
             let published = error.clone();
+            let logged = self.logged;
             self.progress.send_modify(|p| {
+                p.samples = logged;
                 p.state = state;
                 p.error = published;
                 p.eta_s = Some(0.0);
@@ -1032,7 +1042,8 @@ impl Procedure {
         }
     }
 
-    /// Awaits `fut` while logging whatever samples still arrive (errors ignored).
+    /// Awaits `fut` while consuming whatever samples still arrive. The run has ended
+    /// (its end is published with its sample count): they are not logged to it.
     async fn drain_while<F: Future>(&mut self, fut: F) -> F::Output {
         tokio::pin!(fut);
         let mut imu_ok = true;
@@ -1041,7 +1052,7 @@ impl Procedure {
                 biased;
                 r = &mut fut => return r,
                 s = self.samples.recv(), if imu_ok => match s {
-                    Some(s) => { let _ = self.log(s).await; }
+                    Some(_) => {}
                     None => imu_ok = false,
                 },
             }

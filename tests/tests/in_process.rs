@@ -404,7 +404,7 @@ async fn a_second_run_conflicts_while_one_is_active() {
         .post(&format!("/api/runs/{id}/abort"), None)
         .await
         .unwrap();
-    assert_eq!(status, 200);
+    assert_eq!(status, 202, "abort accepted");
     let (status, _) = api.get("/api/runs/999").await.unwrap();
     assert_eq!(status, 404);
     st.shutdown().await;
@@ -464,7 +464,7 @@ async fn api_token_is_required_on_mutating_requests() {
         .post(&format!("/api/runs/{id}/abort"), None)
         .await
         .unwrap();
-    assert_eq!(status, 200, "{v}");
+    assert_eq!(status, 202, "{v}");
     assert_eq!(v["state"], "aborted");
     st.shutdown().await;
 }
