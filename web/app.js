@@ -6,7 +6,8 @@ import { onTokenNeeded } from "./js/api.js";
 import { $ } from "./js/dom.js";
 import "./js/errors.js";
 import { refreshHistory, startHistory } from "./js/history.js";
-import { initNewRun, refreshPrediction } from "./js/newrun.js";
+import { initDesign } from "./js/design.js";
+import { applyPlan, initNewRun, refreshPrediction } from "./js/newrun.js";
 import { initRun, leaveRun, onRunChange, showRun } from "./js/run.js";
 import { onStation, refreshStation, startStation, station } from "./js/station.js";
 
@@ -83,6 +84,10 @@ onTokenNeeded(
 $("#token-cancel").addEventListener("click", () => $("#token-dialog").close("cancel"));
 
 initNewRun((run) => {
+  refreshHistory();
+  location.hash = `#/runs/${encodeURIComponent(run.id)}`;
+});
+initDesign(applyPlan, (run) => {
   refreshHistory();
   location.hash = `#/runs/${encodeURIComponent(run.id)}`;
 });

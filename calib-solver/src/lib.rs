@@ -49,7 +49,9 @@
 //! it reports [`Progress::Done`]. Finished statistics are serde for persistence.
 
 pub mod accumulate;
+pub mod allan;
 pub mod compensate;
+pub mod design;
 pub mod geometry;
 pub mod observability;
 pub mod plan;

@@ -37,6 +37,13 @@ pub struct CreateRun {
     /// The operator accepts a rank-deficient plan (default false: refused with 422);
     /// the result then reports the blind components `observable: false`.
     pub allow_unobservable: Option<bool>,
+    /// `lever_arm` (default) or `noise` (the IMU at rest for `duration_s`; no `plan`).
+    pub kind: Option<String>,
+    /// Noise runs: seconds of the sample clock to record (default 3600, ≤ 86400).
+    pub duration_s: Option<f64>,
+    /// The unit under test.
+    pub unit: Option<crate::run_meta::UnitInfo>,
+    pub operator: Option<String>,
 }
 
 /// `POST /api/plan/predict` body.
@@ -50,6 +57,10 @@ pub struct PredictRequest {
     /// Predict a rank-deficient plan too (default false: 422); the body then has
     /// `observable: false`, null figures for blind components and a `blind` list.
     pub allow_unobservable: Option<bool>,
+    /// The noise model to predict with (default: the station's `--noise-*` flags).
+    pub noise: Option<crate::planning::NoiseInput>,
+    /// Predict with this unit's latest completed noise run.
+    pub serial: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -85,6 +96,8 @@ pub struct RunView {
     /// Samples logged to the database for this run (every attempt); null while the
     /// run is active (see `progress.samples`).
     pub samples_logged: Option<i64>,
+    /// `lever_arm` or `noise`.
+    pub kind: String,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -94,6 +107,8 @@ pub struct RunSummary {
     pub state: String,
     pub created_at: String,
     pub finished_at: Option<String>,
+    /// `lever_arm` or `noise`.
+    pub kind: String,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -144,7 +159,8 @@ pub async fn require_token(
 ) -> Result<Response, ApiError> {
     // A plan prediction is a POST (it carries a body) but changes nothing.
     let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS)
-        && req.uri().path() != "/api/plan/predict";
+        && req.uri().path() != "/api/plan/predict"
+        && req.uri().path() != "/api/plan/design";
     if let (true, Some(token)) = (mutating, state.config.api_token.as_deref()) {
         let given = req
             .headers()
@@ -187,6 +203,7 @@ pub async fn station(State(state): State<AppState>) -> Json<serde_json::Value> {
     responses((status = 200, description = "runs, newest first", body = [RunSummary])))]
 pub async fn list_runs(State(state): State<AppState>) -> Result<Json<Vec<RunSummary>>, ApiError> {
     let rows = storage::runs(&state.pool).await?;
+    let kinds = crate::run_meta::kinds(&state.pool).await?;
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
         let live = state.runs.progress(r.id).await;
@@ -196,6 +213,10 @@ pub async fn list_runs(State(state): State<AppState>) -> Result<Json<Vec<RunSumm
             state: live.map_or(r.state, |p| p.state.as_str().to_string()),
             created_at: r.created_at,
             finished_at: r.finished_at,
+            kind: kinds
+                .get(&r.id)
+                .cloned()
+                .unwrap_or_else(|| "lever_arm".into()),
         });
     }
     Ok(Json(out))
@@ -290,6 +311,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
             .and_then(|v| v["allow_unobservable"].as_bool())
             .unwrap_or(false),
         samples_logged,
+        kind: crate::run_meta::kind(&state.pool, id).await?,
     })
 }
 
@@ -441,10 +463,7 @@ pub async fn predict(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<PredictRequest>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let plan = req.plan.unwrap_or_default();
-    let imu = req.imu.unwrap_or_default();
-    let allow = req.allow_unobservable.unwrap_or(false);
-    Ok(Json(crate::run::predict(&state, &plan, &imu, allow)?))
+    Ok(Json(crate::planning::predict(&state, req).await?))
 }
 
 // ---------------------------------------------------------------------------------

@@ -129,6 +129,11 @@ pub struct Config {
     #[arg(long, env = "STATION_NOISE_BIAS_WALK_UG_RTS", default_value_t = NoiseModel::default().bias_random_walk_ug_rts, value_parser = non_negative_f64)]
     pub noise_bias_walk_ug_rts: f64,
 
+    /// The table's rate limit, °/s: plans above it are refused (422 naming
+    /// `plan.rate_dps`) and the designer stays below it.
+    #[arg(long, env = "STATION_MAX_RATE_DPS", default_value_t = 300.0, value_parser = positive_f64)]
+    pub max_rate_dps: f64,
+
     /// Largest accepted request body, bytes.
     #[arg(long, env = "STATION_BODY_LIMIT", default_value_t = 64 * 1024)]
     pub body_limit: usize,

@@ -12,8 +12,11 @@ pub mod api;
 pub mod config;
 pub mod devices;
 pub mod error;
+pub mod noise_run;
 pub mod openapi;
+pub mod planning;
 pub mod run;
+pub mod run_meta;
 pub mod solve;
 pub mod storage;
 pub mod web;
@@ -59,6 +62,8 @@ pub fn app(state: AppState) -> Router {
         .route("/api/runs/{id}/abort", post(api::abort_run))
         .route("/api/runs/{id}/resume", post(api::resume_run))
         .route("/api/plan/predict", post(api::predict))
+        .route("/api/plan/design", post(planning::design))
+        .route("/api/units/{serial}/noise", get(planning::unit_noise))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),

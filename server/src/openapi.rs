@@ -25,6 +25,8 @@ use crate::api;
         api::abort_run,
         api::resume_run,
         api::predict,
+        crate::planning::design,
+        crate::planning::unit_noise,
     ),
     components(schemas(
         api::CreateRun,
@@ -34,6 +36,12 @@ use crate::api;
         api::ProgressView,
         api::StepView,
         crate::error::ErrorBody,
+        crate::planning::DesignRequest,
+        crate::planning::DesignResponse,
+        crate::planning::NoiseInput,
+        crate::planning::NoiseUsed,
+        crate::planning::UnitNoise,
+        crate::run_meta::UnitInfo,
     ))
 )]
 pub struct ApiDoc;

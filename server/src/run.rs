@@ -90,17 +90,17 @@ pub enum StepStats {
 // ---------------------------------------------------------------------------------
 // The manager
 
-struct Active {
-    id: i64,
-    abort: CancellationToken,
-    progress: watch::Receiver<Progress>,
-    task: tokio::task::JoinHandle<()>,
+pub(crate) struct Active {
+    pub(crate) id: i64,
+    pub(crate) abort: CancellationToken,
+    pub(crate) progress: watch::Receiver<Progress>,
+    pub(crate) task: tokio::task::JoinHandle<()>,
 }
 
 /// The station's one active run, if any.
 #[derive(Clone, Default)]
 pub struct RunManager {
-    inner: Arc<Mutex<Option<Active>>>,
+    pub(crate) inner: Arc<Mutex<Option<Active>>>,
 }
 
 impl RunManager {
@@ -176,6 +176,7 @@ pub fn validate(
 ) -> Result<Vec<BlindSpot>, ApiError> {
     plan.validate()
         .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
+    crate::planning::check_max_rate(state, plan)?;
     imu.validate()
         .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
     let rate_hz = state.config.imu_rate;
@@ -246,6 +247,11 @@ fn plan_steps(plan: &Plan) -> Vec<StepRow> {
 
 /// `POST /api/runs`: validates, records the run and starts its task.
 pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
+    // Noise recordings have their own procedure (noise_run.rs).
+    if crate::noise_run::is_noise(&req)? {
+        return crate::noise_run::start(state, req).await;
+    }
+    let meta = crate::run_meta::RunMeta::from_request(&req)?;
     let plan = req.plan.unwrap_or_default();
     let imu = req.imu.unwrap_or_default();
     let warmup_s = req.warmup_s.unwrap_or(state.config.warmup_s);
@@ -282,6 +288,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         "imu_gyro": state.config.imu_gyro,
         "geometry": geometry(),
         "allow_unobservable": allow_unobservable,
+        "noise": crate::planning::noise_for_unit(state, meta.unit_serial.as_deref()).await?,
     });
     let steps = plan_steps(&plan);
     let id = storage::insert_run(
@@ -296,6 +303,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         },
     )
     .await?;
+    crate::run_meta::store(&state.pool, id, &meta).await?;
     if !blind.is_empty() {
         // Accepted by the operator's opt-in: the result reports these unobservable.
         let message = format!(
@@ -339,6 +347,12 @@ pub async fn resume(state: &AppState, id: i64) -> Result<(), ApiError> {
     let row = storage::run(&state.pool, id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
+    if crate::run_meta::kind(&state.pool, id).await? == "noise" {
+        return Err(ApiError::Conflict(format!(
+            "run {id} is a noise run: a recording cannot be resumed (a restarted sample clock \
+             would splice two); start a new noise run"
+        )));
+    }
     if row.state != "interrupted" && row.state != "failed" {
         return Err(ApiError::Conflict(format!(
             "run {id} is {}; only an interrupted or failed run can be resumed",
@@ -1094,9 +1108,16 @@ impl Procedure {
                 .map_err(|e| Stop::Solve(format!("step {}: {e}", s.index)))?;
             stats.push((s.clone(), st));
         }
-        let result =
-            crate::solve::solve(&self.state, &self.plan, &self.imu, &self.geometry, &stats)
-                .map_err(Stop::Solve)?;
+        let noise = crate::planning::noise_of_run(&self.state, self.id).await;
+        let result = crate::solve::solve_with_noise(
+            &self.state,
+            &self.plan,
+            &self.imu,
+            &self.geometry,
+            &stats,
+            &noise,
+        )
+        .map_err(Stop::Solve)?;
         self.state
             .writer
             .send(Write::Result {

@@ -16,6 +16,18 @@ pub fn solve(
     geometry: &TableGeometry,
     steps: &[(StepRow, StepStats)],
 ) -> Result<serde_json::Value, String> {
+    solve_with_noise(state, plan, imu, geometry, steps, &state.config.noise())
+}
+
+/// As [`solve`] with the run's own noise model (its unit's noise run, when it has one).
+pub fn solve_with_noise(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+    geometry: &TableGeometry,
+    steps: &[(StepRow, StepStats)],
+    noise: &calib_solver::NoiseModel,
+) -> Result<serde_json::Value, String> {
     let mut positions = Vec::with_capacity(plan.positions.len());
     for k in 1..=plan.positions.len() as i64 {
         let mut statics: Vec<(f64, StaticStats)> = Vec::new();
@@ -37,7 +49,7 @@ pub fn solve(
         plan: plan.clone(),
         imu: imu.clone(),
         geometry: *geometry,
-        noise: state.config.noise(),
+        noise: *noise,
         type_b: state.config.type_b(),
         positions,
     };
@@ -53,11 +65,22 @@ pub fn predict(
     imu: &ImuLayout,
     geometry: &TableGeometry,
 ) -> Result<serde_json::Value, String> {
+    predict_with_noise(state, plan, imu, geometry, &state.config.noise())
+}
+
+/// As [`predict`] with the given noise model (a request's `noise` or a unit's noise run).
+pub fn predict_with_noise(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+    geometry: &TableGeometry,
+    noise: &calib_solver::NoiseModel,
+) -> Result<serde_json::Value, String> {
     let p = calib_solver::predict::predict_allowing_unobservable(
         plan,
         imu,
         geometry,
-        &state.config.noise(),
+        noise,
         &state.config.type_b(),
     )
     .map_err(|e| e.to_string())?;

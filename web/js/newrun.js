@@ -5,6 +5,7 @@
 import { ApiError, post } from "./api.js";
 import { $, $$, debounce, digitsFor, duration, el, fill, fmt, isNum } from "./dom.js";
 import { showError } from "./errors.js";
+import { designSerial } from "./design.js";
 
 // calib-solver's Plan::default() and Plan::source_single_axis() (calibration-method.md).
 const DEFAULT_TIMING = { azimuths: 8, static_dwell_s: 60, settle_s: 5, rate_dps: 90, revolutions: 64 };
@@ -210,8 +211,10 @@ function readRequest() {
   });
   if (!accelerometers.length) throw new FieldProblem("imu.accelerometers", "Accelerometers: add at least one");
   const label = $("#run-label").value.trim();
+  const serial = designSerial();
   return {
     ...(label ? { label } : {}),
+    ...(serial ? { unit: { serial } } : {}),
     plan: orderedPlan,
     imu: { accelerometers, reference_offset_mm: offset },
     ...(allowUnobservable() ? { allow_unobservable: true } : {}),
@@ -433,3 +436,11 @@ export function initNewRun(started) {
 
 /** Re-runs the prediction (when the form view is shown again). */
 export const refreshPrediction = () => predictSoon();
+
+/** Fills the form with `plan` (a designed plan) and predicts it. */
+export function applyPlan(plan) {
+  $("#plan-preset").value = "custom";
+  setPositions(plan.positions.map((p) => [p.gamma_deg, p.beta_deg]));
+  for (const f of TIMING_FIELDS) $(`#${f.id}`).value = plan[f.key];
+  predictSoon();
+}

@@ -7,6 +7,7 @@ import { $, ACTIVE, digitsFor, duration, el, fill, fmt, isNum, stateBadge, when 
 import { showError } from "./errors.js";
 import { COLORS, draw } from "./plot.js";
 import { countersList } from "./station.js";
+import { renderNoiseResult } from "./allan.js";
 
 const LIVE_POINTS = 600;
 const COMP = ["x", "y", "z"];
@@ -633,6 +634,12 @@ function extrasSection(result) {
 }
 
 function renderResult(result) {
+  if (result.kind === "noise") {
+    const redraw = renderNoiseResult($("#result-body"), result);
+    $("#result").hidden = false;
+    requestAnimationFrame(redraw);
+    return;
+  }
   const accs = Array.isArray(result.accelerometers) ? result.accelerometers : [];
   const perRev = perRevolutionSection(result);
   const stat = staticFitSection(result);

@@ -1,0 +1,342 @@
+//! Planning for the IMU at hand (service-contract.md): the noise model of a prediction
+//! or design (from the request's `noise`, a unit's latest noise run by `serial`, or the
+//! station's `--noise-*` flags), `POST /api/plan/predict`, `POST /api/plan/design`,
+//! `GET /api/units/{serial}/noise`, and the `--max-rate-dps` limit on plans.
+
+use axum::Json;
+use axum::extract::{Path, State};
+use calib_solver::design::{DesignLimits, DesignedPlan};
+use calib_solver::{ImuLayout, NoiseModel, Plan};
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::AppState;
+use crate::api::PredictRequest;
+use crate::error::{ApiError, ErrorBody, JsonBody};
+use crate::run_meta;
+
+/// A noise model given with a request (IEEE Std 952 convention, accelerometers).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NoiseInput {
+    /// White-noise density N, µg/√Hz (ADEV = N/√τ).
+    pub white_ug_rthz: f64,
+    /// Bias random walk K, µg/√s (ADEV = K·√(τ/3)).
+    pub bias_walk_ug_rts: f64,
+    /// Bias instability (the ADEV floor), µg: informative, the prediction does not use it.
+    pub bias_instability_ug: Option<f64>,
+}
+
+/// The noise model used, and where it came from.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct NoiseUsed {
+    pub white_ug_rthz: f64,
+    pub bias_walk_ug_rts: f64,
+    /// `request`, `noise_run` or `station` (the `--noise-*` flags).
+    pub source: String,
+    /// The noise run's id when `source` is `noise_run`.
+    pub run: Option<String>,
+}
+
+/// The figures of a unit's noise run used for planning: the largest white noise and the
+/// largest bias walk over its accelerometers (the worst one limits every plan).
+fn noise_from_result(result: &serde_json::Value) -> Option<(f64, f64)> {
+    let accs = result["accelerometers"].as_array()?;
+    let mut white: Option<f64> = None;
+    let mut walk: Option<f64> = None;
+    for a in accs {
+        let w = a["white_ug_rthz"].as_f64()?;
+        let k = a["bias_walk_ug_rts"].as_f64()?;
+        white = Some(white.map_or(w, |v| v.max(w)));
+        walk = Some(walk.map_or(k, |v| v.max(k)));
+    }
+    Some((white?, walk?))
+}
+
+/// The noise model of a request: `noise`, else `serial`'s latest noise run, else the flags.
+pub async fn resolve_noise(
+    state: &AppState,
+    noise: Option<NoiseInput>,
+    serial: Option<&str>,
+) -> Result<(NoiseModel, NoiseUsed), ApiError> {
+    let rate_hz = state.config.imu_rate;
+    match (noise, serial) {
+        (Some(_), Some(_)) => Err(ApiError::invalid(
+            "noise",
+            "give either noise or serial, not both",
+        )),
+        (Some(n), None) => {
+            for (f, v) in [
+                ("noise.white_ug_rthz", n.white_ug_rthz),
+                ("noise.bias_walk_ug_rts", n.bias_walk_ug_rts),
+                (
+                    "noise.bias_instability_ug",
+                    n.bias_instability_ug.unwrap_or(0.0),
+                ),
+            ] {
+                if !(v.is_finite() && (0.0..1e6).contains(&v)) {
+                    return Err(ApiError::invalid(
+                        f,
+                        format!("{f} must be a number ≥ 0 (and below 10⁶)"),
+                    ));
+                }
+            }
+            Ok((
+                NoiseModel {
+                    rate_hz,
+                    noise_density_ug_rthz: n.white_ug_rthz,
+                    bias_random_walk_ug_rts: n.bias_walk_ug_rts,
+                },
+                NoiseUsed {
+                    white_ug_rthz: n.white_ug_rthz,
+                    bias_walk_ug_rts: n.bias_walk_ug_rts,
+                    source: "request".into(),
+                    run: None,
+                },
+            ))
+        }
+        (None, Some(serial)) => {
+            let serial = serial.trim();
+            if serial.is_empty() {
+                return Err(ApiError::invalid("serial", "serial must not be empty"));
+            }
+            let Some((id, json, _)) = run_meta::latest_noise_run(&state.pool, serial).await? else {
+                return Err(ApiError::invalid(
+                    "serial",
+                    format!(
+                        "unit {serial:?} has no completed noise run: record one (POST /api/runs \
+                         with \"kind\": \"noise\" and this unit.serial) or give noise"
+                    ),
+                ));
+            };
+            let v: serde_json::Value = serde_json::from_str(&json).map_err(anyhow::Error::from)?;
+            let (white, walk) = noise_from_result(&v).ok_or_else(|| {
+                ApiError::Internal(anyhow::anyhow!("noise run {id} has no figures"))
+            })?;
+            Ok((
+                NoiseModel {
+                    rate_hz,
+                    noise_density_ug_rthz: white,
+                    bias_random_walk_ug_rts: walk,
+                },
+                NoiseUsed {
+                    white_ug_rthz: white,
+                    bias_walk_ug_rts: walk,
+                    source: "noise_run".into(),
+                    run: Some(id.to_string()),
+                },
+            ))
+        }
+        (None, None) => {
+            let n = state.config.noise();
+            Ok((
+                n,
+                NoiseUsed {
+                    white_ug_rthz: n.noise_density_ug_rthz,
+                    bias_walk_ug_rts: n.bias_random_walk_ug_rts,
+                    source: "station".into(),
+                    run: None,
+                },
+            ))
+        }
+    }
+}
+
+/// The noise model a lever-arm run of unit `serial` is solved with: its latest noise
+/// run's, as stored in the run's station JSON (`null`: the station's flags).
+pub async fn noise_for_unit(
+    state: &AppState,
+    serial: Option<&str>,
+) -> Result<serde_json::Value, ApiError> {
+    let Some(serial) = serial else {
+        return Ok(serde_json::Value::Null);
+    };
+    match resolve_noise(state, None, Some(serial)).await {
+        Ok((_, used)) => Ok(serde_json::to_value(used).map_err(anyhow::Error::from)?),
+        Err(ApiError::Invalid { .. }) => Ok(serde_json::Value::Null),
+        Err(e) => Err(e),
+    }
+}
+
+/// The noise model stored with run `id` (see [`noise_for_unit`]), else the flags'.
+pub async fn noise_of_run(state: &AppState, id: i64) -> NoiseModel {
+    let mut n = state.config.noise();
+    if let Ok(Some(row)) = crate::storage::run(&state.pool, id).await
+        && let Ok(v) = serde_json::from_str::<serde_json::Value>(&row.station_json)
+        && let (Some(w), Some(k)) = (
+            v["noise"]["white_ug_rthz"].as_f64(),
+            v["noise"]["bias_walk_ug_rts"].as_f64(),
+        )
+    {
+        n.noise_density_ug_rthz = w;
+        n.bias_random_walk_ug_rts = k;
+    }
+    n
+}
+
+/// `--max-rate-dps`: the table's limit on a plan's rate.
+pub fn check_max_rate(state: &AppState, plan: &Plan) -> Result<(), ApiError> {
+    let max = state.config.max_rate_dps;
+    if plan.rate_dps > max {
+        return Err(ApiError::invalid(
+            "plan.rate_dps",
+            format!(
+                "plan.rate_dps {} °/s is above the table's limit of {max} °/s (--max-rate-dps)",
+                plan.rate_dps
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// `POST /api/plan/predict` with the request's noise model (the body gains `noise`).
+pub async fn predict(state: &AppState, req: PredictRequest) -> Result<serde_json::Value, ApiError> {
+    let plan = req.plan.unwrap_or_default();
+    let imu = req.imu.unwrap_or_default();
+    let allow = req.allow_unobservable.unwrap_or(false);
+    crate::run::validate(state, &plan, &imu, allow)?;
+    let (noise, used) = resolve_noise(state, req.noise, req.serial.as_deref()).await?;
+    let mut v = crate::solve::predict_with_noise(
+        state,
+        &plan,
+        &imu,
+        &calib_solver::TableGeometry::default(),
+        &noise,
+    )
+    .map_err(|e| ApiError::invalid("plan", e))?;
+    v["noise"] = serde_json::to_value(used).map_err(anyhow::Error::from)?;
+    Ok(v)
+}
+
+/// `POST /api/plan/design` body.
+#[derive(Debug, Clone, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct DesignRequest {
+    /// Longest predicted duration of the plan, s (≤ 86400).
+    pub time_budget_s: f64,
+    #[schema(value_type = Option<Object>)]
+    pub imu: Option<ImuLayout>,
+    pub noise: Option<NoiseInput>,
+    /// Design for this unit's latest completed noise run.
+    pub serial: Option<String>,
+}
+
+/// `POST /api/plan/design` answer.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct DesignResponse {
+    /// Valid for `POST /api/runs` as it stands.
+    #[schema(value_type = Object)]
+    pub plan: Plan,
+    /// As `POST /api/plan/predict` answers for this plan.
+    #[schema(value_type = Object)]
+    pub predicted: serde_json::Value,
+    /// Largest expanded U (k = 2) over all components, mm.
+    pub worst_expanded_mm: f64,
+    /// What limits U: `limiting.term` is `white_noise`, `bias_drift` or `type_b`, with
+    /// the shares of the worst component's variance and a sentence.
+    #[schema(value_type = Object)]
+    pub limiting: calib_solver::design::Limiting,
+    /// The default plan under the same model: worst U, duration, whether it fits.
+    #[schema(value_type = Object)]
+    pub default_plan: calib_solver::design::DefaultComparison,
+    pub noise: NoiseUsed,
+    pub max_rate_dps: f64,
+    /// Candidate plans predicted, and the time the design took.
+    pub candidates: usize,
+    pub design_ms: f64,
+}
+
+#[utoipa::path(post, path = "/api/plan/design", request_body = DesignRequest,
+    responses((status = 200, description = "the plan of least worst U within the budget", body = DesignResponse),
+        (status = 422, description = "invalid request, a unit without a noise run (`serial`), or no plan fits the budget", body = ErrorBody)))]
+pub async fn design(
+    State(state): State<AppState>,
+    JsonBody(req): JsonBody<DesignRequest>,
+) -> Result<Json<DesignResponse>, ApiError> {
+    let imu = req.imu.unwrap_or_default();
+    imu.validate()
+        .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
+    let (noise, used) = resolve_noise(&state, req.noise, req.serial.as_deref()).await?;
+    let limits = DesignLimits {
+        max_rate_dps: state.config.max_rate_dps,
+        ..DesignLimits::default()
+    };
+    let type_b = state.config.type_b();
+    let budget = req.time_budget_s;
+    let imu2 = imu.clone();
+    let started = std::time::Instant::now();
+    let designed: DesignedPlan = tokio::task::spawn_blocking(move || {
+        calib_solver::design::design(
+            &imu2,
+            &calib_solver::TableGeometry::default(),
+            &noise,
+            &type_b,
+            budget,
+            &limits,
+        )
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.into()))?
+    .map_err(|e| match e {
+        calib_solver::design::DesignError::Invalid(p) => {
+            ApiError::invalid(p.field.clone(), p.to_string())
+        }
+        e => ApiError::invalid("time_budget_s", e.to_string()),
+    })?;
+    let design_ms = started.elapsed().as_secs_f64() * 1e3;
+    // The plan is checked exactly as POST /api/runs will check it.
+    crate::run::validate(&state, &designed.plan, &imu, false)?;
+    let mut predicted = crate::solve::predict_with_noise(
+        &state,
+        &designed.plan,
+        &imu,
+        &calib_solver::TableGeometry::default(),
+        &noise,
+    )
+    .map_err(|e| ApiError::invalid("plan", e))?;
+    predicted["noise"] = serde_json::to_value(&used).map_err(anyhow::Error::from)?;
+    Ok(Json(DesignResponse {
+        plan: designed.plan,
+        predicted,
+        worst_expanded_mm: designed.worst_expanded_mm,
+        limiting: designed.limiting,
+        default_plan: designed.default_plan,
+        noise: used,
+        max_rate_dps: state.config.max_rate_dps,
+        candidates: designed.candidates,
+        design_ms,
+    }))
+}
+
+/// `GET /api/units/{serial}/noise` answer.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct UnitNoise {
+    pub serial: String,
+    /// The latest completed noise run of the unit.
+    pub run: String,
+    pub finished_at: Option<String>,
+    /// Its result (`GET /api/runs/{run}/result`).
+    #[schema(value_type = Object)]
+    pub result: serde_json::Value,
+}
+
+#[utoipa::path(get, path = "/api/units/{serial}/noise", params(("serial" = String, Path)),
+    responses((status = 200, body = UnitNoise),
+        (status = 404, description = "the unit has no completed noise run", body = ErrorBody)))]
+pub async fn unit_noise(
+    State(state): State<AppState>,
+    Path(serial): Path<String>,
+) -> Result<Json<UnitNoise>, ApiError> {
+    let Some((id, json, finished_at)) = run_meta::latest_noise_run(&state.pool, &serial).await?
+    else {
+        return Err(ApiError::NotFound(format!(
+            "a completed noise run of unit {serial:?}"
+        )));
+    };
+    Ok(Json(UnitNoise {
+        serial,
+        run: id.to_string(),
+        finished_at,
+        result: serde_json::from_str(&json).map_err(anyhow::Error::from)?,
+    }))
+}
