@@ -192,7 +192,7 @@ async fn noise_run_then_design_then_the_designed_run_lands_within_u() {
     let id = api
         .start_run(&json!({
             "kind": "noise",
-            "duration_s": 240,
+            "duration_s": 1800,
             "label": "noise of SN-T12",
             "unit": {"model": "MEMS-X", "serial": serial},
             "operator": "J. Doe",
@@ -202,7 +202,10 @@ async fn noise_run_then_design_then_the_designed_run_lands_within_u() {
     let end = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
     assert_eq!(end["state"], "completed", "{end}");
     assert_eq!(end["kind"], "noise");
-    assert!(end["samples_logged"].as_i64().unwrap() >= 240_000, "{end}");
+    assert!(
+        end["samples_logged"].as_i64().unwrap() >= 1_800_000,
+        "{end}"
+    );
     let (_, list) = api.get("/api/runs").await.unwrap();
     assert_eq!(list[0]["kind"], "noise", "{list}");
     let (s, r) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
