@@ -146,6 +146,8 @@ fn drive(b: &mut Chromium, station: &InProcess) -> Result<()> {
         "rate {rate} within --max-rate-dps"
     );
     b.screenshot(&artifact("browser-design.png"))?;
+    // The look-ups made while the unit had no noise run answer 404 on purpose.
+    b.forget_errors(|e| e.text.contains("404") && e.text.contains("/api/units/SN-B12/noise"));
     if !b.errors.is_empty() {
         let list: Vec<String> = b
             .errors
