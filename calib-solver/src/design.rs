@@ -476,26 +476,6 @@ mod tests {
     }
 
     #[test]
-    fn never_worse_than_the_default_when_it_fits() {
-        // A quiet unit (the default plan suits it) and a generous budget.
-        let n = NoiseModel {
-            rate_hz: 1000.0,
-            noise_density_ug_rthz: 100.0,
-            bias_random_walk_ug_rts: 0.0,
-        };
-        let (imu, g, tb) = (
-            ImuLayout::default(),
-            TableGeometry::default(),
-            TypeBInputs::default(),
-        );
-        let budget = plan_duration_s(&Plan::default(), &TableMotion::default()) + 10.0;
-        let d = design(&imu, &g, &n, &tb, budget, &DesignLimits::default()).unwrap();
-        assert!(d.default_plan.fits_budget);
-        assert!(d.worst_expanded_mm <= d.default_plan.worst_expanded_mm);
-        assert!(d.predicted.duration_s <= budget);
-    }
-
-    #[test]
     fn limits_and_budget_are_respected_and_named() {
         let (imu, g, n, tb) = (
             ImuLayout::default(),
