@@ -50,7 +50,9 @@
 
 pub mod acceptance;
 pub mod accumulate;
+pub mod allan;
 pub mod compensate;
+pub mod design;
 pub mod geometry;
 pub mod observability;
 pub mod plan;

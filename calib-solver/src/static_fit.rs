@@ -210,6 +210,11 @@ pub(crate) fn estimate_sensitive_vector(
         }
     });
     let y = DVector::from_fn(k, |r, _| constants[r] / vars[r].sqrt());
+    // A zero or non-finite variance (a noiseless model) leaves no weights to fit with;
+    // nalgebra's SVD never returns on a non-finite matrix.
+    if x.iter().chain(y.iter()).any(|v| !v.is_finite()) {
+        return None;
+    }
     let svd = x.clone().svd(false, false);
     let sv = &svd.singular_values;
     if sv.min() <= 1e-4 * sv.max() {

@@ -43,6 +43,10 @@ pub struct CreateRun {
     /// result then carries the verdict by ILAC-G8's guarded rule.
     #[schema(value_type = Option<Object>)]
     pub acceptance: Option<calib_solver::acceptance::Criterion>,
+    /// `lever_arm` (default) or `noise` (the IMU at rest for `duration_s`; no `plan`).
+    pub kind: Option<String>,
+    /// Noise runs: seconds of the sample clock to record (default 3600, ≤ 86400).
+    pub duration_s: Option<f64>,
 }
 
 /// `POST /api/plan/predict` body.
@@ -54,6 +58,10 @@ pub struct PredictRequest {
     /// Predict a rank-deficient plan too (default false: 422); the body then has
     /// `observable: false`, null figures for blind components and a `blind` list.
     pub allow_unobservable: Option<bool>,
+    /// The noise model to predict with (default: the station's `--noise-*` flags).
+    pub noise: Option<crate::planning::NoiseInput>,
+    /// Predict with this unit's latest completed noise run.
+    pub serial: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -93,6 +101,8 @@ pub struct RunView {
     /// `unit`, `operator`, `acceptance` as given with the run.
     #[serde(flatten)]
     pub handover: crate::handover::RunMetadata,
+    /// `lever_arm` or `noise`.
+    pub kind: String,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -106,6 +116,8 @@ pub struct RunSummary {
     /// `unit`, `operator`, `acceptance` as given with the run.
     #[serde(flatten)]
     pub handover: crate::handover::RunMetadata,
+    /// `lever_arm` or `noise`.
+    pub kind: String,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -158,7 +170,8 @@ pub async fn require_token(
 ) -> Result<Response, ApiError> {
     // A plan prediction is a POST (it carries a body) but changes nothing.
     let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS)
-        && req.uri().path() != "/api/plan/predict";
+        && req.uri().path() != "/api/plan/predict"
+        && req.uri().path() != "/api/plan/design";
     if let (true, Some(token)) = (mutating, state.config.api_token.as_deref()) {
         let given = req
             .headers()
@@ -215,6 +228,7 @@ pub async fn list_runs(
 ) -> Result<Json<Vec<RunSummary>>, ApiError> {
     let rows = storage::runs(&state.pool).await?;
     let mut meta = crate::handover::store::metadata_all(&state.pool, q.serial.as_deref()).await?;
+    let kinds = crate::run_meta::kinds(&state.pool).await?;
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
         // With `?serial=` only that unit's runs are in `meta`.
@@ -229,6 +243,10 @@ pub async fn list_runs(
             created_at: r.created_at,
             finished_at: r.finished_at,
             handover,
+            kind: kinds
+                .get(&r.id)
+                .cloned()
+                .unwrap_or_else(|| "lever_arm".into()),
         });
     }
     Ok(Json(out))
@@ -336,6 +354,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
             .unwrap_or(false),
         samples_logged,
         handover: crate::handover::store::metadata(&state.pool, id).await?,
+        kind: crate::run_meta::kind(&state.pool, id).await?,
     })
 }
 
@@ -466,7 +485,9 @@ pub async fn samples_csv(
         .unwrap_or(state.config.imu_rate);
     let step_cols = crate::handover::step_columns(&storage::steps(&state.pool, id).await?);
     let mut head = crate::handover::samples_csv_units(rate_hz);
-    head.push_str("run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt,t_s,step_kind,position,azimuth_deg\n");
+    head.push_str(
+        "run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt,t_s,step_kind,position,azimuth_deg\n",
+    );
     let header_line =
         futures::stream::once(async move { Ok::<_, std::io::Error>(bytes::Bytes::from(head)) });
     // Rows are grouped into chunks of ~256 to keep the per-chunk overhead low.
@@ -524,10 +545,7 @@ pub async fn predict(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<PredictRequest>,
 ) -> Result<Json<serde_json::Value>, ApiError> {
-    let plan = req.plan.unwrap_or_default();
-    let imu = req.imu.unwrap_or_default();
-    let allow = req.allow_unobservable.unwrap_or(false);
-    Ok(Json(crate::run::predict(&state, &plan, &imu, allow)?))
+    Ok(Json(crate::planning::predict(&state, req).await?))
 }
 
 // ---------------------------------------------------------------------------------

@@ -18,10 +18,13 @@ pub mod dblock;
 pub mod devices;
 pub mod error;
 pub mod guard;
-pub mod http;
 pub mod handover;
+pub mod http;
+pub mod noise_run;
 pub mod openapi;
+pub mod planning;
 pub mod run;
+pub mod run_meta;
 pub mod solve;
 pub mod storage;
 pub mod table_api;
@@ -78,6 +81,8 @@ pub fn app(state: AppState) -> Router {
         .route("/api/table/home", post(table_api::table_home))
         .route("/api/table/park", post(table_api::table_park))
         .route("/api/table/clear", post(table_api::table_clear))
+        .route("/api/plan/design", post(planning::design))
+        .route("/api/units/{serial}/noise", get(planning::unit_noise))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .merge(handover::routes::routes())
         .route_layer(axum::middleware::from_fn_with_state(

@@ -41,6 +41,8 @@ use crate::api;
         crate::handover::routes::repeatability,
         crate::handover::routes::delete_run,
         crate::handover::routes::drop_samples,
+        crate::planning::design,
+        crate::planning::unit_noise,
     ),
     components(schemas(
         api::CreateRun,
@@ -68,6 +70,11 @@ use crate::api;
         crate::handover::routes::Repeatability,
         crate::handover::routes::RepeatabilityAccelerometer,
         crate::handover::routes::RepeatabilityRun,
+        crate::planning::DesignRequest,
+        crate::planning::DesignResponse,
+        crate::planning::NoiseInput,
+        crate::planning::NoiseUsed,
+        crate::planning::UnitNoise,
     ))
 )]
 pub struct ApiDoc;

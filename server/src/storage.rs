@@ -72,8 +72,14 @@ pub async fn open(url: &str) -> Result<SqlitePool> {
             source,
         })?;
     }
+    // The read connections are opened once and kept: if the database file is removed
+    // under a run, the station can still show that run's end (a new connection could
+    // not open the file any more).
     let pool = SqlitePoolOptions::new()
         .max_connections(4)
+        .min_connections(4)
+        .idle_timeout(None)
+        .max_lifetime(None)
         .connect_with(options)
         .await?;
     sqlx::migrate!("../migrations").run(&pool).await?;

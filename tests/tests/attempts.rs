@@ -58,7 +58,7 @@ async fn a_resumed_run_exports_no_repeated_sample_identity() {
     let mut seen = HashSet::new();
     let mut per_attempt = [0i64; 3];
     let mut clock_restarted = false;
-    for line in csv.lines().skip(1) {
+    for line in csv.lines().filter(|l| !l.starts_with('#')).skip(1) {
         let f: Vec<&str> = line.split(',').collect();
         let attempt: usize = f[10].parse().unwrap();
         per_attempt[attempt] += 1;

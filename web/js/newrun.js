@@ -7,6 +7,7 @@ import { $, $$, debounce, digitsFor, duration, el, fill, fmt, isNum } from "./do
 import { showError } from "./errors.js";
 import { station } from "./station.js";
 import { readHandover, resetHandover } from "./handover.js";
+import { designSerial } from "./design.js";
 
 // calib-solver's Plan::default() and Plan::source_single_axis() (calibration-method.md).
 const DEFAULT_TIMING = { azimuths: 8, static_dwell_s: 60, settle_s: 5, rate_dps: 90, revolutions: 64 };
@@ -215,9 +216,13 @@ function readRequest() {
   const label = $("#run-label").value.trim();
   const handover = readHandover();
   if (handover.problem) throw new FieldProblem(handover.problem.field, handover.problem.message);
+  // The unit's serial from the handover fields, else the one the plan was designed for.
+  const serial = designSerial();
+  const extra = { ...handover.body };
+  if (serial && !(extra.unit && extra.unit.serial)) extra.unit = { ...(extra.unit || {}), serial };
   return {
     ...(label ? { label } : {}),
-    ...handover.body,
+    ...extra,
     plan: orderedPlan,
     imu: { accelerometers, reference_offset_mm: offset },
     ...(allowUnobservable() ? { allow_unobservable: true } : {}),
@@ -447,3 +452,11 @@ export function initNewRun(started) {
 
 /** Re-runs the prediction (when the form view is shown again). */
 export const refreshPrediction = () => predictSoon();
+
+/** Fills the form with `plan` (a designed plan) and predicts it. */
+export function applyPlan(plan) {
+  $("#plan-preset").value = "custom";
+  setPositions(plan.positions.map((p) => [p.gamma_deg, p.beta_deg]));
+  for (const f of TIMING_FIELDS) $(`#${f.id}`).value = plan[f.key];
+  predictSoon();
+}

@@ -8,6 +8,7 @@ import { showError } from "./errors.js";
 import { COLORS, draw } from "./plot.js";
 import { countersList } from "./station.js";
 import { handoverResultSection, renderHandoverRun } from "./handover.js";
+import { renderNoiseResult } from "./allan.js";
 
 const LIVE_POINTS = 600;
 const COMP = ["x", "y", "z"];
@@ -635,6 +636,12 @@ function extrasSection(result) {
 }
 
 function renderResult(result) {
+  if (result.kind === "noise") {
+    const redraw = renderNoiseResult($("#result-body"), result);
+    $("#result").hidden = false;
+    requestAnimationFrame(redraw);
+    return;
+  }
   const accs = Array.isArray(result.accelerometers) ? result.accelerometers : [];
   const perRev = perRevolutionSection(result);
   const stat = staticFitSection(result);
