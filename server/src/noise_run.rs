@@ -104,6 +104,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
     let imu = req.imu.clone().unwrap_or_default();
     imu.validate()
         .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
+    crate::run::admit(state).await?;
     let mut slot = state.runs.inner.lock().await;
     if let Some(a) = slot.as_ref()
         && !a.task.is_finished()

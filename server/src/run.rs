@@ -282,6 +282,21 @@ fn plan_steps(plan: &Plan) -> Vec<StepRow> {
     steps
 }
 
+/// What every new run (lever-arm or noise) needs of the station: a database file still
+/// the one opened, the previous run done stopping the table, both devices connected
+/// (503 naming the one that is not).
+pub(crate) async fn admit(state: &AppState) -> Result<(), ApiError> {
+    state
+        .writer
+        .check_file()
+        .map_err(|e| ApiError::Conflict(format!("storage: {e}; restart the station")))?;
+    state.runs.wait_ended_task(ENDING_GRACE).await;
+    state
+        .devices
+        .check_connected()
+        .map_err(ApiError::Unavailable)
+}
+
 /// `POST /api/runs`: validates, records the run and starts its task.
 pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
     // Noise recordings have their own procedure (noise_run.rs).
@@ -308,15 +323,7 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
     let allow_unobservable = req.allow_unobservable.unwrap_or(false);
     let blind = validate(state, &plan, &imu, allow_unobservable)?;
     check_duration(&plan, warmup_s)?;
-    state
-        .writer
-        .check_file()
-        .map_err(|e| ApiError::Conflict(format!("storage: {e}; restart the station")))?;
-    state.runs.wait_ended_task(ENDING_GRACE).await;
-    state
-        .devices
-        .check_connected()
-        .map_err(ApiError::Unavailable)?;
+    admit(state).await?;
     let handover = crate::handover::RunMetadata::from_request(
         req.unit.as_ref(),
         req.operator.as_ref(),

@@ -11,6 +11,8 @@ let usePlan = () => {};
 let onStarted = () => {};
 let designed = null;
 let seq = 0;
+/** The serial of the last look-up: leaving the field unchanged looks nothing up again. */
+let looked = null;
 
 const serial = () => $("#design-serial").value.trim();
 
@@ -27,6 +29,7 @@ async function lookUp() {
   fill($("#design-noise"));
   $("#noise-run-form").hidden = true;
   const s = serial();
+  looked = s;
   if (!s) {
     status("Enter the unit's serial to design a plan for its measured noise.");
     return;
@@ -138,11 +141,17 @@ function renderDesign(d) {
 export function initDesign(apply, started) {
   usePlan = apply;
   onStarted = started;
-  const soon = debounce(lookUp, 400);
-  $("#design-serial").addEventListener("input", soon);
-  $("#design-serial").addEventListener("change", lookUp);
+  const ifChanged = () => {
+    if (serial() !== looked) lookUp();
+  };
+  $("#design-serial").addEventListener("input", debounce(ifChanged, 400));
+  $("#design-serial").addEventListener("change", ifChanged);
   $("#design-run").addEventListener("click", design);
   $("#noise-start").addEventListener("click", recordNoise);
+  // Back on New run (after a noise run, say): the unit's latest noise run afresh.
+  window.addEventListener("hashchange", () => {
+    if (!location.hash || location.hash === "#/new") lookUp();
+  });
   lookUp();
 }
 

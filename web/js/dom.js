@@ -9,6 +9,8 @@ export function el(tag, attrs = {}, ...children) {
     else if (k === "dataset") Object.assign(node.dataset, v);
     else if (k.startsWith("on") && typeof v === "function") node.addEventListener(k.slice(2), v);
     else if (k === "text") node.textContent = v;
+    // Through the CSSOM: the CSP (style-src 'self') refuses style attributes.
+    else if (k === "style") node.style.cssText = String(v);
     else if (v === true) node.setAttribute(k, "");
     else node.setAttribute(k, String(v));
   }

@@ -144,6 +144,11 @@ pub async fn delete_samples(pool: &SqlitePool, id: i64) -> Result<u64> {
         .await?;
         total += r.rows_affected();
         if r.rows_affected() == 0 {
+            // `samples_logged` counts the rows the database holds for the run.
+            sqlx::query("UPDATE runs SET samples_logged = 0 WHERE id = ?")
+                .bind(id)
+                .execute(pool)
+                .await?;
             return Ok(total);
         }
     }
