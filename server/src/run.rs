@@ -350,6 +350,8 @@ pub async fn start(state: &AppState, req: CreateRun) -> Result<i64, ApiError> {
         "geometry": geometry(state),
         "allow_unobservable": allow_unobservable,
         "table_identity": table_identity,
+        // The Type B inputs of the budget, for the certificate.
+        "type_b": state.config.type_b(),
         "noise": crate::planning::noise_for_unit(state, handover.serial()).await?,
     });
     let steps = plan_steps(&plan);

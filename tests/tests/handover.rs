@@ -376,6 +376,8 @@ async fn check_certificate(
         "ILAC-G8",
         "kvh1750a",
         "1000 Hz",
+        "Type B inputs",
+        "table_angle_arcsec",
     ] {
         assert!(
             text.contains(needle),

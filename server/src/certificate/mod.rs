@@ -489,6 +489,17 @@ fn budget_section(d: &mut Doc, c: &CertificateInput) {
         }
         d.rule();
     }
+    // The Type B inputs the budget was computed from (stored with the run at its start).
+    if let Some(tb) = c.station["type_b"].as_object() {
+        d.gap(4.0);
+        d.paragraph("Type B inputs (as given to the station):", 8.5, true);
+        let line = tb
+            .iter()
+            .map(|(k, v)| format!("{k} = {v}"))
+            .collect::<Vec<_>>()
+            .join("; ");
+        d.paragraph(&line, 8.5, false);
+    }
 }
 
 fn checks_section(d: &mut Doc, c: &CertificateInput) {
