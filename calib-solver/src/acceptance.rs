@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 /// The criterion a run is judged by: ρ per accelerometer from the unit's drawing and
 /// the largest acceptable |ρ − nominal| per component.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct Criterion {
     /// ρ (from П, instrument frame) per accelerometer, mm.
@@ -74,6 +75,7 @@ impl Criterion {
 
 /// The outcome for one component or for the whole run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "lowercase")]
 pub enum Verdict {
     Pass,
@@ -93,6 +95,7 @@ impl Verdict {
 
 /// One component's measured value against its nominal.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ComponentVerdict {
     /// 1-based accelerometer.
     pub accelerometer: usize,
@@ -110,6 +113,7 @@ pub struct ComponentVerdict {
 
 /// The verdict of a run: overall, the rule in words, and per component.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Acceptance {
     pub verdict: Verdict,
     pub rule: String,
@@ -211,6 +215,7 @@ pub const P_HIGH: f64 = 0.99;
 
 /// The χ² check of one accelerometer's fit, in numbers and words.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct FitCheck {
     /// 1-based accelerometer.
     pub index: usize,

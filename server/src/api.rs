@@ -41,7 +41,6 @@ pub struct CreateRun {
     pub operator: Option<String>,
     /// `{"nominal_rho_mm": [[x, y, z] per accelerometer], "tolerance_mm": t}`: the
     /// result then carries the verdict by ILAC-G8's guarded rule.
-    #[schema(value_type = Option<Object>)]
     pub acceptance: Option<calib_solver::acceptance::Criterion>,
 }
 
@@ -241,8 +240,9 @@ pub async fn list_runs(
         (status = 400, description = "the body is not JSON", body = ErrorBody),
         (status = 401, description = "token missing or wrong", body = ErrorBody),
         (status = 413, description = "body too large", body = ErrorBody),
-        (status = 409, description = "another run is active", body = ErrorBody),
-        (status = 422, description = "invalid request (field named)", body = ErrorBody)))]
+        (status = 409, description = "another run is active, or the storage failed", body = ErrorBody),
+        (status = 422, description = "invalid request (field named)", body = ErrorBody),
+        (status = 503, description = "a device is disconnected (named)", body = ErrorBody)))]
 pub async fn create_run(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<CreateRun>,
@@ -389,7 +389,7 @@ async fn ensure_run(state: &AppState, id: i64) -> Result<storage::RunRow, ApiErr
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/result", params(("id" = String, Path)),
-    responses((status = 200, description = "the calibration", body = calib_solver::Calibration),
+    responses((status = 200, description = "the calibration, with the verdict and goodness of fit", body = crate::openapi::CalibrationResult),
         (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
 pub async fn get_result(
     State(state): State<AppState>,
@@ -440,7 +440,8 @@ pub async fn abort_run(
 #[utoipa::path(post, path = "/api/runs/{id}/resume", params(("id" = String, Path)),
     security(("bearer" = [])),
     responses((status = 200, body = RunView), (status = 401, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 409, description = "not resumable or another run active", body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 409, description = "not resumable or another run active", body = ErrorBody),
+        (status = 503, description = "a device is disconnected (named)", body = ErrorBody)))]
 pub async fn resume_run(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -466,7 +467,9 @@ pub async fn samples_csv(
         .unwrap_or(state.config.imu_rate);
     let step_cols = crate::handover::step_columns(&storage::steps(&state.pool, id).await?);
     let mut head = crate::handover::samples_csv_units(rate_hz);
-    head.push_str("run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt,t_s,step_kind,position,azimuth_deg\n");
+    head.push_str(
+        "run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt,t_s,step_kind,position,azimuth_deg\n",
+    );
     let header_line =
         futures::stream::once(async move { Ok::<_, std::io::Error>(bytes::Bytes::from(head)) });
     // Rows are grouped into chunks of ~256 to keep the per-chunk overhead low.

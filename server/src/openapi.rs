@@ -10,7 +10,9 @@
 #![allow(dead_code)] // schema-only types: described, never built
 
 use axum::Json;
+use serde::Serialize;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::openapi::{ContentBuilder, HttpMethod, RefOr, ResponseBuilder};
 use utoipa::{Modify, OpenApi, ToSchema};
 
 use crate::api;
@@ -52,6 +54,13 @@ use crate::api;
         crate::error::ErrorBody,
         crate::storage::EventRow,
         calib_solver::Calibration,
+        CalibrationResult,
+        GoodnessOfFit,
+        calib_solver::acceptance::Criterion,
+        calib_solver::acceptance::Acceptance,
+        calib_solver::acceptance::ComponentVerdict,
+        calib_solver::acceptance::Verdict,
+        calib_solver::acceptance::FitCheck,
         calib_solver::Prediction,
         calib_solver::NoiseModel,
         calib_solver::TypeBInputs,
@@ -68,6 +77,7 @@ use crate::api;
         crate::handover::routes::Repeatability,
         crate::handover::routes::RepeatabilityAccelerometer,
         crate::handover::routes::RepeatabilityRun,
+        crate::handover::routes::RepeatabilityRunAccelerometer,
     ))
 )]
 pub struct ApiDoc;
@@ -95,10 +105,107 @@ impl Modify for BearerScheme {
     }
 }
 
+/// What the HTTP guard (`guard.rs`) answers before any handler runs, on every route:
+/// `403` for a rebound `Host` (any method) or a foreign `Origin`/`Sec-Fetch-Site`
+/// (mutating methods), `415` for a mutating request whose body is not
+/// `application/json`; and `500` (the generic error body) wherever a handler can fail
+/// inside. Added to each operation so no route's list can forget them.
+struct GuardAnswers;
+
+impl Modify for GuardAnswers {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let error = || {
+            ContentBuilder::new()
+                .schema(Some(RefOr::Ref(utoipa::openapi::Ref::from_schema_name(
+                    "ErrorBody",
+                ))))
+                .build()
+        };
+        let answer = |description: &str| {
+            ResponseBuilder::new()
+                .description(description)
+                .content("application/json", error())
+                .build()
+        };
+        for (path, item) in openapi.paths.paths.iter_mut() {
+            let ops = [
+                (HttpMethod::Get, &mut item.get),
+                (HttpMethod::Post, &mut item.post),
+                (HttpMethod::Delete, &mut item.delete),
+                (HttpMethod::Put, &mut item.put),
+                (HttpMethod::Patch, &mut item.patch),
+            ];
+            for (method, op) in ops {
+                let Some(op) = op.as_mut() else { continue };
+                let mutating = method != HttpMethod::Get;
+                let responses = &mut op.responses.responses;
+                responses.entry("403".into()).or_insert_with(|| {
+                    RefOr::T(answer(if mutating {
+                        "refused by the guard: a foreign Origin or Sec-Fetch-Site: \
+                         cross-site, or a Host that is not the station's"
+                    } else {
+                        "refused by the guard: a Host that is not the station's"
+                    }))
+                });
+                if mutating {
+                    responses.entry("415".into()).or_insert_with(|| {
+                        RefOr::T(answer(
+                            "refused by the guard: a body whose Content-Type is not \
+                             application/json",
+                        ))
+                    });
+                }
+                if path != "/healthz" {
+                    responses.entry("500".into()).or_insert_with(|| {
+                        RefOr::T(answer("internal error (details in the station's log)"))
+                    });
+                }
+            }
+        }
+    }
+}
+
 pub async fn openapi_json() -> Json<utoipa::openapi::OpenApi> {
+    Json(document())
+}
+
+/// The whole document: [`ApiDoc`] with the table routes merged in, and the guard's
+/// answers on every operation (also the merged ones).
+pub fn document() -> utoipa::openapi::OpenApi {
     let mut doc = ApiDoc::openapi();
     doc.merge(crate::table_api::TableApiDoc::openapi());
-    Json(doc)
+    GuardAnswers.modify(&mut doc);
+    doc
+}
+
+/// `GET /api/runs/{id}/result`: the solver's [`calib_solver::Calibration`] with what the
+/// handover adds (`handover::augment_result`).
+#[derive(Serialize, ToSchema)]
+pub struct CalibrationResult {
+    #[serde(flatten)]
+    calibration: calib_solver::Calibration,
+    /// The verdict by ILAC-G8's guarded rule; present when the run has an acceptance
+    /// criterion.
+    #[schema(nullable = false)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    acceptance: Option<calib_solver::acceptance::Acceptance>,
+    /// The χ² check of each accelerometer's fit in numbers and words; present when the
+    /// fit has χ² figures.
+    #[schema(nullable = false)]
+    #[serde(skip_serializing_if = "Option::is_none")]
+    goodness_of_fit: Option<GoodnessOfFit>,
+}
+
+/// The result's `goodness_of_fit`.
+#[derive(Serialize, ToSchema)]
+pub struct GoodnessOfFit {
+    /// One sentence over every accelerometer.
+    summary: String,
+    /// Below this p-value the residuals are too large for the stated noise.
+    p_low: f64,
+    /// Above this p-value the residuals are suspiciously small.
+    p_high: f64,
+    accelerometers: Vec<calib_solver::acceptance::FitCheck>,
 }
 
 /// `GET /healthz`.
@@ -148,6 +255,8 @@ pub struct StationView {
     active_run: Option<String>,
     table: TableView,
     imu: ImuView,
+    /// The table wiring in force (`--table-geometry`).
+    geometry: calib_solver::TableGeometry,
 }
 
 #[derive(ToSchema)]
@@ -163,6 +272,9 @@ pub struct TableView {
     error: Option<String>,
     /// Controller axes 1, 2, 3.
     axes: Vec<AxisView>,
+    /// Controller angles of axes 1, 2, 3 where a completed run and
+    /// `POST /api/table/park` leave the table (`--park-deg`).
+    park_deg: [f64; 3],
 }
 
 /// One controller axis as last read (null until the controller answered).
@@ -204,6 +316,10 @@ pub struct ImuView {
     /// `sim` or `serial:PATH[?baud=N]`.
     spec: String,
     connected: bool,
+    /// Why the IMU stream is not delivering (disconnected, silent, rejected frames);
+    /// null while it is.
+    #[schema(required = true)]
+    error: Option<String>,
     format: ImuFormatName,
     /// The sample clock, Hz.
     rate_hz: f64,

@@ -217,6 +217,7 @@ fn finite(field: &str, v: f64) -> Result<(), ApiError> {
 // Handlers
 
 #[utoipa::path(post, path = "/api/table/move", request_body = MoveRequest,
+    security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
@@ -246,6 +247,7 @@ pub async fn table_move(
 }
 
 #[utoipa::path(post, path = "/api/table/rate", request_body = RateRequest,
+    security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
@@ -275,6 +277,7 @@ pub async fn table_rate(
 }
 
 #[utoipa::path(post, path = "/api/table/stop", request_body = AxisRequest,
+    security(("bearer" = [])),
     responses((status = 202, description = "stopping (and the active run aborted)", body = Accepted),
         (status = 401, body = ErrorBody),
         (status = 422, description = "bad body", body = ErrorBody),
@@ -317,6 +320,7 @@ pub async fn table_stop(
 }
 
 #[utoipa::path(post, path = "/api/table/home", request_body = AxisRequest,
+    security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
@@ -330,6 +334,7 @@ pub async fn table_home(
 }
 
 #[utoipa::path(post, path = "/api/table/park", request_body = ParkRequest,
+    security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
@@ -355,6 +360,7 @@ pub async fn table_park(
 }
 
 #[utoipa::path(post, path = "/api/table/clear",
+    security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 503, description = "table disconnected", body = ErrorBody)))]

@@ -125,7 +125,11 @@ async fn short_plan_completes_within_2u_with_live_events_and_csv() {
     let first = csv.lines().filter(|l| !l.starts_with('#')).nth(1).unwrap();
     assert!(first.starts_with(&format!("{id},")), "{first}");
     assert_eq!(first.split(',').count(), 15);
-    assert_eq!(first.split(',').nth(10), Some("1"), "first attempt: {first}");
+    assert_eq!(
+        first.split(',').nth(10),
+        Some("1"),
+        "first attempt: {first}"
+    );
 
     let (_, list) = api.get("/api/runs").await.unwrap();
     assert_eq!(list[0]["id"], id.as_str());

@@ -62,9 +62,11 @@ impl Doc {
 
     /// How `body` departs from the document's schema for `method path status`.
     fn errors(&self, method: &str, path: &str, status: u16, body: &Value) -> Vec<String> {
-        let mut schema = self.response_schema(method, path, status);
-        // The components travel with the schema so its `$ref`s resolve.
-        schema["components"] = self.doc["components"].clone();
+        let schemas = &self.doc["components"]["schemas"];
+        let mut schema = closed(&self.response_schema(method, path, status), schemas);
+        // The components travel with the schema so its `$ref`s resolve; every object
+        // is closed, so a member the document does not name is reported too.
+        schema["components"] = closed(&self.doc["components"], schemas);
         schema["$schema"] = json!("https://json-schema.org/draft/2020-12/schema");
         let validator = jsonschema::validator_for(&schema)
             .unwrap_or_else(|e| panic!("{method} {path} {status}: schema does not compile: {e}"));
@@ -72,6 +74,35 @@ impl Doc {
             .iter_errors(body)
             .map(|e| format!("at {}: {e}", e.instance_path()))
             .collect()
+    }
+
+    /// Checks a real response without a JSON body (204, CSV, PDF): the document lists
+    /// the status for the route, with the content type served (none for 204).
+    fn check_other(&mut self, method: &str, path: &str, status: u16, ctype: &str) {
+        let op = self.operation(method, path);
+        let resp = &op["responses"][status.to_string()];
+        assert!(
+            resp.is_object(),
+            "{method} {path} answered {status}, which the document does not list: {}",
+            op["responses"]
+        );
+        let documented: Vec<&String> = resp["content"]
+            .as_object()
+            .map(|c| c.keys().collect())
+            .unwrap_or_default();
+        let essence = ctype.split(';').next().unwrap_or("").trim();
+        if status == 204 {
+            assert!(
+                documented.is_empty(),
+                "{method} {path} 204 has content: {resp}"
+            );
+        } else {
+            assert!(
+                documented.iter().any(|d| d.as_str() == essence),
+                "{method} {path} {status} served {ctype:?}, the document says {documented:?}"
+            );
+        }
+        self.seen.push((method.into(), path.into(), status));
     }
 
     /// Validates a real response; `path` is the route's template (`/api/runs/{id}`).
@@ -94,18 +125,41 @@ async fn call(
     body: Option<String>,
     token: Option<&str>,
 ) -> (u16, Value) {
+    call_with(st, method, url, body, token, &[]).await
+}
+
+/// One request with `headers` (a `content-type` among them replaces the JSON one);
+/// returns the status, the content type and the body as text.
+async fn raw(
+    st: &InProcess,
+    method: &str,
+    url: &str,
+    body: Option<String>,
+    token: Option<&str>,
+    headers: &[(&str, &str)],
+) -> (u16, String, String) {
     let http = &st.http;
     let full = format!("{}{url}", st.base);
     let mut req = match method {
         "get" => http.get(full),
         "post" => http.post(full),
+        "delete" => http.delete(full),
         m => panic!("method {m}"),
     };
     if let Some(t) = token {
         req = req.bearer_auth(t);
     }
     if let Some(b) = body {
-        req = req.header("content-type", "application/json").body(b);
+        if !headers
+            .iter()
+            .any(|(k, _)| k.eq_ignore_ascii_case("content-type"))
+        {
+            req = req.header("content-type", "application/json");
+        }
+        req = req.body(b);
+    }
+    for (k, v) in headers {
+        req = req.header(*k, *v);
     }
     let r = req.send().await.unwrap();
     let status = r.status().as_u16();
@@ -114,7 +168,20 @@ async fn call(
         .get("content-type")
         .map(|v| v.to_str().unwrap().to_string())
         .unwrap_or_default();
-    let text = r.text().await.unwrap();
+    let bytes = r.bytes().await.unwrap();
+    (status, ctype, String::from_utf8_lossy(&bytes).into_owned())
+}
+
+/// [`call`] with more headers.
+async fn call_with(
+    st: &InProcess,
+    method: &str,
+    url: &str,
+    body: Option<String>,
+    token: Option<&str>,
+    headers: &[(&str, &str)],
+) -> (u16, Value) {
+    let (status, ctype, text) = raw(st, method, url, body, token, headers).await;
     assert!(
         ctype.starts_with("application/json"),
         "{method} {url} → {status} with content-type {ctype:?}: {text}"
@@ -136,6 +203,55 @@ async fn checked(
     let (status, v) = call(st, method, url, body.map(|b| b.to_string()), None).await;
     doc.check(method, path, status, &v);
     (status, v)
+}
+
+/// `v` with every `allOf` of objects merged into one object and every object with
+/// named properties closed (`additionalProperties: false`): the check then reports a
+/// member the document does not describe, not only a missing or mistyped one.
+fn closed(v: &Value, schemas: &Value) -> Value {
+    match v {
+        Value::Object(m) => {
+            let mut out: serde_json::Map<String, Value> = m
+                .iter()
+                .map(|(k, x)| (k.clone(), closed(x, schemas)))
+                .collect();
+            if let Some(Value::Array(parts)) = out.get("allOf").cloned() {
+                let mut props = serde_json::Map::new();
+                let mut required = Vec::new();
+                let mut objects = true;
+                for p in &parts {
+                    let p = match p["$ref"].as_str() {
+                        Some(r) => {
+                            let name = r.trim_start_matches("#/components/schemas/");
+                            closed(&schemas[name], schemas)
+                        }
+                        None => p.clone(),
+                    };
+                    match p["properties"].as_object() {
+                        Some(pp) => {
+                            props.extend(pp.clone());
+                            required.extend(p["required"].as_array().cloned().unwrap_or_default());
+                        }
+                        None => objects = false,
+                    }
+                }
+                if objects {
+                    out.remove("allOf");
+                    out.insert("type".into(), json!("object"));
+                    out.insert("properties".into(), Value::Object(props));
+                    out.insert("required".into(), Value::Array(required));
+                }
+            }
+            if out.get("properties").is_some_and(Value::is_object)
+                && !out.contains_key("additionalProperties")
+            {
+                out.insert("additionalProperties".into(), json!(false));
+            }
+            Value::Object(out)
+        }
+        Value::Array(a) => Value::Array(a.iter().map(|x| closed(x, schemas)).collect()),
+        x => x.clone(),
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -196,7 +312,17 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
         "post",
         runs,
         runs,
-        Some(json!({"label": "openapi", "plan": tiny_plan(), "warmup_s": 0})),
+        Some(json!({
+            "label": "openapi",
+            "plan": tiny_plan(),
+            "warmup_s": 0,
+            "unit": {"model": "IMU-X", "serial": "SN-OA-1"},
+            "operator": "A. Tester",
+            "acceptance": {
+                "nominal_rho_mm": [[0, 0, 0], [0, 0, 0], [0, 0, 0]],
+                "tolerance_mm": 1000
+            }
+        })),
     )
     .await;
     assert_eq!(s, 201, "{created}");
@@ -228,6 +354,76 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     assert_eq!(s, 200);
     let (s, _) = checked(d, &st, "get", "/api/runs", "/api/runs", None).await;
     assert_eq!(s, 200);
+    // What a completed run hands over does not exist yet; an active run is not deleted;
+    // the table is the run's.
+    let calibration = "/api/runs/{id}/calibration.json";
+    let certificate = "/api/runs/{id}/certificate.pdf";
+    let samples = "/api/runs/{id}/samples";
+    for (method, path, tail) in [
+        ("get", calibration, "/calibration.json"),
+        ("get", certificate, "/certificate.pdf"),
+        ("delete", samples, "/samples"),
+        ("delete", run, ""),
+    ] {
+        let (s, _) = checked(d, &st, method, path, &format!("{url}{tail}"), None).await;
+        assert_eq!(s, 409, "{method} {path} of an active run");
+    }
+    let table_move = "/api/table/move";
+    let (s, _) = checked(
+        d,
+        &st,
+        "post",
+        table_move,
+        table_move,
+        Some(json!({"axis": 1, "deg": 10})),
+    )
+    .await;
+    assert_eq!(s, 409, "manual move during a run");
+    // The guard's refusals, in the error body.
+    let (s, v) = call_with(
+        &st,
+        "post",
+        runs,
+        Some("{}".into()),
+        None,
+        &[("origin", "http://evil.example")],
+    )
+    .await;
+    assert_eq!(s, 403, "{v}");
+    d.check("post", runs, s, &v);
+    let (s, v) = call_with(
+        &st,
+        "delete",
+        &url,
+        None,
+        None,
+        &[("sec-fetch-site", "cross-site")],
+    )
+    .await;
+    assert_eq!(s, 403, "{v}");
+    d.check("delete", run, s, &v);
+    let (s, v) = call_with(
+        &st,
+        "post",
+        table_move,
+        Some("axis=1".into()),
+        None,
+        &[("content-type", "text/plain")],
+    )
+    .await;
+    assert_eq!(s, 415, "{v}");
+    d.check("post", table_move, s, &v);
+    let (s, v) = call_with(
+        &st,
+        "get",
+        "/api/station",
+        None,
+        None,
+        &[("host", "rebound.example")],
+    )
+    .await;
+    assert_eq!(s, 403, "{v}");
+    d.check("get", "/api/station", s, &v);
 
     let end = st.api().wait_end(&id, RUN_TIMEOUT).await.unwrap();
     assert_eq!(end["state"], "completed", "{end}");
@@ -248,8 +444,61 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
         v["static_fit"][0]["accelerometers"][0]["dof"].is_null(),
         "three azimuths: the constant's dof is infinite, served as null"
     );
+    assert!(
+        v["acceptance"]["verdict"].is_string() && v["goodness_of_fit"]["summary"].is_string(),
+        "the result carries the verdict and the goodness of fit: {v}"
+    );
     let (s, _) = checked(d, &st, "get", "/api/runs", "/api/runs", None).await;
     assert_eq!(s, 200);
+    let (s, v) = checked(d, &st, "get", "/api/runs", "/api/runs?serial=SN-OA-1", None).await;
+    assert_eq!((s, v.as_array().map(Vec::len)), (200, Some(1)), "{v}");
+    assert_eq!(v[0]["unit"]["serial"], "SN-OA-1", "{v}");
+    let (s, v) = checked(
+        d,
+        &st,
+        "get",
+        calibration,
+        &format!("{url}/calibration.json"),
+        None,
+    )
+    .await;
+    assert_eq!(
+        (s, v["accelerometers"].as_array().map(Vec::len)),
+        (200, Some(3)),
+        "{v}"
+    );
+    let repeatability = "/api/units/{serial}/repeatability";
+    let (s, v) = checked(
+        d,
+        &st,
+        "get",
+        repeatability,
+        "/api/units/SN-OA-1/repeatability",
+        None,
+    )
+    .await;
+    assert_eq!(
+        (s, v["per_run"].as_array().map(Vec::len)),
+        (200, Some(1)),
+        "{v}"
+    );
+    let (s, _) = checked(
+        d,
+        &st,
+        "get",
+        repeatability,
+        "/api/units/NO-SUCH-UNIT/repeatability",
+        None,
+    )
+    .await;
+    assert_eq!(s, 404);
+    let csv = "/api/runs/{id}/samples.csv";
+    for (path, tail) in [(csv, "/samples.csv"), (certificate, "/certificate.pdf")] {
+        let (s, ctype, body) = raw(&st, "get", &format!("{url}{tail}"), None, None, &[]).await;
+        assert_eq!(s, 200, "{path}: {body}");
+        assert!(!body.is_empty(), "{path}");
+        d.check_other("get", path, s, &ctype);
+    }
     let abort = "/api/runs/{id}/abort";
     let (s, _) = checked(d, &st, "post", abort, &format!("{url}/abort"), None).await;
     assert_eq!(s, 409, "a completed run cannot be aborted");
@@ -284,13 +533,95 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
         ("get", run, ""),
         ("get", steps, "/steps"),
         ("get", log, "/log"),
+        ("get", "/api/runs/{id}/events", "/events"),
         ("get", result, "/result"),
+        ("get", csv, "/samples.csv"),
+        ("get", calibration, "/calibration.json"),
+        ("get", certificate, "/certificate.pdf"),
         ("post", abort, "/abort"),
         ("post", resume, "/resume"),
+        ("delete", run, ""),
+        ("delete", samples, "/samples"),
     ] {
         let (s, _) = checked(d, &st, method, path, &format!("/api/runs/999{tail}"), None).await;
         assert_eq!(s, 404, "{method} {path}");
     }
+
+    // Deleting: an aborted run's samples cannot be dropped (no result), a completed
+    // run's can; a run is deleted whole.
+    let (s, _) = checked(d, &st, "delete", samples, &format!("{url2}/samples"), None).await;
+    assert_eq!(s, 409, "an aborted run's raw samples are kept");
+    for (path, u) in [(samples, format!("{url}/samples")), (run, url2.clone())] {
+        let (s, ctype, body) = raw(&st, "delete", &u, None, None, &[]).await;
+        assert_eq!(s, 204, "DELETE {u}: {body}");
+        d.check_other("delete", path, s, &ctype);
+    }
+    let (s, _) = checked(d, &st, "get", run, &url2, None).await;
+    assert_eq!(s, 404, "the deleted run is gone");
+
+    // The table outside a run: every manual command, and a refused body.
+    for (path, body) in [
+        ("/api/table/rate", json!({"axis": 1, "dps": 10})),
+        ("/api/table/stop", json!({})),
+        (
+            "/api/table/move",
+            json!({"axis": 2, "deg": 5, "vel_dps": 50}),
+        ),
+        ("/api/table/clear", json!({})),
+        ("/api/table/park", json!({})),
+        ("/api/table/home", json!({"axis": 3})),
+    ] {
+        let body = (path != "/api/table/clear").then_some(body);
+        let (s, v) = checked(d, &st, "post", path, path, body).await;
+        assert_eq!(s, 202, "{path}: {v}");
+    }
+    let (s, v) = checked(
+        d,
+        &st,
+        "post",
+        table_move,
+        table_move,
+        Some(json!({"axis": 9, "deg": 5})),
+    )
+    .await;
+    assert_eq!((s, v["field"].as_str()), (422, Some("axis")), "{v}");
+
+    // The table unplugged: the station view says so, commands and runs are 503.
+    st.faults.drop_table_link();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        let (_, v) = call(&st, "get", "/api/station", None, None).await;
+        if v["table"]["connected"] == false {
+            break;
+        }
+        assert!(
+            tokio::time::Instant::now() < deadline,
+            "the table is never reported disconnected: {v}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let (s, _) = checked(d, &st, "get", "/api/station", "/api/station", None).await;
+    assert_eq!(s, 200);
+    let (s, _) = checked(
+        d,
+        &st,
+        "post",
+        table_move,
+        table_move,
+        Some(json!({"axis": 1, "deg": 1})),
+    )
+    .await;
+    assert_eq!(s, 503);
+    let (s, _) = checked(
+        d,
+        &st,
+        "post",
+        runs,
+        runs,
+        Some(json!({"plan": tiny_plan()})),
+    )
+    .await;
+    assert_eq!(s, 503);
 
     // Every JSON route of the document was exercised.
     let paths = doc.doc["paths"].as_object().unwrap().clone();
@@ -322,20 +653,43 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
 async fn unauthorized_answers_match_the_document() {
     let st = InProcess::start(&["--api-token", "s3cret"]).await.unwrap();
     let mut doc = Doc::fetch(&st).await;
-    for (path, url, body) in [
+    let mut mutating = vec![
         (
+            "post",
             "/api/runs",
             "/api/runs".to_string(),
-            Some(json!({}).to_string()),
+            Some("{}".to_string()),
         ),
-        ("/api/runs/{id}/abort", "/api/runs/1/abort".into(), None),
-        ("/api/runs/{id}/resume", "/api/runs/1/resume".into(), None),
-    ] {
-        let (s, v) = call(&st, "post", &url, body, None).await;
-        assert_eq!(s, 401, "{url}: {v}");
-        doc.check("post", path, s, &v);
-        let (s, v) = call(&st, "post", &url, Some("{}".into()), Some("wrong")).await;
-        assert_eq!(s, 401, "{url} with a wrong token: {v}");
+        (
+            "post",
+            "/api/runs/{id}/abort",
+            "/api/runs/1/abort".into(),
+            None,
+        ),
+        (
+            "post",
+            "/api/runs/{id}/resume",
+            "/api/runs/1/resume".into(),
+            None,
+        ),
+        ("delete", "/api/runs/{id}", "/api/runs/1".into(), None),
+        (
+            "delete",
+            "/api/runs/{id}/samples",
+            "/api/runs/1/samples".into(),
+            None,
+        ),
+    ];
+    for cmd in ["move", "rate", "stop", "home", "park", "clear"] {
+        let path = format!("/api/table/{cmd}");
+        mutating.push(("post", path.clone().leak(), path, Some("{}".into())));
+    }
+    for (method, path, url, body) in mutating {
+        let (s, v) = call(&st, method, &url, body, None).await;
+        assert_eq!(s, 401, "{method} {url}: {v}");
+        doc.check(method, path, s, &v);
+        let (s, v) = call(&st, method, &url, Some("{}".into()), Some("wrong")).await;
+        assert_eq!(s, 401, "{method} {url} with a wrong token: {v}");
     }
     st.shutdown().await;
 }
@@ -353,7 +707,9 @@ async fn document_names_every_property_state_and_the_bearer_scheme() {
                 let is_object = m.get("type").is_some_and(|t| {
                     t == "object" || t.as_array().is_some_and(|a| a.contains(&json!("object")))
                 });
-                if is_object && !m.contains_key("properties") {
+                // An object that admits no member at all (`{}` bodies) is described.
+                let closed_empty = m.get("additionalProperties") == Some(&json!(false));
+                if is_object && !m.contains_key("properties") && !closed_empty {
                     out.push(at.to_string());
                 }
                 for (k, x) in m {
@@ -394,7 +750,9 @@ async fn document_names_every_property_state_and_the_bearer_scheme() {
         names("StepStateName"),
         json!(["pending", "running", "done"])
     );
-    let state = &schemas["RunView"]["properties"]["state"];
+    // RunView flattens RunMetadata (an `allOf`): its state is in the merged object.
+    let run_view = closed(&schemas["RunView"], &doc["components"]["schemas"]);
+    let state = &run_view["properties"]["state"];
     assert_eq!(
         state["$ref"], "#/components/schemas/RunStateName",
         "{state}"
@@ -416,11 +774,17 @@ async fn document_names_every_property_state_and_the_bearer_scheme() {
                 names_bearer, mutating,
                 "{method} {path}: bearer scheme {names_bearer}, mutating {mutating}"
             );
+            assert!(
+                op["responses"]["403"].is_object(),
+                "{method} {path} lists the guard's 403"
+            );
             if mutating {
-                assert!(
-                    op["responses"]["401"].is_object(),
-                    "{method} {path} lists 401"
-                );
+                for status in ["401", "415"] {
+                    assert!(
+                        op["responses"][status].is_object(),
+                        "{method} {path} lists {status}"
+                    );
+                }
             }
         }
     }
@@ -458,5 +822,18 @@ async fn a_response_unlike_the_document_is_reported() {
         "created_at": "", "finished_at": null});
     let errors = doc.errors("get", "/api/runs", 200, &json!([run]));
     assert!(errors.iter().any(|e| e.contains("/0/state")), "{errors:?}");
+    // A member the document does not name is reported too (also through a flattened
+    // part: RunSummary carries RunMetadata's members).
+    let (_, created) = call(&st, "post", "/api/runs", Some("{}".into()), None).await;
+    assert!(created["id"].is_string(), "{created}");
+    let (_, runs) = call(&st, "get", "/api/runs", None, None).await;
+    assert!(
+        doc.errors("get", "/api/runs", 200, &runs).is_empty(),
+        "{runs}"
+    );
+    let mut listed = runs;
+    listed[0]["surprise"] = json!(1);
+    let errors = doc.errors("get", "/api/runs", 200, &listed);
+    assert!(errors.iter().any(|e| e.contains("surprise")), "{errors:?}");
     st.shutdown().await;
 }

@@ -41,7 +41,6 @@ pub struct RunMetadata {
     pub operator: Option<String>,
     /// The acceptance criterion: `{"nominal_rho_mm": [[x, y, z] per accelerometer],
     /// "tolerance_mm": t}` (null when none was given).
-    #[schema(value_type = Option<Object>)]
     pub acceptance: Option<Criterion>,
 }
 

@@ -208,8 +208,22 @@ pub struct RepeatabilityRun {
     pub id: String,
     pub label: Option<String>,
     pub finished_at: Option<String>,
-    #[schema(value_type = Object)]
+    /// `{index, rho_mm, expanded_mm}` per accelerometer, as the run's result states them.
+    #[schema(value_type = Vec<RepeatabilityRunAccelerometer>)]
     pub accelerometers: Value,
+}
+
+/// One accelerometer of one run in [`Repeatability::per_run`] (schema only: built as
+/// JSON from the stored result).
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct RepeatabilityRunAccelerometer {
+    pub index: u64,
+    /// ρ from П, mm.
+    pub rho_mm: [f64; 3],
+    /// Expanded uncertainty of ρ, mm (null: unobservable component).
+    #[schema(required = true)]
+    pub expanded_mm: [Option<f64>; 3],
 }
 
 /// Mean and sample standard deviation (n − 1) per component; std null below 2 values.
@@ -300,6 +314,7 @@ async fn reclaim(state: &AppState, id: i64) {
 }
 
 #[utoipa::path(delete, path = "/api/runs/{id}", params(("id" = String, Path)),
+    security(("bearer" = [])),
     responses((status = 204, description = "run, steps, events, result and samples deleted"),
         (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 409, description = "the run is active", body = ErrorBody)))]
@@ -325,6 +340,7 @@ pub async fn delete_run(
 }
 
 #[utoipa::path(delete, path = "/api/runs/{id}/samples", params(("id" = String, Path)),
+    security(("bearer" = [])),
     responses((status = 204, description = "raw samples deleted; result, steps, log and certificate kept"),
         (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
         (status = 409, description = "the run is not completed", body = ErrorBody)))]
