@@ -175,7 +175,34 @@ pub fn document() -> utoipa::openapi::OpenApi {
     let mut doc = ApiDoc::openapi();
     doc.merge(crate::table_api::TableApiDoc::openapi());
     GuardAnswers.modify(&mut doc);
+    optional_bodies(&mut doc);
     doc
+}
+
+/// A request body whose schema requires no member may be left out: an empty body is
+/// every field's default (`error::JsonBody`).
+fn optional_bodies(doc: &mut utoipa::openapi::OpenApi) {
+    use utoipa::openapi::{Required, schema::Schema};
+    let schemas = doc
+        .components
+        .as_ref()
+        .map(|c| c.schemas.clone())
+        .unwrap_or_default();
+    let all_optional = |name: &str| matches!(schemas.get(name), Some(RefOr::T(Schema::Object(o))) if o.required.is_empty());
+    for item in doc.paths.paths.values_mut() {
+        for op in [&mut item.post, &mut item.put, &mut item.patch] {
+            let Some(body) = op.as_mut().and_then(|o| o.request_body.as_mut()) else {
+                continue;
+            };
+            let optional = body.content.values().all(|c| {
+                matches!(&c.schema, Some(RefOr::Ref(r))
+                    if all_optional(r.ref_location.trim_start_matches("#/components/schemas/")))
+            });
+            if optional {
+                body.required = Some(Required::False);
+            }
+        }
+    }
 }
 
 /// `GET /api/runs/{id}/result`: the solver's [`calib_solver::Calibration`] with what the

@@ -219,6 +219,8 @@ fn finite(field: &str, v: f64) -> Result<(), ApiError> {
 #[utoipa::path(post, path = "/api/table/move", request_body = MoveRequest,
     security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
+        (status = 413, description = "body too large", body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
         (status = 503, description = "table disconnected", body = ErrorBody)))]
@@ -249,6 +251,8 @@ pub async fn table_move(
 #[utoipa::path(post, path = "/api/table/rate", request_body = RateRequest,
     security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
+        (status = 413, description = "body too large", body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
         (status = 503, description = "table disconnected", body = ErrorBody)))]
@@ -280,6 +284,8 @@ pub async fn table_rate(
     security(("bearer" = [])),
     responses((status = 202, description = "stopping (and the active run aborted)", body = Accepted),
         (status = 401, body = ErrorBody),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
+        (status = 413, description = "body too large", body = ErrorBody),
         (status = 422, description = "bad body", body = ErrorBody),
         (status = 503, description = "table disconnected", body = ErrorBody)))]
 pub async fn table_stop(
@@ -322,6 +328,8 @@ pub async fn table_stop(
 #[utoipa::path(post, path = "/api/table/home", request_body = AxisRequest,
     security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
+        (status = 413, description = "body too large", body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
         (status = 503, description = "table disconnected", body = ErrorBody)))]
@@ -336,6 +344,8 @@ pub async fn table_home(
 #[utoipa::path(post, path = "/api/table/park", request_body = ParkRequest,
     security(("bearer" = [])),
     responses((status = 202, body = Accepted), (status = 401, body = ErrorBody),
+        (status = 400, description = "the body is not JSON", body = ErrorBody),
+        (status = 413, description = "body too large", body = ErrorBody),
         (status = 409, description = "a run is active", body = ErrorBody),
         (status = 422, description = "bad body or refused by the controller", body = ErrorBody),
         (status = 503, description = "table disconnected", body = ErrorBody)))]

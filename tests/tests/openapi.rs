@@ -585,6 +585,13 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     )
     .await;
     assert_eq!((s, v["field"].as_str()), (422, Some("axis")), "{v}");
+    let (s, v) = call(&st, "post", table_move, Some("{\"axis\": ".into()), None).await;
+    assert_eq!(s, 400, "{v}");
+    d.check("post", table_move, s, &v);
+    // Empty bodies are every field's default (the document says the body is optional).
+    let (s, v) = call(&st, "post", "/api/table/stop", None, None).await;
+    assert_eq!(s, 202, "{v}");
+    d.check("post", "/api/table/stop", s, &v);
 
     // The table unplugged: the station view says so, commands and runs are 503.
     st.faults.drop_table_link();
@@ -787,6 +794,19 @@ async fn document_names_every_property_state_and_the_bearer_scheme() {
                 }
             }
         }
+    }
+    // An empty body is every field's default: a body whose schema requires nothing is
+    // optional, one with required members is not.
+    for (path, required) in [
+        ("/api/runs", false),
+        ("/api/plan/predict", false),
+        ("/api/table/stop", false),
+        ("/api/table/park", false),
+        ("/api/table/move", true),
+        ("/api/table/rate", true),
+    ] {
+        let body = &doc["paths"][path]["post"]["requestBody"];
+        assert_eq!(body["required"], json!(required), "POST {path}: {body}");
     }
     let error = &schemas["ErrorBody"];
     assert_eq!(error["required"], json!(["error", "field"]), "{error}");
