@@ -227,8 +227,22 @@ pub struct FitCheck {
     /// were the whole story (null without degrees of freedom).
     pub p_value: Option<f64>,
     /// `consistent`, `too_large`, `too_small` or `unchecked`.
+    #[cfg_attr(feature = "openapi", schema(value_type = FitConsistency))]
     pub consistent: String,
     pub words: String,
+}
+
+/// The words [`FitCheck::consistent`] takes (described for the OpenAPI document; the
+/// field stays a string).
+#[cfg(feature = "openapi")]
+#[derive(utoipa::ToSchema)]
+#[schema(rename_all = "snake_case")]
+#[allow(dead_code)]
+pub enum FitConsistency {
+    Consistent,
+    TooLarge,
+    TooSmall,
+    Unchecked,
 }
 
 /// Upper-tail probability of χ² with `dof` degrees of freedom.

@@ -252,7 +252,7 @@ pub async fn create_run(
 }
 
 /// Run ids are canonical decimals: `1`, never `01`, `+1` or ` 1`.
-fn parse_id(id: &str) -> Result<i64, ApiError> {
+pub(crate) fn parse_id(id: &str) -> Result<i64, ApiError> {
     let canonical = !id.is_empty()
         && id.bytes().all(|b| b.is_ascii_digit())
         && (id == "0" || !id.starts_with('0'));

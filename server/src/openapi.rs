@@ -61,6 +61,7 @@ use crate::api;
         calib_solver::acceptance::ComponentVerdict,
         calib_solver::acceptance::Verdict,
         calib_solver::acceptance::FitCheck,
+        calib_solver::acceptance::FitConsistency,
         calib_solver::Prediction,
         calib_solver::NoiseModel,
         calib_solver::TypeBInputs,

@@ -547,6 +547,20 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
         assert_eq!(s, 404, "{method} {path}");
     }
 
+    // The handover routes take run ids as the others do: `+1`/`01` name no run (a
+    // DELETE of `/api/runs/+1` must not delete run 1).
+    for (method, path, tail) in [
+        ("get", calibration, "/calibration.json"),
+        ("delete", run, ""),
+        ("delete", samples, "/samples"),
+    ] {
+        for bad in ["+", "0"] {
+            let u = format!("/api/runs/{bad}{id}{tail}");
+            let (s, v) = checked(d, &st, method, path, &u, None).await;
+            assert_eq!(s, 404, "{method} {u}: {v}");
+        }
+    }
+
     // Deleting: an aborted run's samples cannot be dropped (no result), a completed
     // run's can; a run is deleted whole.
     let (s, _) = checked(d, &st, "delete", samples, &format!("{url2}/samples"), None).await;
@@ -753,6 +767,10 @@ async fn document_names_every_property_state_and_the_bearer_scheme() {
         ])
     );
     assert_eq!(names("StepKindName"), json!(["static", "rotation"]));
+    assert_eq!(
+        names("FitConsistency"),
+        json!(["consistent", "too_large", "too_small", "unchecked"])
+    );
     assert_eq!(
         names("StepStateName"),
         json!(["pending", "running", "done"])

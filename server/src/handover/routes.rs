@@ -32,9 +32,9 @@ pub struct ListQuery {
     pub serial: Option<String>,
 }
 
+/// The run routes' one id rule (canonical decimals: `01` and `+1` are not run 1).
 fn parse_id(id: &str) -> Result<i64, ApiError> {
-    id.parse::<i64>()
-        .map_err(|_| ApiError::NotFound(format!("run {id:?}")))
+    crate::api::parse_id(id)
 }
 
 /// The run's state as the API reports it (live while it is the active run).
