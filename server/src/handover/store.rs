@@ -134,16 +134,28 @@ pub async fn unit_results(pool: &SqlitePool, serial: &str) -> Result<Vec<UnitRes
 pub async fn delete_samples(pool: &SqlitePool, id: i64) -> Result<u64> {
     let mut total = 0;
     loop {
+        // Each chunk and the run's `samples_logged` (issue 9's counter, read by
+        // `GET /api/runs/{id}`) change together, so the count stays what is on disk.
+        let mut tx = pool.begin().await?;
         let r = sqlx::query(
             "DELETE FROM samples WHERE rowid IN \
              (SELECT rowid FROM samples WHERE run_id = ? LIMIT ?)",
         )
         .bind(id)
         .bind(DELETE_CHUNK)
-        .execute(pool)
+        .execute(&mut *tx)
         .await?;
-        total += r.rows_affected();
-        if r.rows_affected() == 0 {
+        let n = r.rows_affected();
+        if n > 0 {
+            sqlx::query("UPDATE runs SET samples_logged = MAX(samples_logged - ?, 0) WHERE id = ?")
+                .bind(n as i64)
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        total += n;
+        if n == 0 {
             return Ok(total);
         }
     }
