@@ -536,7 +536,7 @@ async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_datab
     );
     assert_eq!(
         lines.next().unwrap(),
-        "run,step,index,ax,ay,az,gx,gy,gz,temp_c,t_s,step_kind,position,azimuth_deg"
+        "run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt,t_s,step_kind,position,azimuth_deg"
     );
     let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
     let steps = steps.as_array().unwrap();
@@ -545,25 +545,26 @@ async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_datab
     let mut kinds = std::collections::BTreeSet::new();
     for line in lines {
         let c: Vec<&str> = line.split(',').collect();
-        assert_eq!(c.len(), 14, "{line}");
+        assert_eq!(c.len(), 15, "{line}");
         let index: f64 = c[2].parse().unwrap();
-        let t: f64 = c[10].parse().unwrap();
+        assert!(c[10].parse::<u32>().is_ok(), "attempt: {line}");
+        let t: f64 = c[11].parse().unwrap();
         assert!(
             (t - index / 1000.0).abs() < 1e-9,
             "t_s = index / rate: {line}"
         );
         if c[1].is_empty() {
             warmup += 1;
-            assert_eq!(&c[11..], ["", "", ""], "{line}");
+            assert_eq!(&c[12..], ["", "", ""], "{line}");
         } else {
             let s = &steps[c[1].parse::<usize>().unwrap()];
-            assert_eq!(c[11], s["kind"].as_str().unwrap(), "{line}");
-            assert_eq!(c[12], s["position"].to_string(), "{line}");
+            assert_eq!(c[12], s["kind"].as_str().unwrap(), "{line}");
+            assert_eq!(c[13], s["position"].to_string(), "{line}");
             match s["azimuth_deg"].as_f64() {
-                Some(az) => assert_eq!(c[13].parse::<f64>().unwrap(), az, "{line}"),
-                None => assert_eq!(c[13], "", "{line}"),
+                Some(az) => assert_eq!(c[14].parse::<f64>().unwrap(), az, "{line}"),
+                None => assert_eq!(c[14], "", "{line}"),
             }
-            kinds.insert(c[11].to_string());
+            kinds.insert(c[12].to_string());
         }
         rows += 1;
     }
