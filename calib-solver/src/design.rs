@@ -46,6 +46,7 @@ impl Default for DesignLimits {
 
 /// Shares of the worst component's variance, each in [0, 1], summing to 1.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Shares {
     pub white_noise: f64,
     pub bias_drift: f64,
@@ -54,6 +55,7 @@ pub struct Shares {
 
 /// What limits U: the worst component and the split of its variance.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Limiting {
     /// `white_noise`, `bias_drift` or `type_b`: the largest share.
     pub term: String,
@@ -67,7 +69,10 @@ pub struct Limiting {
 
 /// The default plan under the same model, for comparison.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct DefaultComparison {
+    /// Null when the default plan cannot be predicted under the model.
+    #[cfg_attr(feature = "openapi", schema(value_type = Option<f64>))]
     pub worst_expanded_mm: f64,
     pub duration_s: f64,
     pub fits_budget: bool,
@@ -366,19 +371,31 @@ pub fn limiting(
         }
     }
     let (i, j, _) = worst;
+    // A term whose input is zero contributes nothing (and a model with no noise at all
+    // has no weights to predict with).
     let random_var = |n: &NoiseModel| {
         predict(plan, imu, geometry, n, type_b)
+            .ok()
             .map(|p| p.accelerometers[i].random_std_mm[j].powi(2))
+            .filter(|v| v.is_finite())
             .unwrap_or(0.0)
     };
-    let white = random_var(&NoiseModel {
-        bias_random_walk_ug_rts: 0.0,
-        ..*noise
-    });
-    let drift = random_var(&NoiseModel {
-        noise_density_ug_rthz: 0.0,
-        ..*noise
-    });
+    let white = if noise.noise_density_ug_rthz > 0.0 {
+        random_var(&NoiseModel {
+            bias_random_walk_ug_rts: 0.0,
+            ..*noise
+        })
+    } else {
+        0.0
+    };
+    let drift = if noise.bias_random_walk_ug_rts > 0.0 {
+        random_var(&NoiseModel {
+            noise_density_ug_rthz: 0.0,
+            ..*noise
+        })
+    } else {
+        0.0
+    };
     let a = &predicted.accelerometers[i];
     let total = a.std_mm[j].powi(2);
     let tb = (total - a.random_std_mm[j].powi(2)).max(0.0);
@@ -524,6 +541,11 @@ mod tests {
                 );
                 assert!(d.predicted.duration_s <= budget);
                 assert!(check(&d.plan, &imu, &g).is_ok());
+                let sh = d.limiting.shares;
+                for v in [sh.white_noise, sh.bias_drift, sh.type_b] {
+                    assert!((0.0..=1.0).contains(&v), "shares {sh:?}");
+                }
+                assert!((sh.white_noise + sh.bias_drift + sh.type_b - 1.0).abs() < 1e-9);
             }
         }
     }

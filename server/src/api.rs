@@ -41,7 +41,6 @@ pub struct CreateRun {
     pub operator: Option<String>,
     /// `{"nominal_rho_mm": [[x, y, z] per accelerometer], "tolerance_mm": t}`: the
     /// result then carries the verdict by ILAC-G8's guarded rule.
-    #[schema(value_type = Option<Object>)]
     pub acceptance: Option<calib_solver::acceptance::Criterion>,
     /// `lever_arm` (default) or `noise` (the IMU at rest for `duration_s`; no `plan`).
     pub kind: Option<String>,
@@ -88,7 +87,7 @@ pub struct RunView {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
-    #[schema(value_type = Plan)]
+    #[schema(value_type = crate::planning::RunPlan)]
     pub plan: serde_json::Value,
     #[schema(value_type = ImuLayout)]
     pub imu: serde_json::Value,
@@ -259,8 +258,9 @@ pub async fn list_runs(
         (status = 400, description = "the body is not JSON", body = ErrorBody),
         (status = 401, description = "token missing or wrong", body = ErrorBody),
         (status = 413, description = "body too large", body = ErrorBody),
-        (status = 409, description = "another run is active", body = ErrorBody),
-        (status = 422, description = "invalid request (field named)", body = ErrorBody)))]
+        (status = 409, description = "another run is active, or the storage failed", body = ErrorBody),
+        (status = 422, description = "invalid request (field named)", body = ErrorBody),
+        (status = 503, description = "a device is disconnected (named)", body = ErrorBody)))]
 pub async fn create_run(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<CreateRun>,
@@ -270,7 +270,7 @@ pub async fn create_run(
 }
 
 /// Run ids are canonical decimals: `1`, never `01`, `+1` or ` 1`.
-fn parse_id(id: &str) -> Result<i64, ApiError> {
+pub(crate) fn parse_id(id: &str) -> Result<i64, ApiError> {
     let canonical = !id.is_empty()
         && id.bytes().all(|b| b.is_ascii_digit())
         && (id == "0" || !id.starts_with('0'));
@@ -408,7 +408,7 @@ async fn ensure_run(state: &AppState, id: i64) -> Result<storage::RunRow, ApiErr
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/result", params(("id" = String, Path)),
-    responses((status = 200, description = "the calibration", body = calib_solver::Calibration),
+    responses((status = 200, description = "a lever-arm run's calibration, with the verdict and goodness of fit, or a noise run's Allan analysis", body = crate::planning::RunResult),
         (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
 pub async fn get_result(
     State(state): State<AppState>,
@@ -459,7 +459,8 @@ pub async fn abort_run(
 #[utoipa::path(post, path = "/api/runs/{id}/resume", params(("id" = String, Path)),
     security(("bearer" = [])),
     responses((status = 200, body = RunView), (status = 401, body = ErrorBody),
-        (status = 404, body = ErrorBody), (status = 409, description = "not resumable or another run active", body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 409, description = "not resumable or another run active", body = ErrorBody),
+        (status = 503, description = "a device is disconnected (named)", body = ErrorBody)))]
 pub async fn resume_run(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -537,7 +538,7 @@ pub async fn samples_csv(
 }
 
 #[utoipa::path(post, path = "/api/plan/predict", request_body = PredictRequest,
-    responses((status = 200, description = "predicted uncertainty", body = calib_solver::Prediction),
+    responses((status = 200, description = "predicted uncertainty", body = crate::planning::PredictResponse),
         (status = 400, description = "the body is not JSON", body = ErrorBody),
         (status = 413, description = "body too large", body = ErrorBody),
         (status = 422, description = "invalid or blind plan", body = ErrorBody)))]

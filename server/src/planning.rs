@@ -214,7 +214,6 @@ pub async fn predict(state: &AppState, req: PredictRequest) -> Result<serde_json
 pub struct DesignRequest {
     /// Longest predicted duration of the plan, s (≤ 86400).
     pub time_budget_s: f64,
-    #[schema(value_type = Option<Object>)]
     pub imu: Option<ImuLayout>,
     pub noise: Option<NoiseInput>,
     /// Design for this unit's latest completed noise run.
@@ -225,19 +224,16 @@ pub struct DesignRequest {
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct DesignResponse {
     /// Valid for `POST /api/runs` as it stands.
-    #[schema(value_type = Object)]
     pub plan: Plan,
     /// As `POST /api/plan/predict` answers for this plan.
-    #[schema(value_type = Object)]
+    #[schema(value_type = PredictResponse)]
     pub predicted: serde_json::Value,
     /// Largest expanded U (k = 2) over all components, mm.
     pub worst_expanded_mm: f64,
     /// What limits U: `limiting.term` is `white_noise`, `bias_drift` or `type_b`, with
     /// the shares of the worst component's variance and a sentence.
-    #[schema(value_type = Object)]
     pub limiting: calib_solver::design::Limiting,
     /// The default plan under the same model: worst U, duration, whether it fits.
-    #[schema(value_type = Object)]
     pub default_plan: calib_solver::design::DefaultComparison,
     pub noise: NoiseUsed,
     pub max_rate_dps: f64,
@@ -316,8 +312,112 @@ pub struct UnitNoise {
     pub run: String,
     pub finished_at: Option<String>,
     /// Its result (`GET /api/runs/{run}/result`).
-    #[schema(value_type = Object)]
+    #[schema(value_type = NoiseResult)]
     pub result: serde_json::Value,
+}
+
+/// A run's plan as `GET /api/runs/{id}` shows it (schema only): a lever-arm run's
+/// plan, or what a noise run records.
+#[derive(Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum RunPlan {
+    LeverArm(Plan),
+    Noise(NoisePlan),
+}
+
+/// A noise run's "plan": the IMU at rest for `duration_s` of the sample clock.
+#[derive(Serialize, ToSchema)]
+pub struct NoisePlan {
+    /// Always `noise`.
+    pub kind: String,
+    pub duration_s: f64,
+}
+
+/// `GET /api/runs/{id}/result` (schema only): a lever-arm calibration or a noise run's
+/// Allan analysis (`"kind": "noise"`).
+#[derive(Serialize, ToSchema)]
+#[serde(untagged)]
+pub enum RunResult {
+    LeverArm(Box<crate::openapi::CalibrationResult>),
+    Noise(NoiseResult),
+}
+
+/// `POST /api/plan/predict`'s answer (schema only; built as JSON): the prediction and
+/// the noise model it was made with.
+#[derive(Serialize, ToSchema)]
+pub struct PredictResponse {
+    #[serde(flatten)]
+    pub prediction: calib_solver::Prediction,
+    pub noise: NoiseUsed,
+}
+
+/// A noise run's result (schema only; built as JSON in `noise_run.rs`). Figures the fit
+/// cannot state (non-finite) are null; every `*_u` is a standard uncertainty.
+#[derive(Serialize, ToSchema)]
+pub struct NoiseResult {
+    /// Always `noise`.
+    pub kind: String,
+    pub duration_s: f64,
+    pub rate_hz: f64,
+    pub first_index: u64,
+    pub last_index: u64,
+    pub samples: u64,
+    pub lost: u64,
+    pub tau0_s: f64,
+    /// The Allan convention of the figures, in words.
+    pub convention: String,
+    pub accelerometers: Vec<NoiseAccelerometer>,
+    pub gyros: Vec<NoiseGyro>,
+}
+
+/// One accelerometer's noise figures, µg units.
+#[derive(Serialize, ToSchema)]
+pub struct NoiseAccelerometer {
+    pub index: usize,
+    pub white_ug_rthz: Option<f64>,
+    pub white_ug_rthz_u: Option<f64>,
+    pub bias_walk_ug_rts: Option<f64>,
+    pub bias_walk_ug_rts_u: Option<f64>,
+    pub bias_instability_ug: Option<f64>,
+    pub bias_instability_ug_u: Option<f64>,
+    pub bias_instability_ieee952_ug: Option<f64>,
+    pub reduced_chi2: Option<f64>,
+    pub allan: Vec<AllanPointUg>,
+}
+
+/// One τ of an accelerometer's overlapping Allan deviation, µg, with its 68 % band.
+#[derive(Serialize, ToSchema)]
+pub struct AllanPointUg {
+    pub tau_s: f64,
+    pub adev_ug: Option<f64>,
+    pub adev_low_ug: Option<f64>,
+    pub adev_high_ug: Option<f64>,
+    pub edf: Option<f64>,
+}
+
+/// One gyro's noise figures: angle random walk °/√h, bias instability °/h, rate random
+/// walk °/h/√h.
+#[derive(Serialize, ToSchema)]
+pub struct NoiseGyro {
+    pub index: usize,
+    pub arw_deg_rth: Option<f64>,
+    pub arw_deg_rth_u: Option<f64>,
+    pub bias_instability_deg_h: Option<f64>,
+    pub bias_instability_deg_h_u: Option<f64>,
+    pub rate_random_walk_deg_h_rth: Option<f64>,
+    pub rate_random_walk_deg_h_rth_u: Option<f64>,
+    pub reduced_chi2: Option<f64>,
+    pub allan: Vec<AllanPointDegH>,
+}
+
+/// One τ of a gyro's overlapping Allan deviation, °/h, with its 68 % band.
+#[derive(Serialize, ToSchema)]
+pub struct AllanPointDegH {
+    pub tau_s: f64,
+    pub adev_deg_h: Option<f64>,
+    pub adev_low_deg_h: Option<f64>,
+    pub adev_high_deg_h: Option<f64>,
+    pub edf: Option<f64>,
 }
 
 #[utoipa::path(get, path = "/api/units/{serial}/noise", params(("serial" = String, Path)),
