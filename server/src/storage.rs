@@ -27,6 +27,8 @@ use table_driver::imu::Sample;
 use tokio::sync::{mpsc, oneshot};
 use tokio::task::JoinHandle;
 
+/// Read connections of the pool.
+const POOL_CONNECTIONS: u32 = 4;
 /// Columns bound per sample row.
 const SAMPLE_COLUMNS: usize = 11;
 /// Rows per multi-row insert: 10 000 binds, well under SQLite's limit of 32 766.
@@ -76,13 +78,19 @@ pub async fn open(url: &str) -> Result<SqlitePool> {
     // under a run, the station can still show that run's end (a new connection could
     // not open the file any more).
     let pool = SqlitePoolOptions::new()
-        .max_connections(4)
-        .min_connections(4)
+        .max_connections(POOL_CONNECTIONS)
         .idle_timeout(None)
         .max_lifetime(None)
         .connect_with(options)
         .await?;
     sqlx::migrate!("../migrations").run(&pool).await?;
+    // One at a time, once the file is in WAL mode (opened together on a new file they
+    // race for the journal-mode switch: "database is locked").
+    let mut held = Vec::with_capacity(POOL_CONNECTIONS as usize);
+    for _ in 0..POOL_CONNECTIONS {
+        held.push(pool.acquire().await?);
+    }
+    drop(held);
     Ok(pool)
 }
 
