@@ -89,14 +89,13 @@ fn drive(b: &mut Chromium, station: &InProcess) -> Result<()> {
             "white noise shown {w} µg/√Hz, simulated 35"
         );
     }
-    // The plot is drawn: the canvas has ink.
-    let ink = b.eval(
-        "(() => { const c = document.querySelector('[data-testid=\"allan-accel\"]'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i]) n++; return n; })()",
+    // The plot is drawn (on the next animation frame after the result renders): the
+    // canvas gets ink. Polled with a deadline, never read once.
+    b.wait_for(
+        "the Allan plot to be drawn (over 1000 inked pixels)",
+        "(() => { const c = document.querySelector('[data-testid=\"allan-accel\"]'); if (!c || !c.width || !c.height) return false; const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i]) n++; return n > 1000; })()",
+        WAIT,
     )?;
-    ensure!(
-        ink.as_u64().unwrap_or(0) > 1000,
-        "the Allan plot is empty: {ink}"
-    );
     b.screenshot(&artifact("browser-allan.png"))?;
 
     // Back to New run: the unit's noise run is found, the design is one click away.
