@@ -71,7 +71,15 @@ async fn pty_master_closing_mid_wait_is_disconnected_not_a_hang() {
         let t = t.clone();
         tokio::spawn(async move { t.move_to(Axis::Inner, 120.0, Some(10.0), LONG).await })
     };
-    tokio::time::sleep(Duration::from_millis(300)).await;
+    // The line dies once the controller has the move (polled, never a fixed sleep).
+    let deadline = std::time::Instant::now() + LONG;
+    while sim.monitor.counters().commands == 0 {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "the controller never got the move"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
     drop(sim);
     let t0 = std::time::Instant::now();
     let res = tokio::time::timeout(Duration::from_secs(3), waiter).await;

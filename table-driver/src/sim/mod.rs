@@ -31,7 +31,8 @@ use tokio::task::JoinHandle;
 use tokio_util::codec::Framed;
 
 use crate::imu::{FrameEncoder, GyroWords, ImuConfig, ImuFormat};
-use crate::table::codec::{ControllerCodec, ErrorCode};
+use crate::table::Axis;
+use crate::table::codec::{Command, ControllerCodec, ErrorCode};
 
 pub mod imu_model;
 pub mod kinematics;
@@ -311,12 +312,59 @@ struct Shared {
     commands: AtomicU64,
     /// Bumped to drop the table link.
     link_epoch: watch::Sender<u64>,
+    /// The armed [`FaultHandle::fault_on_move`] trigger, if any.
+    move_trigger: Mutex<Option<MoveTrigger>>,
 }
 
 impl Shared {
     fn table(&self) -> MutexGuard<'_, TableModel> {
         // A panic while holding the lock leaves a consistent-enough model for a simulator.
         self.table.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn move_trigger(&self) -> MutexGuard<'_, Option<MoveTrigger>> {
+        self.move_trigger.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Counts a received command against the armed move trigger; the fault to apply
+    /// when this command fires it (the trigger is then disarmed).
+    fn fire_on(&self, cmd: &Command) -> Option<MoveFault> {
+        let mut slot = self.move_trigger();
+        let fired = slot.as_mut()?.count(cmd);
+        if fired { slot.take().map(|t| t.fault) } else { None }
+    }
+}
+
+/// What a [`FaultHandle::fault_on_move`] trigger does when it fires.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MoveFault {
+    /// Latches this controller fault (`#20`–`#23`) just before the move, which the
+    /// controller then refuses with it (as any motion command while a fault is latched).
+    Latch(ErrorCode),
+    /// Drops the table link instead of answering the move (it is not executed).
+    DropLink,
+}
+
+/// An armed one-shot trigger: fires on the `remaining`-th next move of `axis`.
+#[derive(Debug, Clone, Copy)]
+struct MoveTrigger {
+    axis: Axis,
+    remaining: u64,
+    fault: MoveFault,
+}
+
+impl MoveTrigger {
+    /// Counts `cmd` if it is a move of the trigger's axis; true when this one fires.
+    fn count(&mut self, cmd: &Command) -> bool {
+        let axis = match cmd {
+            Command::MoveAbs { axis, .. } | Command::Rate { axis, .. } => *axis,
+            _ => return false,
+        };
+        if axis != self.axis {
+            return false;
+        }
+        self.remaining = self.remaining.saturating_sub(1);
+        self.remaining == 0
     }
 }
 
@@ -359,6 +407,39 @@ impl FaultHandle {
     /// If `code` is a rejection code (< 20).
     pub fn latch_fault(&self, code: ErrorCode) {
         self.shared.table().latch_fault(code);
+    }
+
+    /// Arms a one-shot trigger on the simulated controller's command count (not on any
+    /// clock): the `n`-th move (`MOVEABS` or `RATE`, 1-based, counted from now) that the
+    /// controller receives for controller axis `axis` gets `fault` instead of being
+    /// executed normally. Replaces any trigger still armed; `n = 0` disarms.
+    pub fn fault_on_move(&self, axis: Axis, n: u64, fault: MoveFault) {
+        let trigger = (n > 0).then_some(MoveTrigger {
+            axis,
+            remaining: n,
+            fault,
+        });
+        *self.shared.move_trigger() = trigger;
+    }
+
+    /// [`FaultHandle::fault_on_move`] latching `code` (`#20`–`#23`).
+    ///
+    /// # Panics
+    /// If `code` is a rejection code (< 20).
+    pub fn latch_fault_on_move(&self, axis: Axis, n: u64, code: ErrorCode) {
+        assert!(code.is_fault(), "latch_fault_on_move: {code:?} is not a fault code");
+        self.fault_on_move(axis, n, MoveFault::Latch(code));
+    }
+
+    /// [`FaultHandle::fault_on_move`] dropping the table link.
+    pub fn drop_table_link_on_move(&self, axis: Axis, n: u64) {
+        self.fault_on_move(axis, n, MoveFault::DropLink);
+    }
+
+    /// Moves still to come before the armed trigger fires (`None`: none armed, or it
+    /// has fired).
+    pub fn moves_until_fault(&self) -> Option<u64> {
+        self.shared.move_trigger().map(|t| t.remaining)
     }
 
     /// Opens (latches `#20`) or closes the interlock.
@@ -507,6 +588,7 @@ impl Simulator {
             frames_corrupted: AtomicU64::new(0),
             commands: AtomicU64::new(0),
             link_epoch: watch::Sender::new(0),
+            move_trigger: Mutex::new(None),
         });
         Ok(Self {
             cfg,
@@ -744,6 +826,17 @@ impl TableServer {
                             }
                             continue;
                         }
+                        match line.as_ref().ok().and_then(|c| self.shared.fire_on(c)) {
+                            Some(MoveFault::DropLink) => {
+                                tracing::info!("sim table: move trigger fired, dropping the link");
+                                break LinkEnd::Dropped;
+                            }
+                            Some(MoveFault::Latch(code)) => {
+                                tracing::info!("sim table: move trigger fired");
+                                self.shared.table().latch_fault(code);
+                            }
+                            None => {}
+                        }
                         let reply = self.shared.table().handle_line(line);
                         self.shared.commands.fetch_add(1, Ordering::Relaxed);
                         let delay = self.shared.reply_delay_us.load(Ordering::SeqCst);
@@ -818,6 +911,64 @@ mod tests {
         // The default round-trips through TOML.
         let text = toml::to_string(&SimConfig::default()).unwrap();
         assert_eq!(SimConfig::from_toml(&text).unwrap(), SimConfig::default());
+    }
+
+    /// The move trigger counts the moves of its axis only (not the clock, not other
+    /// commands), fires once on the n-th, and then the controller answers normally again.
+    #[tokio::test]
+    async fn a_move_trigger_fires_on_the_nth_move_of_its_axis_only() {
+        use tokio::io::{AsyncBufReadExt, BufReader};
+        let sim = Simulator::new(SimConfig::default()).unwrap();
+        let faults = sim.faults();
+        let monitor = sim.monitor();
+        let (_imu, server) = sim.into_parts();
+        let (station, sim_end) = tokio::io::duplex(4096);
+        let served = tokio::spawn(async move { server.serve(sim_end).await });
+        let (read, mut write) = tokio::io::split(station);
+        let mut replies = BufReader::new(read).lines();
+        let mut ask = async |line: &str| -> Option<String> {
+            write.write_all(format!("{line}\n").as_bytes()).await.unwrap();
+            replies.next_line().await.unwrap()
+        };
+
+        faults.latch_fault_on_move(Axis::Outer, 3, ErrorCode::FollowingError);
+        assert_eq!(faults.moves_until_fault(), Some(3));
+        assert_eq!(ask("ENABLE ALL").await.as_deref(), Some("%"));
+        assert_eq!(ask("HOME 1").await.as_deref(), Some("%"), "a home is no move");
+        assert_eq!(ask("MOVEABS 2 10").await.as_deref(), Some("%"), "another axis");
+        assert_eq!(ask("MOVEABS 1 10").await.as_deref(), Some("%"));
+        assert_eq!(ask("STAT? 1").await.map(|r| r.starts_with("%0x")), Some(true));
+        assert_eq!(faults.moves_until_fault(), Some(2));
+        assert_eq!(ask("MODE 1 RATE").await.as_deref(), Some("%"));
+        assert_eq!(ask("RATE 1 20").await.as_deref(), Some("%"), "a RATE counts");
+        assert_eq!(faults.moves_until_fault(), Some(1));
+        assert_eq!(ask("MODE 1 POS").await.as_deref(), Some("%"));
+        assert_eq!(
+            ask("MOVEABS 1 30").await.as_deref(),
+            Some("#21,FOLLOWING ERROR"),
+            "the third move of axis 1 gets the fault"
+        );
+        assert_eq!(faults.moves_until_fault(), None, "fired once");
+        assert_eq!(ask("ERR?").await.as_deref(), Some("%21,FOLLOWING ERROR"));
+        assert_eq!(ask("CLR").await.as_deref(), Some("%"));
+        assert_eq!(ask("MOVEABS 1 30").await.as_deref(), Some("%"), "one-shot");
+
+        // Disarmed by n = 0; replaced by a new trigger.
+        faults.latch_fault_on_move(Axis::Outer, 1, ErrorCode::Limit);
+        faults.fault_on_move(Axis::Outer, 0, MoveFault::DropLink);
+        assert_eq!(faults.moves_until_fault(), None);
+        assert_eq!(ask("MOVEABS 1 40").await.as_deref(), Some("%"));
+
+        // Dropping the link: the move gets no reply and is not executed.
+        faults.drop_table_link_on_move(Axis::Middle, 1);
+        let answered = monitor.counters().commands;
+        assert_eq!(ask("MOVEABS 2 -20").await, None, "the link is closed");
+        assert_eq!(served.await.unwrap(), LinkEnd::Dropped);
+        assert_eq!(
+            monitor.counters().commands,
+            answered,
+            "the move that dropped the link was not executed"
+        );
     }
 
     #[test]
