@@ -331,7 +331,11 @@ impl Shared {
     fn fire_on(&self, cmd: &Command) -> Option<MoveFault> {
         let mut slot = self.move_trigger();
         let fired = slot.as_mut()?.count(cmd);
-        if fired { slot.take().map(|t| t.fault) } else { None }
+        if fired {
+            slot.take().map(|t| t.fault)
+        } else {
+            None
+        }
     }
 }
 
@@ -427,7 +431,10 @@ impl FaultHandle {
     /// # Panics
     /// If `code` is a rejection code (< 20).
     pub fn latch_fault_on_move(&self, axis: Axis, n: u64, code: ErrorCode) {
-        assert!(code.is_fault(), "latch_fault_on_move: {code:?} is not a fault code");
+        assert!(
+            code.is_fault(),
+            "latch_fault_on_move: {code:?} is not a fault code"
+        );
         self.fault_on_move(axis, n, MoveFault::Latch(code));
     }
 
@@ -927,20 +934,38 @@ mod tests {
         let (read, mut write) = tokio::io::split(station);
         let mut replies = BufReader::new(read).lines();
         let mut ask = async |line: &str| -> Option<String> {
-            write.write_all(format!("{line}\n").as_bytes()).await.unwrap();
+            write
+                .write_all(format!("{line}\n").as_bytes())
+                .await
+                .unwrap();
             replies.next_line().await.unwrap()
         };
 
         faults.latch_fault_on_move(Axis::Outer, 3, ErrorCode::FollowingError);
         assert_eq!(faults.moves_until_fault(), Some(3));
         assert_eq!(ask("ENABLE ALL").await.as_deref(), Some("%"));
-        assert_eq!(ask("HOME 1").await.as_deref(), Some("%"), "a home is no move");
-        assert_eq!(ask("MOVEABS 2 10").await.as_deref(), Some("%"), "another axis");
+        assert_eq!(
+            ask("HOME 1").await.as_deref(),
+            Some("%"),
+            "a home is no move"
+        );
+        assert_eq!(
+            ask("MOVEABS 2 10").await.as_deref(),
+            Some("%"),
+            "another axis"
+        );
         assert_eq!(ask("MOVEABS 1 10").await.as_deref(), Some("%"));
-        assert_eq!(ask("STAT? 1").await.map(|r| r.starts_with("%0x")), Some(true));
+        assert_eq!(
+            ask("STAT? 1").await.map(|r| r.starts_with("%0x")),
+            Some(true)
+        );
         assert_eq!(faults.moves_until_fault(), Some(2));
         assert_eq!(ask("MODE 1 RATE").await.as_deref(), Some("%"));
-        assert_eq!(ask("RATE 1 20").await.as_deref(), Some("%"), "a RATE counts");
+        assert_eq!(
+            ask("RATE 1 20").await.as_deref(),
+            Some("%"),
+            "a RATE counts"
+        );
         assert_eq!(faults.moves_until_fault(), Some(1));
         assert_eq!(ask("MODE 1 POS").await.as_deref(), Some("%"));
         assert_eq!(
