@@ -1,6 +1,7 @@
 //! Shared helpers for the station's end-to-end tests: start a station (in process on
 //! the built-in simulator, or as a process), talk HTTP to it, wait for run states, and
-//! compare a result with the simulator's truth.
+//! compare a result with the simulator's truth. [`no_socket`]: the same station without
+//! a socket (requests through its `Router`).
 
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
@@ -11,6 +12,8 @@ use serde_json::{Value, json};
 use server::{Config, Station};
 use table_driver::sim::{FaultHandle, SimConfig, SimMonitor, SimTruth};
 use tokio::sync::oneshot;
+
+pub mod no_socket;
 
 /// The short plan of the issue: 3 s dwell, 1 s settle, 12 revolutions at 180 °/s,
 /// the default five positions and eight azimuths.
