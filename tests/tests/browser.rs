@@ -389,11 +389,16 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         budget_rows.as_u64().unwrap_or(0) > 0,
         "no uncertainty budget shown"
     );
+    // The result's plots are drawn on the animation frame after the result renders:
+    // polled with a deadline, never read once.
     for canvas in ["#per-rev-plot", "#static-fit-plot", "#live-plot"] {
-        let drawn = b.eval(&format!(
-            "!!document.querySelector('{canvas}') && !!document.querySelector('{canvas}')._plotSpec"
-        ))?;
-        ensure!(drawn == true, "{canvas} was not drawn");
+        b.wait_for(
+            &format!("{canvas} to be drawn"),
+            &format!(
+                "!!document.querySelector('{canvas}') && !!document.querySelector('{canvas}')._plotSpec"
+            ),
+            Duration::from_secs(20),
+        )?;
     }
     let downloads = b.eval("[document.querySelector('#download-result').getAttribute('href'), document.querySelector('#download-samples').getAttribute('href')]")?;
     ensure!(

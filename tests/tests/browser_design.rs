@@ -65,7 +65,13 @@ fn drive(b: &mut Chromium, station: &InProcess) -> Result<()> {
         "!document.querySelector('#noise-run-form').hidden && document.querySelector('#design-run').disabled",
         WAIT,
     )?;
-    b.pump(Duration::from_millis(200))?;
+    // Chromium logs the unit's 404 (no noise run yet) on its own, after the page has
+    // shown the offer: waited for with a deadline, then forgotten (provoked on purpose).
+    b.wait_for_error(
+        "the unit's noise lookup refused (404)",
+        |e| e.text.contains("404") && e.text.contains("/api/units/"),
+        WAIT,
+    )?;
     b.forget_errors(|e| e.text.contains("404") || e.text.contains("/api/units/"));
     b.type_into("#noise-duration", "60")?;
     b.click("#noise-start")?;
