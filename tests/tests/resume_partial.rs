@@ -161,3 +161,37 @@ async fn a_partly_measured_position_is_measured_again_from_its_first_azimuth() {
     assert_within_uncertainty(&r.json(), &st.truth.rho0_mm());
     st.shutdown().await;
 }
+
+/// The table's link drops on a known move (position 1's second azimuth): the run fails
+/// naming the table with exactly the first step done, and a resume is refused (503
+/// naming the table) while the controller is gone, changing nothing. (The built-in
+/// simulator's table link is not reopened once dropped: the refusal is not a race.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_link_dropped_on_a_move_fails_the_run_and_resume_waits_for_the_table() {
+    let st = OneShot::start(&[]).await.unwrap();
+    st.faults.drop_table_link_on_move(Axis::Outer, 2);
+    let id = st.start_run(&json!({"plan": plan()})).await.unwrap();
+    let run = st.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(run["state"], "failed", "{run}");
+    assert!(
+        run["error"].as_str().is_some_and(|e| e.contains("table")),
+        "the error names the table: {run}"
+    );
+    let before = steps(&st, &id).await;
+    let done: Vec<usize> = (0..before.len())
+        .filter(|&i| before[i]["state"] == "done")
+        .collect();
+    assert_eq!(done, [0], "only the first azimuth was measured: {before:?}");
+    assert!(before.iter().all(|s| s["state"] != "running"), "{before:?}");
+
+    let r = st.post(&format!("/api/runs/{id}/resume"), None).await;
+    assert_eq!(r.status(), 503, "{}", r.text());
+    assert!(r.text().contains("table"), "names the table: {}", r.text());
+    assert_eq!(st.run(&id).await.unwrap()["state"], "failed");
+    assert_eq!(
+        steps(&st, &id).await,
+        before,
+        "a refused resume changes nothing"
+    );
+    st.shutdown().await;
+}
