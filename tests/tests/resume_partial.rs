@@ -2,7 +2,8 @@
 //! completed positions are reused untouched, the partly measured one is measured again
 //! from its first azimuth, in a second attempt. The fault is made deterministic by the
 //! simulator's move trigger (`FaultHandle::latch_fault_on_move`): it fires on the n-th
-//! move command of the outer axis, not at a wall-clock moment.
+//! move command of the outer axis, not at a wall-clock moment. Also: a resume refused
+//! while the table is disconnected (`drop_table_link_on_move`).
 
 use std::time::Duration;
 
