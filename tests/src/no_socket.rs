@@ -183,6 +183,9 @@ impl OneShot {
 
     /// Ends the run (the table left stopped), the device tasks and the writer.
     pub async fn shutdown(mut self) {
+        // The router holds the station's state (the writer's sender): dropped first, so
+        // the writer ends as soon as it has flushed.
+        self.router = Router::new();
         if let Some(st) = self.station.take() {
             st.stop().await;
         }
