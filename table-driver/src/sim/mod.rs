@@ -416,7 +416,8 @@ impl FaultHandle {
     /// Arms a one-shot trigger on the simulated controller's command count (not on any
     /// clock): the `n`-th move (`MOVEABS` or `RATE`, 1-based, counted from now) that the
     /// controller receives for controller axis `axis` gets `fault` instead of being
-    /// executed normally. Replaces any trigger still armed; `n = 0` disarms.
+    /// executed normally (lines swallowed by [`FaultHandle::stall_replies`] do not
+    /// count). Replaces any trigger still armed; `n = 0` disarms.
     pub fn fault_on_move(&self, axis: Axis, n: u64, fault: MoveFault) {
         let trigger = (n > 0).then_some(MoveTrigger {
             axis,
