@@ -163,7 +163,14 @@ where
     }
 
     fn call(&mut self, req: Request) -> Self::Future {
-        match check(&self.cfg, req.method(), req.headers()) {
+        // A body the headers do not announce (HTTP/2 needs neither Content-Length nor
+        // Transfer-Encoding) is still a body: the stream itself says whether one follows.
+        let unannounced_body = {
+            use axum::body::HttpBody;
+            let b = req.body();
+            !b.is_end_stream() && b.size_hint().upper() != Some(0)
+        };
+        match check_request(&self.cfg, req.method(), req.headers(), unannounced_body) {
             Err((status, message)) => {
                 tracing::warn!(
                     method = %req.method(),
@@ -212,11 +219,21 @@ pub fn secure_headers(h: &mut HeaderMap) {
     );
 }
 
-/// The guard's decision for one request.
+/// The guard's decision for one request, from its headers alone.
 pub fn check(
     cfg: &GuardConfig,
     method: &Method,
     h: &HeaderMap,
+) -> Result<(), (StatusCode, String)> {
+    check_request(cfg, method, h, false)
+}
+
+/// As [`check`], knowing whether a body follows that no header announces.
+fn check_request(
+    cfg: &GuardConfig,
+    method: &Method,
+    h: &HeaderMap,
+    unannounced_body: bool,
 ) -> Result<(), (StatusCode, String)> {
     let forbidden = |m: String| Err((StatusCode::FORBIDDEN, m));
     let host = match h.get(header::HOST) {
@@ -286,7 +303,8 @@ pub fn check(
                 .get(header::CONTENT_LENGTH)
                 .and_then(|v| v.to_str().ok())
                 .is_some_and(|v| v.trim() != "0")
-                || h.contains_key(header::TRANSFER_ENCODING);
+                || h.contains_key(header::TRANSFER_ENCODING)
+                || unannounced_body;
             if has_body {
                 return Err((
                     StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -406,6 +424,32 @@ mod tests {
         assert!(check(&open, &Method::GET, &h).is_ok());
         let v6 = headers(&[("host", "[::1]:8080")]);
         assert!(check(&loopback(), &Method::GET, &v6).is_ok());
+    }
+
+    /// HTTP/2 needs neither Content-Length nor Transfer-Encoding: a body the headers do
+    /// not announce is refused all the same; a body-less POST still passes.
+    #[tokio::test]
+    async fn an_unannounced_body_without_content_type_is_415() {
+        use axum::body::Body;
+        use tower::ServiceExt;
+        let app = axum::Router::new()
+            .route("/x", axum::routing::post(|| async { "reached" }))
+            .layer(GuardLayer::new(loopback()));
+        let post = |body: Body| {
+            axum::http::Request::post("/x")
+                .header("host", "localhost")
+                .body(body)
+                .unwrap()
+        };
+        let chunks = futures::stream::iter([Ok::<_, std::io::Error>("{}".to_string())]);
+        let resp = app
+            .clone()
+            .oneshot(post(Body::from_stream(chunks)))
+            .await
+            .unwrap();
+        assert_eq!(resp.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
+        let resp = app.oneshot(post(Body::empty())).await.unwrap();
+        assert_eq!(resp.status(), StatusCode::OK);
     }
 
     #[test]
