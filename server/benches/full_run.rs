@@ -23,7 +23,9 @@ async fn main() -> anyhow::Result<()> {
     let station = Station::start(config).await?;
     let state = station.state.clone();
     let t0 = Instant::now();
-    let id = server::run::start(&state, server::api::CreateRun::default())
+    let id = state
+        .runs
+        .start(&state, server::api::CreateRun::default())
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let run = loop {
@@ -31,16 +33,13 @@ async fn main() -> anyhow::Result<()> {
         let v = server::api::run_view(&state, id)
             .await
             .map_err(|e| anyhow::anyhow!("{e}"))?;
-        if matches!(
-            v.state.as_str(),
-            "completed" | "failed" | "aborted" | "interrupted"
-        ) {
+        if v.state.is_terminal() {
             break v;
         }
     };
     let wall = t0.elapsed().as_secs_f64();
     anyhow::ensure!(
-        run.state == "completed",
+        run.state == server::run::RunState::Completed,
         "run ended {}: {:?}",
         run.state,
         run.error

@@ -96,14 +96,14 @@ fn new_run() -> storage::NewRun {
             position: 1,
             gamma_deg: 0.0,
             beta_deg: 0.0,
-            kind: "static".into(),
+            kind: server::run::StepKind::Static,
             azimuth_deg: Some(0.0),
-            state: "pending".into(),
+            state: server::run::StepState::Pending,
             first_index: None,
             last_index: None,
             samples: 0,
             lost: 0,
-            stats_json: None,
+            stats: None,
         }],
     }
 }

@@ -16,7 +16,7 @@ use utoipa::ToSchema;
 
 use crate::AppState;
 use crate::error::{ApiError, ErrorBody, JsonBody};
-use crate::run::{Progress, RunState};
+use crate::run::{RunProgress, RunState, StationRecord, StepKind, StepState};
 use crate::storage;
 
 // ---------------------------------------------------------------------------------
@@ -80,8 +80,7 @@ pub struct RunView {
     pub id: String,
     pub label: Option<String>,
     /// `pending`, `running`, `solving`, `completed`, `failed`, `aborted`, `interrupted`.
-    #[schema(value_type = crate::openapi::RunStateName)]
-    pub state: String,
+    pub state: RunState,
     pub progress: ProgressView,
     pub error: Option<String>,
     pub created_at: String,
@@ -108,8 +107,7 @@ pub struct RunView {
 pub struct RunSummary {
     pub id: String,
     pub label: Option<String>,
-    #[schema(value_type = crate::openapi::RunStateName)]
-    pub state: String,
+    pub state: RunState,
     pub created_at: String,
     pub finished_at: Option<String>,
     /// `unit`, `operator`, `acceptance` as given with the run.
@@ -127,12 +125,10 @@ pub struct StepView {
     pub gamma_deg: f64,
     pub beta_deg: f64,
     /// `static` or `rotation`.
-    #[schema(value_type = crate::openapi::StepKindName)]
-    pub kind: String,
+    pub kind: StepKind,
     pub azimuth_deg: Option<f64>,
     /// `pending`, `running` or `done`.
-    #[schema(value_type = crate::openapi::StepStateName)]
-    pub state: String,
+    pub state: StepState,
     pub first_index: Option<i64>,
     pub last_index: Option<i64>,
     pub samples: i64,
@@ -238,7 +234,7 @@ pub async fn list_runs(
         out.push(RunSummary {
             id: r.id.to_string(),
             label: r.label,
-            state: live.map_or(r.state, |p| p.state.as_str().to_string()),
+            state: live.map_or(r.state, |p| p.state),
             created_at: r.created_at,
             finished_at: r.finished_at,
             handover,
@@ -265,7 +261,7 @@ pub async fn create_run(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<CreateRun>,
 ) -> Result<(StatusCode, Json<RunView>), ApiError> {
-    let id = crate::run::start(&state, req).await?;
+    let id = state.runs.start(&state, req).await?;
     Ok((StatusCode::CREATED, Json(run_view(&state, id).await?)))
 }
 
@@ -297,33 +293,31 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         Some(row.samples_logged)
     };
     let (run_state, error, progress) = match live {
-        Some(p) => (
-            p.state.as_str().to_string(),
-            p.error.clone(),
-            progress_view(&p),
-        ),
+        Some(p) => (p.state, p.error.clone(), progress_view(&p)),
         None => {
             let steps = storage::steps(&state.pool, id).await?;
             let total = steps.len() as i64;
-            let done = steps.iter().filter(|s| s.state == "done").count() as i64;
-            let first_open = steps.iter().find(|s| s.state != "done").map(|s| s.index);
-            let fraction = if row.state == "completed" {
+            let done = steps.iter().filter(|s| s.state == StepState::Done).count() as i64;
+            let first_open = steps
+                .iter()
+                .find(|s| s.state != StepState::Done)
+                .map(|s| s.index);
+            let fraction = if row.state == RunState::Completed {
                 1.0
             } else if total > 0 {
                 done as f64 / total as f64
             } else {
                 0.0
             };
-            let step = match row.state.as_str() {
-                "completed" => "completed".to_string(),
-                "pending" => "pending".to_string(),
+            let step = match row.state {
+                RunState::Completed | RunState::Pending => row.state.to_string(),
                 s => match first_open {
                     Some(i) => format!("{s} at step {}/{total}", i + 1),
                     None => s.to_string(),
                 },
             };
             (
-                row.state.clone(),
+                row.state,
                 row.error.clone(),
                 ProgressView {
                     fraction,
@@ -348,9 +342,8 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         plan: serde_json::from_str(&row.plan_json).unwrap_or(serde_json::Value::Null),
         imu: serde_json::from_str(&row.imu_json).unwrap_or(serde_json::Value::Null),
         warmup_s: row.warmup_s,
-        allow_unobservable: serde_json::from_str::<serde_json::Value>(&row.station_json)
-            .ok()
-            .and_then(|v| v["allow_unobservable"].as_bool())
+        allow_unobservable: StationRecord::parse(&row.station_json)
+            .allow_unobservable
             .unwrap_or(false),
         samples_logged,
         handover: crate::handover::store::metadata(&state.pool, id).await?,
@@ -358,7 +351,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
     })
 }
 
-fn progress_view(p: &Progress) -> ProgressView {
+fn progress_view(p: &RunProgress) -> ProgressView {
     ProgressView {
         fraction: p.fraction,
         step: p.step.clone(),
@@ -417,8 +410,8 @@ pub async fn get_result(
     let id = parse_id(&id)?;
     let row = ensure_run(&state, id).await?;
     let live = state.runs.progress(id).await;
-    let run_state = live.map_or(row.state.clone(), |p| p.state.as_str().to_string());
-    if run_state != "completed" {
+    let run_state = live.map_or(row.state, |p| p.state);
+    if run_state != RunState::Completed {
         return Err(ApiError::Conflict(format!(
             "run {id} is {run_state}; its result exists once it is completed"
         )));
@@ -466,7 +459,7 @@ pub async fn resume_run(
     Path(id): Path<String>,
 ) -> Result<Json<RunView>, ApiError> {
     let id = parse_id(&id)?;
-    crate::run::resume(&state, id).await?;
+    state.runs.resume(&state, id).await?;
     Ok(Json(run_view(&state, id).await?))
 }
 
@@ -480,9 +473,8 @@ pub async fn samples_csv(
     let id = parse_id(&id)?;
     let row = ensure_run(&state, id).await?;
     // The sample clock the run was measured on, and each step's kind/position/azimuth.
-    let rate_hz = serde_json::from_str::<serde_json::Value>(&row.station_json)
-        .ok()
-        .and_then(|v| v["imu_rate_hz"].as_f64())
+    let rate_hz = StationRecord::parse(&row.station_json)
+        .imu_rate_hz
         .unwrap_or(state.config.imu_rate);
     let step_cols = crate::handover::step_columns(&storage::steps(&state.pool, id).await?);
     let mut head = crate::handover::samples_csv_units(rate_hz);
@@ -584,7 +576,7 @@ pub async fn run_events(
 struct SseState {
     state: AppState,
     id: i64,
-    rx: Option<tokio::sync::watch::Receiver<Progress>>,
+    rx: Option<tokio::sync::watch::Receiver<RunProgress>>,
     last_step: Option<(Option<i64>, RunState)>,
     last_sent: Option<tokio::time::Instant>,
     done: bool,
@@ -630,7 +622,7 @@ async fn next_event(mut s: SseState) -> Option<(Result<Event, Infallible>, SseSt
     }
 }
 
-async fn progress_event(state: &AppState, id: i64, p: &Progress) -> Event {
+async fn progress_event(state: &AppState, id: i64, p: &RunProgress) -> Event {
     let mut body = match run_view(state, id).await {
         Ok(v) => serde_json::to_value(v).unwrap_or_default(),
         Err(_) => serde_json::json!({"id": id.to_string()}),

@@ -204,6 +204,11 @@ impl Devices {
 
     /// Index of the newest sample the IMU reader has decoded (it may still be queued
     /// on its way to the run): the sample clock "now" as far as the station can tell.
+    /// The table's `*IDN?` answer (`None` while it has not given one).
+    pub fn table_identity(&self) -> Option<String> {
+        self.table.snapshot().identity.map(|i| i.to_string())
+    }
+
     pub fn last_decoded_index(&self) -> Option<u64> {
         self.last_decoded.borrow().map(|l| l.index)
     }

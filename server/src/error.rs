@@ -56,6 +56,21 @@ impl ApiError {
     }
 }
 
+/// A run's refusal, at the HTTP edge: each kind is its status.
+impl From<crate::run::RunError> for ApiError {
+    fn from(e: crate::run::RunError) -> Self {
+        use crate::run::RunError;
+        match e {
+            RunError::Invalid { field, message } => ApiError::Invalid { field, message },
+            RunError::Conflict(m) => ApiError::Conflict(m),
+            RunError::NotFound(m) => ApiError::NotFound(m),
+            RunError::Unavailable(m) => ApiError::Unavailable(m),
+            RunError::Storage(e) => ApiError::Internal(e.into()),
+            RunError::Internal(e) => ApiError::Internal(e),
+        }
+    }
+}
+
 impl From<crate::storage::StorageError> for ApiError {
     fn from(e: crate::storage::StorageError) -> Self {
         ApiError::Internal(e.into())

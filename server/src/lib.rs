@@ -5,7 +5,8 @@
 //! - [`config`]: flags and `STATION_*` variables.
 //! - [`storage`]: SQLite (all SQL) and the writer task.
 //! - [`devices`]: the table client and the IMU pump task (live stats, forwarding).
-//! - [`run`]: the run manager and the procedure task.
+//! - [`run`]: the run manager, request checks, and the run tasks (lever-arm procedure,
+//!   noise run) on a shared sample source, recorder and progress.
 //! - [`api`], [`table_api`] (manual table control), [`web`], [`openapi`]: HTTP.
 //! - [`table_geometry`]: `--table-geometry`, the table's wiring.
 //! - [`handover`], [`certificate`]: run metadata, verdict, calibration file, unit
@@ -20,7 +21,6 @@ pub mod error;
 pub mod guard;
 pub mod handover;
 pub mod http;
-pub mod noise_run;
 pub mod openapi;
 pub mod planning;
 pub mod run;

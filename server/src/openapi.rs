@@ -4,8 +4,9 @@
 //! body with the statuses served. `tests/tests/openapi.rs` validates real responses
 //! against it.
 //!
-//! The station view and the run/step state names are built as JSON or strings
-//! elsewhere; the schema-only types below describe them (what is served, field by field).
+//! The station view is built as JSON elsewhere; the schema-only types below describe it
+//! (what is served, field by field). Run and step states and step kinds are the real
+//! enums (`crate::run`), named `RunStateName`, `StepStateName`, `StepKindName` here.
 
 #![allow(dead_code)] // schema-only types: described, never built
 
@@ -70,9 +71,9 @@ use crate::api;
         calib_solver::TableGeometry,
         Health,
         StationView,
-        RunStateName,
-        StepKindName,
-        StepStateName,
+        crate::run::RunState,
+        crate::run::StepKind,
+        crate::run::StepState,
         crate::handover::Unit,
         crate::handover::RunMetadata,
         crate::handover::routes::CalibrationFile,
@@ -260,36 +261,6 @@ pub struct GoodnessOfFit {
 pub struct Health {
     /// Always `ok`.
     status: String,
-}
-
-/// A run's state (service-contract.md).
-#[derive(ToSchema)]
-#[schema(rename_all = "snake_case")]
-pub enum RunStateName {
-    Pending,
-    Running,
-    Solving,
-    Completed,
-    Failed,
-    Aborted,
-    Interrupted,
-}
-
-/// What a step measures: one static azimuth, or the rotation of a position.
-#[derive(ToSchema)]
-#[schema(rename_all = "snake_case")]
-pub enum StepKindName {
-    Static,
-    Rotation,
-}
-
-/// A step's state.
-#[derive(ToSchema)]
-#[schema(rename_all = "snake_case")]
-pub enum StepStateName {
-    Pending,
-    Running,
-    Done,
 }
 
 /// `GET /api/station`: the devices, their connection and counters, the active run.

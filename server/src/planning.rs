@@ -1,7 +1,8 @@
 //! Planning for the IMU at hand (service-contract.md): the noise model of a prediction
 //! or design (from the request's `noise`, a unit's latest noise run by `serial`, or the
 //! station's `--noise-*` flags), `POST /api/plan/predict`, `POST /api/plan/design`,
-//! `GET /api/units/{serial}/noise`, and the `--max-rate-dps` limit on plans.
+//! `GET /api/units/{serial}/noise` (the `--max-rate-dps` limit on plans is checked with
+//! the rest of a plan in `crate::run::request`).
 
 use axum::Json;
 use axum::extract::{Path, State};
@@ -143,50 +144,19 @@ pub async fn resolve_noise(
 }
 
 /// The noise model a lever-arm run of unit `serial` is solved with: its latest noise
-/// run's, as stored in the run's station JSON (`null`: the station's flags).
+/// run's, stored in the run's station record (`None`: the station's flags).
 pub async fn noise_for_unit(
     state: &AppState,
     serial: Option<&str>,
-) -> Result<serde_json::Value, ApiError> {
+) -> Result<Option<NoiseUsed>, ApiError> {
     let Some(serial) = serial else {
-        return Ok(serde_json::Value::Null);
+        return Ok(None);
     };
     match resolve_noise(state, None, Some(serial)).await {
-        Ok((_, used)) => Ok(serde_json::to_value(used).map_err(anyhow::Error::from)?),
-        Err(ApiError::Invalid { .. }) => Ok(serde_json::Value::Null),
+        Ok((_, used)) => Ok(Some(used)),
+        Err(ApiError::Invalid { .. }) => Ok(None),
         Err(e) => Err(e),
     }
-}
-
-/// The noise model stored with run `id` (see [`noise_for_unit`]), else the flags'.
-pub async fn noise_of_run(state: &AppState, id: i64) -> NoiseModel {
-    let mut n = state.config.noise();
-    if let Ok(Some(row)) = crate::storage::run(&state.pool, id).await
-        && let Ok(v) = serde_json::from_str::<serde_json::Value>(&row.station_json)
-        && let (Some(w), Some(k)) = (
-            v["noise"]["white_ug_rthz"].as_f64(),
-            v["noise"]["bias_walk_ug_rts"].as_f64(),
-        )
-    {
-        n.noise_density_ug_rthz = w;
-        n.bias_random_walk_ug_rts = k;
-    }
-    n
-}
-
-/// `--max-rate-dps`: the table's limit on a plan's rate.
-pub fn check_max_rate(state: &AppState, plan: &Plan) -> Result<(), ApiError> {
-    let max = state.config.max_rate_dps;
-    if plan.rate_dps > max {
-        return Err(ApiError::invalid(
-            "plan.rate_dps",
-            format!(
-                "plan.rate_dps {} °/s is above the table's limit of {max} °/s (--max-rate-dps)",
-                plan.rate_dps
-            ),
-        ));
-    }
-    Ok(())
 }
 
 /// `POST /api/plan/predict` with the request's noise model (the body gains `noise`).

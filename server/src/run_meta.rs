@@ -1,69 +1,20 @@
-//! A run's kind (`lever_arm` | `noise`, migration 0004) and its unit metadata
-//! (`unit: {model, serial}`, `operator`, migration 0003): parsing, validation and the SQL
-//! that stores and reads them, kept apart from storage.rs's run rows.
+//! A run's kind (`lever_arm` | `noise`, migration 0004) and a unit's latest noise run:
+//! the SQL that stores and reads them, kept apart from storage.rs's run rows. (A run's
+//! unit and operator, migration 0003, are the handover's: `handover::store`.)
 
 use sqlx::SqlitePool;
 
-use crate::api::CreateRun;
-use crate::error::ApiError;
+use crate::run::RunKind;
 use crate::storage;
 
-/// The unit under test, as given with a run (service-contract.md "What a run hands over").
-pub use crate::handover::Unit as UnitInfo;
-
-/// What a run stores beside its plan: kind, unit and operator.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RunMeta {
-    pub kind: &'static str,
-    pub unit_model: Option<String>,
-    pub unit_serial: Option<String>,
-    pub operator: Option<String>,
-}
-
-fn text(field: &str, v: &Option<String>, max: usize) -> Result<Option<String>, ApiError> {
-    match v.as_deref().map(str::trim) {
-        None | Some("") => Ok(None),
-        Some(s) if s.chars().count() > max => Err(ApiError::invalid(
-            field,
-            format!("{field} must be at most {max} characters"),
-        )),
-        Some(s) if s.chars().any(char::is_control) => Err(ApiError::invalid(
-            field,
-            format!("{field} must not contain control characters"),
-        )),
-        Some(s) => Ok(Some(s.to_string())),
-    }
-}
-
-impl RunMeta {
-    /// The request's unit and operator (trimmed; empty means absent), kind `lever_arm`.
-    pub fn from_request(req: &CreateRun) -> Result<RunMeta, ApiError> {
-        let unit = req.unit.clone().unwrap_or_default();
-        Ok(RunMeta {
-            kind: "lever_arm",
-            unit_model: text("unit.model", &unit.model, 200)?,
-            unit_serial: text("unit.serial", &unit.serial, 100)?,
-            operator: text("operator", &req.operator, 200)?,
-        })
-    }
-}
-
-/// Records kind, unit and operator of a run just inserted.
-pub async fn store(
-    pool: &SqlitePool,
-    id: i64,
-    meta: &RunMeta,
-) -> Result<(), storage::StorageError> {
-    sqlx::query(
-        "UPDATE runs SET kind = ?, unit_model = ?, unit_serial = ?, operator = ? WHERE id = ?",
-    )
-    .bind(meta.kind)
-    .bind(&meta.unit_model)
-    .bind(&meta.unit_serial)
-    .bind(&meta.operator)
-    .bind(id)
-    .execute(pool)
-    .await?;
+/// Records the kind of a run just inserted (its unit and operator are the handover's
+/// metadata, `handover::store::set_metadata`).
+pub async fn store(pool: &SqlitePool, id: i64, kind: RunKind) -> Result<(), storage::StorageError> {
+    sqlx::query("UPDATE runs SET kind = ? WHERE id = ?")
+        .bind(kind)
+        .bind(id)
+        .execute(pool)
+        .await?;
     Ok(())
 }
 

@@ -28,6 +28,19 @@ pub fn solve_with_noise(
     steps: &[(StepRow, StepStats)],
     noise: &calib_solver::NoiseModel,
 ) -> Result<serde_json::Value, String> {
+    solve_steps(plan, imu, geometry, steps, noise, &state.config.type_b())
+}
+
+/// Solves the lever arms from the finished steps with the given noise model and Type B
+/// inputs (what a run task holds); the JSON is the result body.
+pub fn solve_steps(
+    plan: &Plan,
+    imu: &ImuLayout,
+    geometry: &TableGeometry,
+    steps: &[(StepRow, StepStats)],
+    noise: &calib_solver::NoiseModel,
+    type_b: &calib_solver::TypeBInputs,
+) -> Result<serde_json::Value, String> {
     let mut positions = Vec::with_capacity(plan.positions.len());
     for k in 1..=plan.positions.len() as i64 {
         let mut statics: Vec<(f64, StaticStats)> = Vec::new();
@@ -36,6 +49,7 @@ pub fn solve_with_noise(
             match stats {
                 StepStats::Static(s) => statics.push((row.azimuth_deg.unwrap_or(0.0), s.clone())),
                 StepStats::Rotation(r) => rotation = Some(r.clone()),
+                StepStats::Noise { .. } => {}
             }
         }
         statics.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -50,7 +64,7 @@ pub fn solve_with_noise(
         imu: imu.clone(),
         geometry: *geometry,
         noise: *noise,
-        type_b: state.config.type_b(),
+        type_b: *type_b,
         positions,
     };
     let cal = calib_solver::solve(&input).map_err(|e| e.to_string())?;

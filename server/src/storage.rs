@@ -27,6 +27,8 @@ use table_driver::imu::Sample;
 use tokio::sync::{mpsc, oneshot};
 use tokio::task::JoinHandle;
 
+use crate::run::{RunState, StepKind, StepState, StepStats};
+
 /// Read connections of the pool.
 const POOL_CONNECTIONS: u32 = 4;
 /// Columns bound per sample row.
@@ -106,7 +108,7 @@ fn is_memory(path: &Path) -> bool {
 pub struct RunRow {
     pub id: i64,
     pub label: Option<String>,
-    pub state: String,
+    pub state: RunState,
     pub error: Option<String>,
     pub plan_json: String,
     pub imu_json: String,
@@ -125,26 +127,71 @@ pub struct RunRow {
 pub struct RunSummaryRow {
     pub id: i64,
     pub label: Option<String>,
-    pub state: String,
+    pub state: RunState,
     pub created_at: String,
     pub finished_at: Option<String>,
 }
 
-#[derive(Debug, Clone, PartialEq, FromRow, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StepRow {
-    #[sqlx(rename = "idx")]
     pub index: i64,
     pub position: i64,
     pub gamma_deg: f64,
     pub beta_deg: f64,
-    pub kind: String,
+    pub kind: StepKind,
     pub azimuth_deg: Option<f64>,
-    pub state: String,
+    pub state: StepState,
     pub first_index: Option<i64>,
     pub last_index: Option<i64>,
     pub samples: i64,
     pub lost: i64,
-    pub stats_json: Option<String>,
+    /// A finished step's statistics (decoded from `stats_json` here, once).
+    pub stats: Option<StepStats>,
+}
+
+/// A step as stored: [`StepRow`] with its statistics still JSON.
+#[derive(FromRow)]
+struct StoredStep {
+    idx: i64,
+    position: i64,
+    gamma_deg: f64,
+    beta_deg: f64,
+    kind: StepKind,
+    azimuth_deg: Option<f64>,
+    state: StepState,
+    first_index: Option<i64>,
+    last_index: Option<i64>,
+    samples: i64,
+    lost: i64,
+    stats_json: Option<String>,
+}
+
+impl StoredStep {
+    fn decode(self, run_id: i64) -> StepRow {
+        // A statistics record this version cannot read counts as absent (the step is
+        // shown; a solve names it as lacking statistics).
+        let stats = self.stats_json.as_deref().and_then(|j| {
+            serde_json::from_str(j)
+                .inspect_err(|e| {
+                    tracing::warn!(run = run_id, step = self.idx, error = %e, "unreadable step statistics")
+                })
+                .ok()
+        });
+        StepRow {
+            index: self.idx,
+            position: self.position,
+            gamma_deg: self.gamma_deg,
+            beta_deg: self.beta_deg,
+            kind: self.kind,
+            azimuth_deg: self.azimuth_deg,
+            state: self.state,
+            first_index: self.first_index,
+            last_index: self.last_index,
+            samples: self.samples,
+            lost: self.lost,
+            stats,
+        }
+    }
 }
 
 #[derive(Debug, Clone, FromRow, Serialize, utoipa::ToSchema)]
@@ -210,9 +257,9 @@ pub async fn insert_run(pool: &SqlitePool, run: &NewRun) -> Result<i64> {
                 .push_bind(s.position)
                 .push_bind(s.gamma_deg)
                 .push_bind(s.beta_deg)
-                .push_bind(&s.kind)
+                .push_bind(s.kind)
                 .push_bind(s.azimuth_deg)
-                .push_bind(&s.state);
+                .push_bind(s.state);
         });
         qb.build().execute(&mut *tx).await?;
     }
@@ -257,13 +304,14 @@ pub async fn runs(pool: &SqlitePool) -> Result<Vec<RunSummaryRow>> {
 }
 
 pub async fn steps(pool: &SqlitePool, run_id: i64) -> Result<Vec<StepRow>> {
-    Ok(sqlx::query_as::<_, StepRow>(
+    let rows = sqlx::query_as::<_, StoredStep>(
         "SELECT idx, position, gamma_deg, beta_deg, kind, azimuth_deg, state, first_index, \
          last_index, samples, lost, stats_json FROM steps WHERE run_id = ? ORDER BY idx",
     )
     .bind(run_id)
     .fetch_all(pool)
-    .await?)
+    .await?;
+    Ok(rows.into_iter().map(|r| r.decode(run_id)).collect())
 }
 
 pub async fn events(pool: &SqlitePool, run_id: i64) -> Result<Vec<EventRow>> {
@@ -286,7 +334,11 @@ pub async fn result_json(pool: &SqlitePool, run_id: i64) -> Result<Option<String
 /// Sets every step of `position` back to `pending` (window and statistics cleared) so a
 /// resumed run measures the whole position again; its logged samples stay. Returns the
 /// number of steps that had been done.
-pub async fn reopen_position(pool: &SqlitePool, run_id: i64, position: i64) -> Result<u64> {
+pub async fn reopen_position<'e>(
+    ex: impl sqlx::SqliteExecutor<'e>,
+    run_id: i64,
+    position: i64,
+) -> Result<u64> {
     let r = sqlx::query(
         "UPDATE steps SET state = 'pending', first_index = NULL, last_index = NULL, \
          samples = 0, lost = 0, stats_json = NULL, finished_at = NULL, attempt = NULL \
@@ -294,18 +346,18 @@ pub async fn reopen_position(pool: &SqlitePool, run_id: i64, position: i64) -> R
     )
     .bind(run_id)
     .bind(position)
-    .execute(pool)
+    .execute(ex)
     .await?;
     Ok(r.rows_affected())
 }
 
 /// Starts a new attempt of run `id` (a resume): its samples from now on carry the
 /// returned attempt number.
-pub async fn begin_attempt(pool: &SqlitePool, run_id: i64) -> Result<i64> {
+pub async fn begin_attempt<'e>(ex: impl sqlx::SqliteExecutor<'e>, run_id: i64) -> Result<i64> {
     let row: (i64,) =
         sqlx::query_as("UPDATE runs SET attempt = attempt + 1 WHERE id = ? RETURNING attempt")
             .bind(run_id)
-            .fetch_one(pool)
+            .fetch_one(ex)
             .await?;
     Ok(row.0)
 }
@@ -394,7 +446,7 @@ pub struct StepDone {
     pub last_index: i64,
     pub samples: i64,
     pub lost: i64,
-    pub stats_json: String,
+    pub stats: StepStats,
 }
 
 /// What the writer task applies, in order.
@@ -421,7 +473,7 @@ pub enum Write {
     /// State change; `started` sets started_at, terminal states set finished_at.
     State {
         run_id: i64,
-        state: String,
+        state: RunState,
         error: Option<String>,
         started: bool,
         finished: bool,
@@ -432,6 +484,22 @@ pub enum Write {
     },
     /// Flushes everything before it and replies once it is on disk.
     Flush(oneshot::Sender<Result<(), String>>),
+    /// A resume of run `run_id` (after everything before it, in its own transaction):
+    /// every done step of `positions` back to pending, then a new attempt; replies what
+    /// it did once it is on disk ([`Writer::reopen`]).
+    Reopen {
+        run_id: i64,
+        positions: Vec<i64>,
+        reply: oneshot::Sender<Result<Reopened, String>>,
+    },
+}
+
+/// What [`Writer::reopen`] did: the run's new attempt number and, per position, how
+/// many of its steps had been done (and are pending again).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reopened {
+    pub attempt: i64,
+    pub positions: Vec<(i64, u64)>,
 }
 
 /// Cloneable handle to the writer task.
@@ -546,6 +614,24 @@ impl Writer {
         }
     }
 
+    /// Starts a new attempt of run `run_id` for a resume, after every write sent before:
+    /// the done steps of `positions` are pending again (their samples stay logged) and
+    /// the run's samples from now on carry the returned attempt number.
+    pub async fn reopen(&self, run_id: i64, positions: Vec<i64>) -> Result<Reopened> {
+        let (tx, rx) = oneshot::channel();
+        self.send(Write::Reopen {
+            run_id,
+            positions,
+            reply: tx,
+        })
+        .await?;
+        match rx.await {
+            Ok(Ok(r)) => Ok(r),
+            Ok(Err(e)) => Err(StorageError::Fault(e)),
+            Err(_) => Err(StorageError::WriterGone),
+        }
+    }
+
     /// Failed batches so far (a run takes this as its baseline when it starts).
     pub fn fault_count(&self) -> u64 {
         self.health.faults.load(std::sync::atomic::Ordering::SeqCst)
@@ -646,6 +732,19 @@ async fn writer_task(mut b: Batcher, mut rx: mpsc::Receiver<Write>) {
                 b.pending
                     .rows
                     .extend(samples.into_iter().map(|s| (run_id, step, s)));
+            }
+            Write::Reopen {
+                run_id,
+                positions,
+                reply,
+            } => {
+                let r = match b.flush().await {
+                    Ok(()) => b.reopen(run_id, &positions).await,
+                    Err(e) => Err(e),
+                };
+                deadline = None;
+                let _ = reply.send(r);
+                continue;
             }
             Write::Flush(reply) => {
                 let r = b.flush().await;
@@ -780,6 +879,31 @@ impl Batcher {
         Err(last_err)
     }
 
+    /// A resume's reopening ([`Write::Reopen`]) in one transaction of its own; on
+    /// failure the connection is closed (nothing is kept for retry: the resume fails).
+    async fn reopen(&mut self, run_id: i64, positions: &[i64]) -> Result<Reopened, String> {
+        self.health.check_file()?;
+        if self.conn.is_none() {
+            use sqlx::ConnectOptions;
+            let c = self
+                .options
+                .connect()
+                .await
+                .map_err(|e| fault_reason(&StorageError::Db(e)))?;
+            self.conn = Some(c);
+        }
+        let conn = self.conn.as_mut().expect("connected");
+        // The samples of the new attempt carry its number: read it again.
+        self.attempts.remove(&run_id);
+        let r = reopen_in(conn, run_id, positions).await;
+        if r.is_err()
+            && let Some(c) = self.conn.take()
+        {
+            let _ = tokio::time::timeout(Duration::from_secs(2), sqlx::Connection::close(c)).await;
+        }
+        r.map_err(|e| fault_reason(&e))
+    }
+
     /// One transaction; on failure the connection is closed.
     async fn try_batch(&mut self) -> Result<(), (String, Fault)> {
         self.health.check_file().map_err(|e| (e, Fault::File))?;
@@ -828,6 +952,25 @@ enum Fault {
     File,
     /// The database refused a write (a constraint): never tried again.
     Refused,
+}
+
+async fn reopen_in(
+    conn: &mut sqlx::SqliteConnection,
+    run_id: i64,
+    positions: &[i64],
+) -> Result<Reopened> {
+    use sqlx::Connection;
+    let mut tx = conn.begin().await?;
+    let mut reopened = Vec::with_capacity(positions.len());
+    for &p in positions {
+        reopened.push((p, reopen_position(&mut *tx, run_id, p).await?));
+    }
+    let attempt = begin_attempt(&mut *tx, run_id).await?;
+    tx.commit().await?;
+    Ok(Reopened {
+        attempt,
+        positions: reopened,
+    })
 }
 
 async fn write_batch(
@@ -945,6 +1088,7 @@ async fn apply(conn: &mut sqlx::SqliteConnection, op: &Write) -> Result<()> {
                 .await?;
         }
         Write::StepDone { run_id, step } => {
+            let stats_json = serde_json::to_string(&step.stats)?;
             sqlx::query(
                 "UPDATE steps SET state = 'done', first_index = ?, last_index = ?, samples = ?, \
                  lost = ?, stats_json = ?, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now'), \
@@ -955,7 +1099,7 @@ async fn apply(conn: &mut sqlx::SqliteConnection, op: &Write) -> Result<()> {
             .bind(step.last_index)
             .bind(step.samples)
             .bind(step.lost)
-            .bind(&step.stats_json)
+            .bind(stats_json)
             .bind(run_id)
             .bind(step.index)
             .execute(&mut *conn)
@@ -986,14 +1130,14 @@ async fn apply(conn: &mut sqlx::SqliteConnection, op: &Write) -> Result<()> {
                  finished_at = CASE WHEN ? THEN strftime('%Y-%m-%dT%H:%M:%fZ', 'now') ELSE NULL END \
                  WHERE id = ?",
             )
-            .bind(state)
+            .bind(*state)
             .bind(error)
             .bind(started)
             .bind(finished)
             .bind(run_id)
             .execute(&mut *conn)
             .await?;
-            if *finished || state == "interrupted" {
+            if *finished || *state == RunState::Interrupted {
                 // The step being worked on when the run ended was not completed: it is
                 // pending again (its samples stay logged).
                 sqlx::query(
@@ -1014,7 +1158,7 @@ async fn apply(conn: &mut sqlx::SqliteConnection, op: &Write) -> Result<()> {
                 .execute(&mut *conn)
                 .await?;
         }
-        Write::Samples { .. } | Write::Flush(_) => {}
+        Write::Samples { .. } | Write::Flush(_) | Write::Reopen { .. } => {}
     }
     Ok(())
 }
@@ -1116,7 +1260,7 @@ mod tests {
         writer
             .send(Write::State {
                 run_id,
-                state: "running".into(),
+                state: RunState::Running,
                 error: None,
                 started: true,
                 finished: false,
@@ -1146,6 +1290,78 @@ mod tests {
     }
 
     #[tokio::test]
+    async fn a_resume_reopens_done_steps_after_earlier_writes_as_a_new_attempt() {
+        let dir = tempfile::tempdir().unwrap();
+        let pool = open(&format!("sqlite://{}/t.db", dir.path().display()))
+            .await
+            .unwrap();
+        let step = |index: i64, position: i64, kind: StepKind| StepRow {
+            index,
+            position,
+            gamma_deg: 0.0,
+            beta_deg: 0.0,
+            kind,
+            azimuth_deg: (kind == StepKind::Static).then_some(0.0),
+            state: StepState::Pending,
+            first_index: None,
+            last_index: None,
+            samples: 0,
+            lost: 0,
+            stats: None,
+        };
+        let run_id = insert_run(
+            &pool,
+            &NewRun {
+                steps: vec![
+                    step(0, 1, StepKind::Static),
+                    step(1, 1, StepKind::Rotation),
+                    step(2, 2, StepKind::Static),
+                    step(3, 2, StepKind::Rotation),
+                ],
+                ..new_run()
+            },
+        )
+        .await
+        .unwrap();
+        let (writer, _stats, task) = Writer::spawn(pool.clone(), 4);
+        let stats = StepStats::Noise { block_samples: 1 };
+        for index in 0..3 {
+            writer
+                .send(Write::StepDone {
+                    run_id,
+                    step: StepDone {
+                        index,
+                        first_index: 0,
+                        last_index: 9,
+                        samples: 10,
+                        lost: 0,
+                        stats: stats.clone(),
+                    },
+                })
+                .await
+                .unwrap();
+        }
+        // Not flushed: the reopening comes after those writes all the same.
+        let r = writer.reopen(run_id, vec![2]).await.unwrap();
+        assert_eq!(
+            r,
+            Reopened {
+                attempt: 2,
+                positions: vec![(2, 1)]
+            }
+        );
+        let rows = steps(&pool, run_id).await.unwrap();
+        let states: Vec<StepState> = rows.iter().map(|s| s.state).collect();
+        use StepState::{Done, Pending};
+        assert_eq!(states, vec![Done, Done, Pending, Pending]);
+        assert_eq!(rows[1].stats, Some(stats));
+        assert_eq!((rows[2].stats.as_ref(), rows[2].samples), (None, 0));
+        assert_eq!(run(&pool, run_id).await.unwrap().unwrap().attempt, 2);
+        drop(writer);
+        task.await.unwrap();
+    }
+
+    #[tokio::test]
     async fn runs_left_active_are_marked_interrupted() {
         let dir = tempfile::tempdir().unwrap();
         let pool = open(&format!("sqlite://{}/t.db", dir.path().display()))
@@ -1153,7 +1369,10 @@ mod tests {
             .unwrap();
         let id = insert_run(&pool, &new_run()).await.unwrap();
         assert_eq!(mark_interrupted(&pool).await.unwrap(), vec![id]);
-        assert_eq!(run(&pool, id).await.unwrap().unwrap().state, "interrupted");
+        assert_eq!(
+            run(&pool, id).await.unwrap().unwrap().state,
+            RunState::Interrupted
+        );
         assert!(mark_interrupted(&pool).await.unwrap().is_empty());
     }
 }

@@ -34,6 +34,7 @@ pub mod plot;
 use serde_json::Value;
 
 use crate::handover::RunMetadata;
+use crate::run::StationRecord;
 use crate::storage::{EventRow, RunRow};
 use layout::{BLACK, CONTENT_W, Doc, GREY, MARGIN_X, Op, PAGE_H, PAGE_W};
 use plot::{SERIES_COLORS, Series};
@@ -64,7 +65,7 @@ pub struct CertificateInput {
     pub finished_at: Option<String>,
     pub plan: Value,
     pub imu: Value,
-    pub station: Value,
+    pub station: StationRecord,
     pub warmup_s: f64,
     pub meta: RunMetadata,
     pub result: Value,
@@ -94,7 +95,7 @@ impl CertificateInput {
             finished_at: row.finished_at.clone(),
             plan: parse(&row.plan_json),
             imu: parse(&row.imu_json),
-            station: parse(&row.station_json),
+            station: StationRecord::parse(&row.station_json),
             warmup_s: row.warmup_s,
             meta: meta.clone(),
             result: result.clone(),
@@ -225,22 +226,27 @@ fn identification(d: &mut Doc, c: &CertificateInput) {
     d.field("Created (UTC)", &c.created_at);
     d.field("Started (UTC)", &or_dash(c.started_at.as_deref()));
     d.field("Finished (UTC)", &or_dash(c.finished_at.as_deref()));
-    let identity = c.station["table_identity"]
-        .as_str()
-        .unwrap_or("not recorded");
-    d.field("Table (*IDN?)", identity);
-    d.field("Table line", &or_dash(c.station["table"].as_str()));
-    let rate = c.station["imu_rate_hz"]
-        .as_f64()
+    let st = &c.station;
+    let text = |v: Option<String>| or_dash(v.as_deref());
+    d.field(
+        "Table (*IDN?)",
+        st.table_identity.as_deref().unwrap_or("not recorded"),
+    );
+    d.field(
+        "Table line",
+        &text(st.table.as_ref().map(ToString::to_string)),
+    );
+    let rate = st
+        .imu_rate_hz
         .map(|r| format!("{r} Hz"))
         .unwrap_or_else(|| "—".into());
     d.field(
         "IMU stream",
         &format!(
             "format {}, rate {rate}, gyro words {} (line {})",
-            or_dash(c.station["imu_format"].as_str()),
-            or_dash(c.station["imu_gyro"].as_str()),
-            or_dash(c.station["imu"].as_str())
+            text(st.imu_format.map(|f| f.to_string())),
+            text(st.imu_gyro.map(|g| g.to_string())),
+            text(st.imu.as_ref().map(ToString::to_string))
         ),
     );
     d.field("Software", &c.software);
@@ -304,7 +310,7 @@ fn plan_section(d: &mut Doc, c: &CertificateInput) {
         })
         .collect();
     d.field("Sensitive axes", &axes.join("; "));
-    if c.station["allow_unobservable"].as_bool() == Some(true) {
+    if c.station.allow_unobservable == Some(true) {
         d.field(
             "Note",
             "the operator accepted a plan that cannot observe every direction; such components read n/o",
@@ -490,7 +496,8 @@ fn budget_section(d: &mut Doc, c: &CertificateInput) {
         d.rule();
     }
     // The Type B inputs the budget was computed from (stored with the run at its start).
-    if let Some(tb) = c.station["type_b"].as_object() {
+    let type_b = c.station.type_b.as_ref().map(serde_json::to_value);
+    if let Some(Ok(Value::Object(tb))) = &type_b {
         d.gap(4.0);
         d.paragraph("Type B inputs (as given to the station):", 8.5, true);
         let line = tb

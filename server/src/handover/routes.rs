@@ -13,6 +13,7 @@ use utoipa::ToSchema;
 use super::{RunMetadata, store};
 use crate::AppState;
 use crate::error::{ApiError, ErrorBody};
+use crate::run::RunState;
 use crate::storage::{self, RunRow};
 
 /// The handover routes (merged into the API router, under its token check).
@@ -38,10 +39,10 @@ fn parse_id(id: &str) -> Result<i64, ApiError> {
 }
 
 /// The run's state as the API reports it (live while it is the active run).
-pub async fn effective_state(state: &AppState, row: &RunRow) -> String {
+pub async fn effective_state(state: &AppState, row: &RunRow) -> RunState {
     match state.runs.progress(row.id).await {
-        Some(p) => p.state.as_str().to_string(),
-        None => row.state.clone(),
+        Some(p) => p.state,
+        None => row.state,
     }
 }
 
@@ -55,7 +56,7 @@ pub async fn completed(
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
     let run_state = effective_state(state, &row).await;
-    if run_state != "completed" {
+    if run_state != RunState::Completed {
         return Err(ApiError::Conflict(format!(
             "run {id} is {run_state}; what it hands over exists once it is completed"
         )));
@@ -326,14 +327,21 @@ pub async fn delete_run(
     if storage::run(&state.pool, id).await?.is_none() {
         return Err(ApiError::NotFound(format!("run \"{id}\"")));
     }
-    if state.runs.active_id().await == Some(id) {
-        return Err(ApiError::Conflict(format!(
-            "run {id} is active; abort it (or wait for it to end) before deleting it"
-        )));
-    }
-    if !store::delete_run(&state.pool, id).await? {
+    // "Not active" and the run row's deletion under the run slot: a resume cannot
+    // start the run in between. Its samples go afterwards (no run shows them any more).
+    let deleted = state
+        .runs
+        .when_not_active(id, store::delete_run_row(&state.pool, id))
+        .await
+        .map_err(|id| {
+            ApiError::Conflict(format!(
+                "run {id} is active; abort it (or wait for it to end) before deleting it"
+            ))
+        })??;
+    if !deleted {
         return Err(ApiError::NotFound(format!("run \"{id}\"")));
     }
+    store::delete_samples(&state.pool, id).await?;
     reclaim(&state, id).await;
     tracing::info!(run = id, "run deleted");
     Ok(StatusCode::NO_CONTENT)
@@ -353,7 +361,7 @@ pub async fn drop_samples(
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{num}\"")))?;
     let run_state = effective_state(&state, &row).await;
-    if run_state != "completed" {
+    if run_state != RunState::Completed {
         return Err(ApiError::Conflict(format!(
             "run {num} is {run_state}; only a completed run's raw samples can be dropped \
              (its result must exist first)"

@@ -161,20 +161,16 @@ pub async fn delete_samples(pool: &SqlitePool, id: i64) -> Result<u64> {
     }
 }
 
-/// Deletes run `id` with its steps, events and result (foreign keys cascade) and then
-/// its samples; returns false when there was no such run.
-pub async fn delete_run(pool: &SqlitePool, id: i64) -> Result<bool> {
-    // The run row first: once it is gone nothing shows a half-deleted run; samples
-    // left behind by a crash in between belong to no run and are never shown.
+/// Deletes run `id` with its steps, events and result (foreign keys cascade), not its
+/// samples ([`delete_samples`] next); returns false when there was no such run. The run
+/// row goes first: once it is gone nothing shows a half-deleted run; samples left behind
+/// by a crash in between belong to no run and are never shown.
+pub async fn delete_run_row(pool: &SqlitePool, id: i64) -> Result<bool> {
     let r = sqlx::query("DELETE FROM runs WHERE id = ?")
         .bind(id)
         .execute(pool)
         .await?;
-    if r.rows_affected() == 0 {
-        return Ok(false);
-    }
-    delete_samples(pool, id).await?;
-    Ok(true)
+    Ok(r.rows_affected() > 0)
 }
 
 /// `PRAGMA auto_vacuum` value of incremental mode.

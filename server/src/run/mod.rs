@@ -1,0 +1,298 @@
+//! Runs: one active run per station ([`RunManager`]) and the task that carries it out.
+//!
+//! - [`manager`]: the one-active-run rule; start, resume, abort, the run slot.
+//! - [`request`]: what a run request must satisfy, and the steps of a plan.
+//! - [`procedure`]: the lever-arm procedure (calibration-method.md "The procedure").
+//! - [`noise`]: the noise run (service-contract.md "Planning for the IMU at hand").
+//! - [`source`], [`recorder`], [`progress`]: what both procedures share: the IMU
+//!   samples (timeouts, abort, table commands awaited while samples keep flowing), the
+//!   one write path of a run to the storage writer, the live progress.
+//! - [`motion`]: the gyro's word on whether the table has settled.
+//! - [`record`]: the station description stored with a run.
+//!
+//! A run task never sees the HTTP state: it gets a [`RunEnv`] (writer, devices,
+//! shutdown, timings) and what it is to measure. Refusals are [`RunError`]s.
+
+pub mod error;
+pub mod manager;
+mod motion;
+mod noise;
+mod procedure;
+pub mod progress;
+pub mod record;
+mod recorder;
+pub mod request;
+mod source;
+
+use calib_solver::geometry::TableGeometry;
+use calib_solver::observability::BlindSpot;
+use calib_solver::{ImuLayout, Plan, RotationStats, StaticStats};
+use serde::{Deserialize, Serialize};
+use table_driver::imu::Sample;
+use table_driver::table::TableError;
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::CancellationToken;
+
+pub use error::RunError;
+pub use manager::RunManager;
+pub use progress::RunProgress;
+pub use record::{StationRecord, StoredNoise};
+
+use crate::AppState;
+use crate::devices::Devices;
+use crate::storage::{self, Writer};
+
+/// A run's state (service-contract.md).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
+#[serde(rename_all = "snake_case")]
+#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
+#[schema(as = RunStateName)]
+pub enum RunState {
+    Pending,
+    Running,
+    Solving,
+    Completed,
+    Failed,
+    Aborted,
+    Interrupted,
+}
+
+impl RunState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunState::Pending => "pending",
+            RunState::Running => "running",
+            RunState::Solving => "solving",
+            RunState::Completed => "completed",
+            RunState::Failed => "failed",
+            RunState::Aborted => "aborted",
+            RunState::Interrupted => "interrupted",
+        }
+    }
+
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            RunState::Completed | RunState::Failed | RunState::Aborted | RunState::Interrupted
+        )
+    }
+}
+
+impl std::fmt::Display for RunState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// What a step measures: one static azimuth, or the rotation of a position (a noise
+/// run's one recording at rest is a `static` step).
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
+#[serde(rename_all = "snake_case")]
+#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
+#[schema(as = StepKindName)]
+pub enum StepKind {
+    Static,
+    Rotation,
+}
+
+impl StepKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StepKind::Static => "static",
+            StepKind::Rotation => "rotation",
+        }
+    }
+}
+
+impl std::fmt::Display for StepKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A step's state.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
+#[serde(rename_all = "snake_case")]
+#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
+#[schema(as = StepStateName)]
+pub enum StepState {
+    Pending,
+    Running,
+    Done,
+}
+
+impl StepState {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StepState::Pending => "pending",
+            StepState::Running => "running",
+            StepState::Done => "done",
+        }
+    }
+}
+
+impl std::fmt::Display for StepState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// A run's kind (migration 0004's `runs.kind`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type)]
+#[serde(rename_all = "snake_case")]
+#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
+pub enum RunKind {
+    LeverArm,
+    Noise,
+}
+
+impl RunKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunKind::LeverArm => "lever_arm",
+            RunKind::Noise => "noise",
+        }
+    }
+}
+
+/// A finished step's statistics as persisted (so a resume reuses them).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum StepStats {
+    Static(StaticStats),
+    Rotation(RotationStats),
+    /// A noise run's recording (its figures are the run's result).
+    Noise {
+        block_samples: u64,
+    },
+}
+
+/// The table geometry the station uses: `--table-geometry`'s, else the spec's default.
+pub fn geometry(state: &AppState) -> TableGeometry {
+    crate::table_geometry::configured(&state.config)
+}
+
+/// The station's limits on a plan ([`request::Limits`]).
+pub fn limits(state: &AppState) -> request::Limits {
+    request::Limits {
+        rate_hz: state.config.imu_rate,
+        max_rate_dps: state.config.max_rate_dps,
+        geometry: geometry(state),
+    }
+}
+
+/// [`request::validate`] with the station's limits (`POST /api/runs`, predict, design).
+pub fn validate(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+    allow_unobservable: bool,
+) -> Result<Vec<BlindSpot>, RunError> {
+    request::validate(plan, imu, allow_unobservable, &limits(state))
+}
+
+/// What a run task needs of the station (never the HTTP state).
+#[derive(Clone)]
+pub(crate) struct RunEnv {
+    pub writer: Writer,
+    pub devices: Devices,
+    pub shutdown: CancellationToken,
+    pub timing: Timing,
+}
+
+/// The station's motion and IMU settings a procedure works with.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Timing {
+    pub rate_hz: f64,
+    pub imu_timeout_s: f64,
+    pub motion_timeout_s: f64,
+    pub move_dps: f64,
+    pub rate_accel_dps2: f64,
+    pub park_deg: [f64; 3],
+}
+
+impl RunEnv {
+    pub fn of(state: &AppState) -> RunEnv {
+        let c = &state.config;
+        RunEnv {
+            writer: state.writer.clone(),
+            devices: state.devices.clone(),
+            shutdown: state.shutdown.clone(),
+            timing: Timing {
+                rate_hz: c.imu_rate,
+                imu_timeout_s: c.imu_timeout_s,
+                motion_timeout_s: c.motion_timeout_s,
+                move_dps: c.move_dps,
+                rate_accel_dps2: c.rate_accel_dps2,
+                park_deg: c.park_deg.0,
+            },
+        }
+    }
+}
+
+/// What the manager hands a new run task: its id, the station, the abort request, the
+/// progress it publishes and the samples the devices forward to it.
+pub(crate) struct RunContext {
+    pub id: i64,
+    pub env: RunEnv,
+    pub abort: CancellationToken,
+    pub progress: watch::Sender<RunProgress>,
+    pub samples: mpsc::Receiver<Sample>,
+}
+
+/// Why a procedure stopped before its end (internal: it ends the run `aborted`,
+/// `interrupted` or `failed` with these words as its `error`).
+#[derive(Debug, thiserror::Error)]
+enum Stop {
+    #[error("aborted by request")]
+    Aborted,
+    #[error("the station is shutting down")]
+    Shutdown,
+    #[error("table: {what}: {source}")]
+    Table {
+        what: String,
+        #[source]
+        source: TableError,
+    },
+    #[error("IMU: no sample for {0:.1} s")]
+    ImuSilent(f64),
+    /// Frames kept arriving but none was valid.
+    #[error("IMU: no valid sample for {secs:.1} s: {rejected} frames rejected ({reasons})")]
+    ImuRejecting {
+        secs: f64,
+        rejected: u64,
+        reasons: String,
+    },
+    #[error("IMU: the link closed (device disconnected)")]
+    ImuClosed,
+    #[error("window: {0}")]
+    Gating(#[from] calib_solver::GatingError),
+    #[error("storage: {0}")]
+    Storage(#[from] storage::StorageError),
+    #[error("solve: {0}")]
+    Solve(String),
+    #[error("noise analysis: {0}")]
+    Analysis(String),
+    #[error(
+        "the gyro never showed the table settled at {expected_dps:.3} °/s (last 10 ms mean \
+         {seen_dps:.3} °/s) within 60 s of samples: check --imu-gyro and --imu-rate"
+    )]
+    NotSettled { expected_dps: f64, seen_dps: f64 },
+}
+
+impl Stop {
+    /// The state a run stopped by `self` ends in, and its `error`.
+    fn outcome(&self) -> (RunState, Option<String>) {
+        match self {
+            Stop::Aborted => (RunState::Aborted, None),
+            Stop::Shutdown => (RunState::Interrupted, Some(self.to_string())),
+            e => (RunState::Failed, Some(e.to_string())),
+        }
+    }
+}

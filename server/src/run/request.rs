@@ -1,0 +1,287 @@
+//! What a run request must satisfy (`POST /api/runs`, service-contract.md and
+//! ARCHITECTURE.md "REST API beyond"), each refusal naming its field, and the steps a
+//! plan measures. Plain inputs only: the station's limits come in as [`Limits`].
+
+use calib_solver::geometry::TableGeometry;
+use calib_solver::observability::BlindSpot;
+use calib_solver::{ImuLayout, Plan};
+
+use super::{RunError, RunKind, StepKind, StepState};
+use crate::storage::StepRow;
+
+/// Default and limits of a noise run's `duration_s`, s of the sample clock.
+pub const DEFAULT_DURATION_S: f64 = 3600.0;
+pub const MIN_DURATION_S: f64 = 10.0;
+pub const MAX_DURATION_S: f64 = 86_400.0;
+/// Longest warm-up, s.
+pub const MAX_WARMUP_S: f64 = 7200.0;
+/// Longest label, characters.
+pub const MAX_LABEL: usize = 200;
+
+/// The station's limits a plan is checked against.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// The IMU's sample rate (`--imu-rate`), Hz.
+    pub rate_hz: f64,
+    /// `--max-rate-dps`.
+    pub max_rate_dps: f64,
+    pub geometry: TableGeometry,
+}
+
+/// The request's kind (`kind`), refusing an unknown kind and a `duration_s` on a
+/// lever-arm run.
+pub fn kind(kind: Option<&str>, duration_s: Option<f64>) -> Result<RunKind, RunError> {
+    match kind {
+        None | Some("lever_arm") => {
+            if duration_s.is_some() {
+                return Err(RunError::invalid(
+                    "duration_s",
+                    "duration_s is for noise runs (\"kind\": \"noise\"); a lever-arm run's \
+                     length follows from its plan",
+                ));
+            }
+            Ok(RunKind::LeverArm)
+        }
+        Some("noise") => Ok(RunKind::Noise),
+        Some(other) => Err(RunError::invalid(
+            "kind",
+            format!("kind must be \"lever_arm\" or \"noise\", not {other:?}"),
+        )),
+    }
+}
+
+/// `warmup_s`: 0 to 7200 s.
+pub fn check_warmup(warmup_s: f64) -> Result<(), RunError> {
+    if !(warmup_s.is_finite() && (0.0..=MAX_WARMUP_S).contains(&warmup_s)) {
+        return Err(RunError::invalid(
+            "warmup_s",
+            "warmup_s must be ≥ 0 and ≤ 7200",
+        ));
+    }
+    Ok(())
+}
+
+/// `label`: at most 200 characters.
+pub fn check_label(label: Option<&str>) -> Result<(), RunError> {
+    if let Some(l) = label
+        && l.chars().count() > MAX_LABEL
+    {
+        return Err(RunError::invalid(
+            "label",
+            "label must be at most 200 characters",
+        ));
+    }
+    Ok(())
+}
+
+/// A noise run's `duration_s` (default 3600 s, 10 s to 24 h).
+pub fn noise_duration(duration_s: Option<f64>) -> Result<f64, RunError> {
+    let d = duration_s.unwrap_or(DEFAULT_DURATION_S);
+    if !(d.is_finite() && (MIN_DURATION_S..=MAX_DURATION_S).contains(&d)) {
+        return Err(RunError::invalid(
+            "duration_s",
+            format!(
+                "duration_s must be ≥ {MIN_DURATION_S} and ≤ {MAX_DURATION_S} s (24 h) of the \
+                 sample clock; {DEFAULT_DURATION_S} s is the default"
+            ),
+        ));
+    }
+    Ok(d)
+}
+
+/// `--max-rate-dps`: the table's limit on a plan's rate.
+pub fn check_max_rate(plan: &Plan, max: f64) -> Result<(), RunError> {
+    if plan.rate_dps > max {
+        return Err(RunError::invalid(
+            "plan.rate_dps",
+            format!(
+                "plan.rate_dps {} °/s is above the table's limit of {max} °/s (--max-rate-dps)",
+                plan.rate_dps
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Checks a plan and layout as `POST /api/runs` does: ranges (naming the field), the
+/// sample clock, and observability (naming the accelerometer and direction). With
+/// `allow_unobservable` (the operator's opt-in) a rank-deficient plan passes; the blind
+/// spots are returned (empty when the plan sees everything).
+pub fn validate(
+    plan: &Plan,
+    imu: &ImuLayout,
+    allow_unobservable: bool,
+    limits: &Limits,
+) -> Result<Vec<BlindSpot>, RunError> {
+    plan.validate()
+        .map_err(|e| RunError::invalid(e.field.clone(), e.to_string()))?;
+    check_max_rate(plan, limits.max_rate_dps)?;
+    imu.validate()
+        .map_err(|e| RunError::invalid(e.field.clone(), e.to_string()))?;
+    let rate_hz = limits.rate_hz;
+    if calib_solver::plan::window_samples(plan.static_dwell_s, rate_hz) == 0 {
+        return Err(RunError::invalid(
+            "plan.static_dwell_s",
+            format!("plan.static_dwell_s is shorter than one sample at {rate_hz} Hz"),
+        ));
+    }
+    if rate_hz * 360.0 / plan.rate_dps < 4.0 {
+        return Err(RunError::invalid(
+            "plan.rate_dps",
+            format!("plan.rate_dps gives fewer than 4 samples per revolution at {rate_hz} Hz"),
+        ));
+    }
+    match calib_solver::observability::check(plan, imu, &limits.geometry) {
+        Ok(_) => Ok(Vec::new()),
+        Err(e) if allow_unobservable => Ok(e.blind),
+        Err(e) => Err(RunError::Invalid {
+            field: Some("plan.positions".into()),
+            message: format!(
+                "the plan is rank-deficient: {e} (set allow_unobservable to run it anyway)"
+            ),
+        }),
+    }
+}
+
+/// A plan with its warm-up over calib-solver's 24 h of sample clock is refused naming
+/// `warmup_s` (the plan alone is checked by `Plan::validate`).
+pub fn check_duration(plan: &Plan, warmup_s: f64) -> Result<(), RunError> {
+    let max = calib_solver::plan::MAX_DURATION_S;
+    let total = plan.duration_s() + warmup_s;
+    if total > max {
+        return Err(RunError::invalid(
+            "warmup_s",
+            format!(
+                "warmup_s: with its {warmup_s} s warm-up the plan takes {:.1} h of sample \
+                 clock; at most {:.0} h",
+                total / 3600.0,
+                max / 3600.0
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// One line naming every blind accelerometer and direction.
+pub fn describe_blind(blind: &[BlindSpot]) -> String {
+    blind
+        .iter()
+        .map(|b| {
+            format!(
+                "accelerometer {} along ({:.3}, {:.3}, {:.3}) (rank {})",
+                b.accelerometer, b.direction[0], b.direction[1], b.direction[2], b.rank
+            )
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
+fn pending_step(
+    index: usize,
+    position: i64,
+    gamma_deg: f64,
+    beta_deg: f64,
+    kind: StepKind,
+    azimuth_deg: Option<f64>,
+) -> StepRow {
+    StepRow {
+        index: index as i64,
+        position,
+        gamma_deg,
+        beta_deg,
+        kind,
+        azimuth_deg,
+        state: StepState::Pending,
+        first_index: None,
+        last_index: None,
+        samples: 0,
+        lost: 0,
+        stats: None,
+    }
+}
+
+/// The steps of a plan, in order: per position, one static step per azimuth, then its
+/// rotation.
+pub fn plan_steps(plan: &Plan) -> Vec<StepRow> {
+    let mut steps = Vec::new();
+    for (k, p) in plan.positions.iter().enumerate() {
+        let position = k as i64 + 1;
+        for n in 0..plan.azimuths {
+            steps.push(pending_step(
+                steps.len(),
+                position,
+                p.gamma_deg,
+                p.beta_deg,
+                StepKind::Static,
+                Some(plan.azimuth_deg(n)),
+            ));
+        }
+        steps.push(pending_step(
+            steps.len(),
+            position,
+            p.gamma_deg,
+            p.beta_deg,
+            StepKind::Rotation,
+            None,
+        ));
+    }
+    steps
+}
+
+/// A noise run's one step: the recording at rest.
+pub fn noise_steps() -> Vec<StepRow> {
+    vec![pending_step(0, 1, 0.0, 0.0, StepKind::Static, None)]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_default_plan_has_its_azimuths_then_a_rotation_per_position() {
+        let plan = Plan::default();
+        let steps = plan_steps(&plan);
+        let per = plan.azimuths as usize + 1;
+        assert_eq!(steps.len(), plan.positions.len() * per);
+        for (i, s) in steps.iter().enumerate() {
+            assert_eq!(s.index, i as i64);
+            assert_eq!(s.position, (i / per) as i64 + 1);
+            let rotation = i % per == per - 1;
+            assert_eq!(s.kind == StepKind::Rotation, rotation);
+            assert_eq!(s.azimuth_deg.is_none(), rotation);
+            assert_eq!(s.state, StepState::Pending);
+        }
+    }
+
+    #[test]
+    fn refusals_name_their_field() {
+        let field = |e: RunError| match e {
+            RunError::Invalid { field, .. } => field,
+            other => panic!("{other}"),
+        };
+        assert_eq!(
+            field(kind(None, Some(60.0)).unwrap_err()).as_deref(),
+            Some("duration_s")
+        );
+        assert_eq!(
+            field(kind(Some("x"), None).unwrap_err()).as_deref(),
+            Some("kind")
+        );
+        assert_eq!(kind(Some("noise"), Some(60.0)).unwrap(), RunKind::Noise);
+        assert_eq!(
+            field(check_warmup(-1.0).unwrap_err()).as_deref(),
+            Some("warmup_s")
+        );
+        assert_eq!(
+            field(noise_duration(Some(5.0)).unwrap_err()).as_deref(),
+            Some("duration_s")
+        );
+        let limits = Limits {
+            rate_hz: 1000.0,
+            max_rate_dps: 50.0,
+            geometry: TableGeometry::default(),
+        };
+        let e = validate(&Plan::default(), &ImuLayout::default(), false, &limits).unwrap_err();
+        assert_eq!(field(e).as_deref(), Some("plan.rate_dps"));
+    }
+}
