@@ -16,7 +16,7 @@ use utoipa::ToSchema;
 
 use crate::AppState;
 use crate::error::{ApiError, ErrorBody, JsonBody};
-use crate::run::{RunProgress, RunState, StationRecord, StepKind, StepState};
+use crate::run::{RunKind, RunProgress, RunState, StationRecord, StepKind, StepState};
 use crate::storage;
 
 // ---------------------------------------------------------------------------------
@@ -240,8 +240,10 @@ pub async fn list_runs(
             handover,
             kind: kinds
                 .get(&r.id)
-                .cloned()
-                .unwrap_or_else(|| "lever_arm".into()),
+                .copied()
+                .unwrap_or(RunKind::LeverArm)
+                .as_str()
+                .into(),
         });
     }
     Ok(Json(out))
@@ -347,7 +349,10 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
             .unwrap_or(false),
         samples_logged,
         handover: crate::handover::store::metadata(&state.pool, id).await?,
-        kind: crate::run_meta::kind(&state.pool, id).await?,
+        kind: crate::run_meta::kind(&state.pool, id)
+            .await?
+            .as_str()
+            .into(),
     })
 }
 

@@ -19,19 +19,19 @@ pub async fn store(pool: &SqlitePool, id: i64, kind: RunKind) -> Result<(), stor
 }
 
 /// The run's kind (`lever_arm` for a run unknown here, as every run before 0004).
-pub async fn kind(pool: &SqlitePool, id: i64) -> Result<String, storage::StorageError> {
-    let row: Option<(String,)> = sqlx::query_as("SELECT kind FROM runs WHERE id = ?")
+pub async fn kind(pool: &SqlitePool, id: i64) -> Result<RunKind, storage::StorageError> {
+    let row: Option<(RunKind,)> = sqlx::query_as("SELECT kind FROM runs WHERE id = ?")
         .bind(id)
         .fetch_optional(pool)
         .await?;
-    Ok(row.map_or_else(|| "lever_arm".to_string(), |r| r.0))
+    Ok(row.map_or(RunKind::LeverArm, |r| r.0))
 }
 
 /// Every run's kind, by id (for the runs list).
 pub async fn kinds(
     pool: &SqlitePool,
-) -> Result<std::collections::HashMap<i64, String>, storage::StorageError> {
-    let rows: Vec<(i64, String)> = sqlx::query_as("SELECT id, kind FROM runs")
+) -> Result<std::collections::HashMap<i64, RunKind>, storage::StorageError> {
+    let rows: Vec<(i64, RunKind)> = sqlx::query_as("SELECT id, kind FROM runs")
         .fetch_all(pool)
         .await?;
     Ok(rows.into_iter().collect())

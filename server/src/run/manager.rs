@@ -323,7 +323,7 @@ impl RunManager {
             .devices
             .check_connected()
             .map_err(RunError::Unavailable)?;
-        if crate::run_meta::kind(&state.pool, id).await? == RunKind::Noise.as_str() {
+        if crate::run_meta::kind(&state.pool, id).await? == RunKind::Noise {
             return Err(RunError::Conflict(format!(
                 "run {id} is a noise run: a recording cannot be resumed (a restarted sample clock \
                  would splice two); start a new noise run"
@@ -508,5 +508,76 @@ fn spawn(state: &AppState, id: i64, initial: RunState, task: Task) -> Active {
         abort,
         progress: progress_rx,
         task,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A manager whose slot holds run `id` in `state`, its task running until `done`.
+    async fn holding(
+        id: i64,
+        state: RunState,
+    ) -> (RunManager, watch::Sender<RunProgress>, CancellationToken) {
+        let m = RunManager::default();
+        let (tx, rx) = watch::channel(RunProgress::starting(state, 1));
+        let done = CancellationToken::new();
+        let d = done.clone();
+        let task = tokio::spawn(async move { d.cancelled().await });
+        *m.slot.lock().await = Some(Active {
+            id,
+            abort: CancellationToken::new(),
+            progress: rx,
+            task,
+        });
+        (m, tx, done)
+    }
+
+    #[tokio::test]
+    async fn work_on_a_run_waits_for_it_to_end_and_holds_the_slot() {
+        let (m, tx, done) = holding(7, RunState::Running).await;
+        assert_eq!(m.active_id().await, Some(7));
+        assert_eq!(m.when_not_active(7, async { 1 }).await, Err(7));
+        assert_eq!(m.when_not_active(8, async { 1 }).await, Ok(1));
+        assert_eq!(m.when_idle(async { 1 }).await, Err(7));
+        assert!(m.abort(8).await.is_err());
+
+        // Ended but still stopping the table: the work waits for the task to finish.
+        tx.send_modify(|p| p.state = RunState::Aborted);
+        assert_eq!(m.active_id().await, None);
+        let m2 = m.clone();
+        let work = tokio::spawn(async move { m2.when_not_active(7, async { 2 }).await });
+        tokio::task::yield_now().await;
+        assert!(!work.is_finished());
+        done.cancel();
+        assert_eq!(work.await.unwrap(), Ok(2));
+
+        // While the work runs, the slot is held: no run can be claimed (started or
+        // resumed) before it returns.
+        let (release, wait) = tokio::sync::oneshot::channel::<()>();
+        let m2 = m.clone();
+        let work = tokio::spawn(async move {
+            m2.when_not_active(7, async {
+                let _ = wait.await;
+            })
+            .await
+        });
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(5);
+        while m.slot.try_lock().is_ok() {
+            assert!(
+                tokio::time::Instant::now() < deadline,
+                "the work never took the slot"
+            );
+            tokio::task::yield_now().await;
+        }
+        let claim = tokio::time::timeout(Duration::from_millis(50), m.claim(busy_words)).await;
+        assert!(
+            claim.is_err(),
+            "a run was claimed while the work held the slot"
+        );
+        release.send(()).unwrap();
+        assert_eq!(work.await.unwrap(), Ok(()));
+        assert!(m.claim(busy_words).await.is_ok());
     }
 }
