@@ -696,3 +696,271 @@ async fn single_axis_plan_runs_only_with_allow_unobservable() {
     }
     st.shutdown().await;
 }
+
+/// `v` with every leaf replaced by its JSON type: the shape of a body (members, array
+/// lengths and which figures are null).
+fn shape(v: &Value) -> Value {
+    match v {
+        Value::Object(m) => Value::Object(m.iter().map(|(k, x)| (k.clone(), shape(x))).collect()),
+        Value::Array(a) => Value::Array(a.iter().map(shape).collect()),
+        Value::Null => json!("null"),
+        Value::Bool(_) => json!("bool"),
+        Value::Number(_) => json!("number"),
+        Value::String(_) => json!("string"),
+    }
+}
+
+/// The member names of every object in the JSON text, in the order they are written.
+fn member_orders(text: &str) -> Vec<Vec<String>> {
+    let (mut done, mut open): (Vec<Vec<String>>, Vec<Option<Vec<String>>>) = (vec![], vec![]);
+    let (mut chars, mut last_string) = (text.chars(), None::<String>);
+    while let Some(c) = chars.next() {
+        match c {
+            '"' => {
+                let mut s = String::new();
+                while let Some(c) = chars.next() {
+                    match c {
+                        '\\' => s.extend(chars.next()),
+                        '"' => break,
+                        c => s.push(c),
+                    }
+                }
+                last_string = Some(s);
+            }
+            ':' => {
+                if let (Some(Some(members)), Some(k)) = (open.last_mut(), last_string.take()) {
+                    members.push(k);
+                }
+            }
+            '{' => open.push(Some(vec![])),
+            '[' => open.push(None),
+            '}' | ']' => done.extend(open.pop().flatten()),
+            _ => {}
+        }
+    }
+    done
+}
+
+/// Asserts the body's members are written in sorted order, as the station has always
+/// served these bodies (they were built as `serde_json::Value`, whose maps are sorted).
+fn assert_members_sorted(what: &str, text: &str) {
+    for members in member_orders(text) {
+        assert!(
+            members.windows(2).all(|w| w[0] < w[1]),
+            "{what}: members not in the order served so far: {members:?}\n{text}"
+        );
+    }
+}
+
+/// `GET /api/station`, `POST /api/plan/predict` and `POST /api/plan/design` keep the
+/// bodies they have always had: the same members at every level, the same figures null
+/// (a blind component's, exactly), written in the same order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn station_predict_and_design_bodies_keep_their_shape() {
+    let st = InProcess::start(&[]).await.unwrap();
+    let api = st.api();
+
+    let (status, text) = api.get_text("/healthz").await.unwrap();
+    assert_eq!((status, text.as_str()), (200, r#"{"status":"ok"}"#));
+
+    // The station once the IMU has a live sample and the table has answered every query
+    // (`mode` stays null: no command has set one).
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let (text, station) = loop {
+        let (status, text) = api.get_text("/api/station").await.unwrap();
+        assert_eq!(status, 200, "{text}");
+        let v: Value = serde_json::from_str(&text).unwrap();
+        let answered = v["table"]["axes"].as_array().is_some_and(|axes| {
+            axes.iter()
+                .all(|a| !a["angle_deg"].is_null() && !a["status"].is_null())
+        });
+        if answered && !v["imu"]["live"].is_null() {
+            break (text, v);
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the station never showed live data: {v}"
+        );
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_members_sorted("GET /api/station", &text);
+    let n3 = json!(["number", "number", "number"]);
+    let wiring =
+        json!({"controller_axis": "number", "sign": "number", "zero_offset_deg": "number"});
+    let axis = json!({
+        "angle_deg": "number", "at_rate": "bool", "axis": "number", "enabled": "bool",
+        "fault": "bool", "in_position": "bool", "mode": "null", "moving": "bool",
+        "rate_dps": "number", "status": "number"
+    });
+    let expected = json!({
+        "active_run": "null",
+        "geometry": {"inner": wiring, "middle": wiring, "outer": wiring},
+        "imu": {
+            "connected": "bool",
+            "counters": {
+                "consumer_full": "number", "device_errors": "number",
+                "discarded_bytes": "number", "disconnected": "bool", "frames": "number",
+                "lost": "number", "rejected": "number",
+                "rejected_by_reason": {
+                    "checksum": "number", "crc": "number", "invalid": "number",
+                    "parse": "number"
+                },
+                "skipped_headers": "number"
+            },
+            "error": "null",
+            "format": "string",
+            "gyro": "string",
+            "last_index": "number",
+            "live": {
+                "accel_mps2": n3, "gyro_radps": n3, "index": "number",
+                "temperature_c": "number"
+            },
+            "rate_hz": "number",
+            "spec": "string"
+        },
+        "simulated": "bool",
+        "table": {
+            "axes": [axis, axis, axis], "connected": "bool", "error": "null",
+            "identity": "string", "park_deg": n3, "spec": "string"
+        }
+    });
+    assert_eq!(shape(&station), expected, "GET /api/station: {station}");
+
+    // Predictions: per accelerometer its figures (number, or null where blind).
+    let acc = |figures: [&str; 3], condition: &str| {
+        json!({
+            "condition": condition, "coverage_factor": "number", "expanded_mm": figures,
+            "index": "number", "observable": ["bool", "bool", "bool"],
+            "random_std_mm": figures, "std_mm": figures
+        })
+    };
+    let noise = json!({
+        "bias_walk_ug_rts": "number", "run": "null", "source": "string",
+        "white_ug_rthz": "number"
+    });
+    let prediction = |accelerometers: Vec<Value>, blind: usize| {
+        let spot = json!({"accelerometer": "number", "direction": n3, "rank": "number"});
+        json!({
+            "accelerometers": accelerometers, "blind": vec![spot; blind],
+            "duration_s": "number", "noise": noise, "observable": "bool"
+        })
+    };
+    let seen = ["number"; 3];
+    let predict = |body: Value| {
+        let api = api.clone();
+        async move {
+            let r = api
+                .http
+                .post(format!("{}/api/plan/predict", api.base))
+                .json(&body)
+                .send()
+                .await
+                .unwrap();
+            let status = r.status().as_u16();
+            let text = r.text().await.unwrap();
+            assert_eq!(status, 200, "{text}");
+            assert_members_sorted("POST /api/plan/predict", &text);
+            serde_json::from_str::<Value>(&text).unwrap()
+        }
+    };
+    let default = predict(json!({})).await;
+    assert_eq!(
+        shape(&default),
+        prediction(vec![acc(seen, "number"); 3], 0),
+        "{default}"
+    );
+    let single = predict(json!({
+        "plan": {"positions": [{"gamma_deg": 0, "beta_deg": 0}], "revolutions": 2},
+        "allow_unobservable": true
+    }))
+    .await;
+    let blind = [
+        acc(["number", "null", "null"], "null"),
+        acc(["null"; 3], "null"),
+        acc(["null", "null", "number"], "null"),
+    ];
+    assert_eq!(shape(&single), prediction(blind.to_vec(), 7), "{single}");
+    for a in single["accelerometers"].as_array().unwrap() {
+        for j in 0..3 {
+            let seen = a["observable"][j].as_bool().unwrap();
+            for key in ["std_mm", "expanded_mm", "random_std_mm"] {
+                assert_eq!(a[key][j].is_null(), !seen, "{key}[{j}] of {a}");
+            }
+        }
+    }
+
+    // The design: its members in the order served so far (the plan's own first), the
+    // prediction inside written as predict writes it.
+    let r = api
+        .http
+        .post(format!("{}/api/plan/design", api.base))
+        .json(&json!({"time_budget_s": 600}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status().as_u16(), 200);
+    let text = r.text().await.unwrap();
+    let design: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(
+        shape(&design["predicted"]),
+        prediction(vec![acc(seen, "number"); 3], 0),
+        "{design}"
+    );
+    let orders: Vec<Vec<String>> = member_orders(&text)
+        .into_iter()
+        .filter(|m| m != &["gamma_deg", "beta_deg"])
+        .collect();
+    let accelerometer = [
+        "condition",
+        "coverage_factor",
+        "expanded_mm",
+        "index",
+        "observable",
+        "random_std_mm",
+        "std_mm",
+    ];
+    let expected: Vec<&[&str]> = vec![
+        &[
+            "positions",
+            "azimuths",
+            "static_dwell_s",
+            "settle_s",
+            "rate_dps",
+            "revolutions",
+        ],
+        &accelerometer,
+        &accelerometer,
+        &accelerometer,
+        &["bias_walk_ug_rts", "run", "source", "white_ug_rthz"],
+        &[
+            "accelerometers",
+            "blind",
+            "duration_s",
+            "noise",
+            "observable",
+        ],
+        &["white_noise", "bias_drift", "type_b"],
+        &[
+            "term",
+            "accelerometer",
+            "component",
+            "shares",
+            "explanation",
+        ],
+        &["worst_expanded_mm", "duration_s", "fits_budget"],
+        &["white_ug_rthz", "bias_walk_ug_rts", "source", "run"],
+        &[
+            "plan",
+            "predicted",
+            "worst_expanded_mm",
+            "limiting",
+            "default_plan",
+            "noise",
+            "max_rate_dps",
+            "candidates",
+            "design_ms",
+        ],
+    ];
+    assert_eq!(orders, expected, "{text}");
+    st.shutdown().await;
+}
