@@ -76,7 +76,7 @@ fn main() {
         let p: Vec<String> = pred.accelerometers[i]
             .random_std_mm
             .iter()
-            .map(|v| format!("{v:.4}"))
+            .map(|v| v.map_or("-".into(), |v| format!("{v:.4}")))
             .collect();
         let rep: Vec<String> = (0..3)
             .map(|j| format!("{:.4}", (std2[i][j] / seeds as f64).sqrt()))

@@ -100,11 +100,13 @@ pub enum DesignError {
     BudgetTooShort { budget_s: f64, shortest_s: f64 },
 }
 
-/// Worst expanded uncertainty over every component, mm.
+/// Worst expanded uncertainty over every component that has one, mm (a blind
+/// component has none; the designer's candidates pass the observability check).
 pub fn worst_expanded_mm(p: &Prediction) -> f64 {
     p.accelerometers
         .iter()
         .flat_map(|a| a.expanded_mm)
+        .flatten()
         .fold(0.0, f64::max)
 }
 
@@ -365,18 +367,21 @@ pub fn limiting(
     let mut worst = (0usize, 0usize, f64::NEG_INFINITY);
     for (i, a) in predicted.accelerometers.iter().enumerate() {
         for j in 0..3 {
-            if a.expanded_mm[j] > worst.2 {
-                worst = (i, j, a.expanded_mm[j]);
+            if let Some(u) = a.expanded_mm[j]
+                && u > worst.2
+            {
+                worst = (i, j, u);
             }
         }
     }
     let (i, j, _) = worst;
     // A term whose input is zero contributes nothing (and a model with no noise at all
-    // has no weights to predict with).
+    // has no weights to predict with: no component has a figure, none a share).
+    let var = |std_mm: Option<f64>| std_mm.map_or(0.0, |s| s.powi(2));
     let random_var = |n: &NoiseModel| {
         predict(plan, imu, geometry, n, type_b)
             .ok()
-            .map(|p| p.accelerometers[i].random_std_mm[j].powi(2))
+            .map(|p| var(p.accelerometers[i].random_std_mm[j]))
             .filter(|v| v.is_finite())
             .unwrap_or(0.0)
     };
@@ -397,8 +402,8 @@ pub fn limiting(
         0.0
     };
     let a = &predicted.accelerometers[i];
-    let total = a.std_mm[j].powi(2);
-    let tb = (total - a.random_std_mm[j].powi(2)).max(0.0);
+    let total = var(a.std_mm[j]);
+    let tb = (total - var(a.random_std_mm[j])).max(0.0);
     let sum = (white + drift + tb).max(f64::MIN_POSITIVE);
     let shares = Shares {
         white_noise: white / sum,

@@ -165,20 +165,22 @@ pub fn plan_duration_s(plan: &Plan, motion: &TableMotion) -> f64 {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct PredictedAccelerometer {
     pub index: usize,
-    /// Served as null for a blind component (the station blanks it).
+    /// Predicted standard uncertainty per component, mm; `None` (null) for a component
+    /// the plan cannot observe (`observable[j]` false): it has no uncertainty.
     #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
-    pub std_mm: [f64; 3],
+    pub std_mm: [Option<f64>; 3],
+    /// `coverage_factor · std_mm`, mm; `None` where `std_mm` is.
     #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
-    pub expanded_mm: [f64; 3],
+    pub expanded_mm: [Option<f64>; 3],
     pub coverage_factor: f64,
-    /// Noise and bias drift only (what repeated runs scatter by).
+    /// Noise and bias drift only (what repeated runs scatter by); `None` where
+    /// `std_mm` is.
     #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
-    pub random_std_mm: [f64; 3],
+    pub random_std_mm: [Option<f64>; 3],
     /// σ_max / σ_min of the design (null in JSON when infinite: a blind plan).
     #[cfg_attr(feature = "openapi", schema(value_type = Option<f64>))]
     pub condition: f64,
-    /// Per component: false when the plan cannot see it (its figures are then not
-    /// an uncertainty).
+    /// Per component: false when the plan cannot see it (its figures are then null).
     pub observable: [bool; 3],
 }
 
@@ -219,7 +221,7 @@ pub fn predict(
 }
 
 /// As [`predict`], but a rank-deficient plan is predicted too (`observable: false`):
-/// the numbers of a blind component are meaningless — [`Prediction::blind`] names them.
+/// a blind component has no figures (`None`) — [`Prediction::blind`] names the directions.
 pub fn predict_allowing_unobservable(
     plan: &Plan,
     imu: &ImuLayout,
@@ -308,14 +310,17 @@ pub fn predict_allowing_unobservable(
             random_std_mm[j] = random.sqrt() * 1e3;
             std_mm[j] = (random + type_b_var[j]).sqrt() * 1e3;
         }
+        // A blind component's figures are not an uncertainty: none is stated.
+        let observable = design.observable();
+        let seen = |v: [f64; 3]| std::array::from_fn(|j| observable[j].then_some(v[j]));
         accelerometers.push(PredictedAccelerometer {
             index: i + 1,
-            std_mm,
-            expanded_mm: std_mm.map(|s| s * k_max),
+            std_mm: seen(std_mm),
+            expanded_mm: seen(std_mm.map(|s| s * k_max)),
             coverage_factor: k_max,
-            random_std_mm,
+            random_std_mm: seen(random_std_mm),
             condition: obs.accelerometers[i].condition,
-            observable: design.observable(),
+            observable,
         });
     }
     let blind: Vec<BlindSpot> = obs

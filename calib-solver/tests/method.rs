@@ -383,7 +383,10 @@ fn prediction_of_default_plan() {
     .unwrap();
     assert!(p.observable);
     // Along-axis components (the spin axis ⟂ e at level): σ ≈ σ_ΔA/ω², well below 0.1 mm.
-    assert!(p.accelerometers[0].std_mm[0] < 0.05 && p.accelerometers[2].std_mm[2] < 0.05);
+    let std = |p: &calib_solver::Prediction, i: usize, j: usize| {
+        p.accelerometers[i].std_mm[j].expect("an observable component has a figure")
+    };
+    assert!(std(&p, 0, 0) < 0.05 && std(&p, 2, 2) < 0.05);
     // 5 × (8 × 60 s dwell + 256 s rotation) plus moves and settling.
     assert!(
         p.duration_s > 5.0 * (480.0 + 256.0) && p.duration_s < 5.0 * (480.0 + 256.0) + 1200.0,
@@ -391,14 +394,16 @@ fn prediction_of_default_plan() {
         p.duration_s
     );
     for a in &p.accelerometers {
+        assert_eq!(a.observable, [true; 3]);
         for j in 0..3 {
-            assert!(a.std_mm[j] >= a.random_std_mm[j]);
-            assert!(
-                a.std_mm[j] > 0.0 && a.std_mm[j] < 0.2,
-                "tactical IMU at 90 °/s: {}",
-                a.std_mm[j]
+            let (s, r, u) = (
+                a.std_mm[j].unwrap(),
+                a.random_std_mm[j].unwrap(),
+                a.expanded_mm[j].unwrap(),
             );
-            assert!((a.expanded_mm[j] - a.coverage_factor * a.std_mm[j]).abs() < 1e-12);
+            assert!(s >= r);
+            assert!(s > 0.0 && s < 0.2, "tactical IMU at 90 °/s: {s}");
+            assert!((u - a.coverage_factor * s).abs() < 1e-12);
         }
     }
     // A faster table is more accurate (signal ∝ ω²).
@@ -423,7 +428,7 @@ fn prediction_of_default_plan() {
         &TypeBInputs::none(),
     )
     .unwrap();
-    assert!(ps.accelerometers[0].std_mm[0] > 5.0 * pf.accelerometers[0].std_mm[0]);
+    assert!(std(&ps, 0, 0) > 5.0 * std(&pf, 0, 0));
     let err = predict(
         &Plan::source_printed(),
         &ImuLayout::default(),

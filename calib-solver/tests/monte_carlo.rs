@@ -98,7 +98,7 @@ fn monte_carlo_coverage_and_prediction() {
     for i in 0..3 {
         for j in 0..3 {
             let mc = (errors[i][j] / seeds as f64).sqrt();
-            let p = pred.accelerometers[i].random_std_mm[j];
+            let p = pred.accelerometers[i].random_std_mm[j].unwrap();
             println!("acc {} comp {j}: MC {mc:.4} mm, predicted {p:.4} mm", i + 1);
             assert!(
                 (p / mc - 1.0).abs() <= 0.2,

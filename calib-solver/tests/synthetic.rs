@@ -308,6 +308,12 @@ fn single_axis_plan_with_a_blind_accelerometer_solves_and_predicts() {
     assert!(!p.observable);
     for (i, a) in p.accelerometers.iter().enumerate() {
         assert_eq!(a.observable, expect[i], "acc {}", i + 1);
+        // A blind component has no figures; an observable one has all three.
+        for j in 0..3 {
+            for figure in [a.std_mm[j], a.expanded_mm[j], a.random_std_mm[j]] {
+                assert_eq!(figure.is_some(), expect[i][j], "acc {} comp {j}", i + 1);
+            }
+        }
     }
     let blind: Vec<(usize, [f64; 3])> = p
         .blind
@@ -324,7 +330,7 @@ fn single_axis_plan_with_a_blind_accelerometer_solves_and_predicts() {
             .filter(|b| b.0 == 1)
             .all(|b| b.1[0].abs() < 1e-9)
     );
-    assert!(p.accelerometers[0].std_mm[0].is_finite() && p.accelerometers[0].std_mm[0] > 0.0);
+    assert!(p.accelerometers[0].std_mm[0].is_some_and(|s| s.is_finite() && s > 0.0));
 }
 
 /// Lost samples (a gap every 997 samples) neither shift the revolution windows nor bias
