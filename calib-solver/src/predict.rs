@@ -165,16 +165,16 @@ pub fn plan_duration_s(plan: &Plan, motion: &TableMotion) -> f64 {
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct PredictedAccelerometer {
     pub index: usize,
-    /// Predicted standard uncertainty per component, mm; `None` (null) for a component
+    /// Predicted standard uncertainty per component, mm; null (`None`) for a component
     /// the plan cannot observe (`observable[j]` false): it has no uncertainty.
     #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
     pub std_mm: [Option<f64>; 3],
-    /// `coverage_factor · std_mm`, mm; `None` where `std_mm` is.
+    /// `coverage_factor · std_mm`, mm; null where `std_mm` is.
     #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
     pub expanded_mm: [Option<f64>; 3],
     pub coverage_factor: f64,
-    /// Noise and bias drift only (what repeated runs scatter by); `None` where
-    /// `std_mm` is.
+    /// Noise and bias drift only (what repeated runs scatter by); null where `std_mm`
+    /// is.
     #[cfg_attr(feature = "openapi", schema(value_type = Vec<Option<f64>>))]
     pub random_std_mm: [Option<f64>; 3],
     /// σ_max / σ_min of the design (null in JSON when infinite: a blind plan).

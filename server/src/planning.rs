@@ -190,13 +190,13 @@ pub fn check_max_rate(state: &AppState, plan: &Plan) -> Result<(), ApiError> {
 }
 
 /// `POST /api/plan/predict` with the request's noise model (the body gains `noise`).
-pub async fn predict(state: &AppState, req: PredictRequest) -> Result<serde_json::Value, ApiError> {
+pub async fn predict(state: &AppState, req: PredictRequest) -> Result<PredictResponse, ApiError> {
     let plan = req.plan.unwrap_or_default();
     let imu = req.imu.unwrap_or_default();
     let allow = req.allow_unobservable.unwrap_or(false);
     crate::run::validate(state, &plan, &imu, allow)?;
     let (noise, used) = resolve_noise(state, req.noise, req.serial.as_deref()).await?;
-    let mut v = crate::solve::predict_with_noise(
+    let prediction = crate::solve::predict_with_noise(
         state,
         &plan,
         &imu,
@@ -204,8 +204,19 @@ pub async fn predict(state: &AppState, req: PredictRequest) -> Result<serde_json
         &noise,
     )
     .map_err(|e| ApiError::invalid("plan", e))?;
-    v["noise"] = serde_json::to_value(used).map_err(anyhow::Error::from)?;
-    Ok(v)
+    Ok(PredictResponse {
+        prediction,
+        noise: used,
+    })
+}
+
+/// `POST /api/plan/predict`'s answer: the prediction (a blind component's figures null)
+/// and the noise model it was made with.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct PredictResponse {
+    #[serde(flatten)]
+    pub prediction: calib_solver::Prediction,
+    pub noise: NoiseUsed,
 }
 
 /// `POST /api/plan/design` body.
@@ -226,8 +237,9 @@ pub struct DesignResponse {
     /// Valid for `POST /api/runs` as it stands.
     pub plan: Plan,
     /// As `POST /api/plan/predict` answers for this plan.
-    #[schema(value_type = PredictResponse)]
-    pub predicted: serde_json::Value,
+    // Its members in predict's order too.
+    #[serde(serialize_with = "crate::api::sorted")]
+    pub predicted: PredictResponse,
     /// Largest expanded U (k = 2) over all components, mm.
     pub worst_expanded_mm: f64,
     /// What limits U: `limiting.term` is `white_noise`, `bias_drift` or `type_b`, with
@@ -282,7 +294,7 @@ pub async fn design(
     let design_ms = started.elapsed().as_secs_f64() * 1e3;
     // The plan is checked exactly as POST /api/runs will check it.
     crate::run::validate(&state, &designed.plan, &imu, false)?;
-    let mut predicted = crate::solve::predict_with_noise(
+    let prediction = crate::solve::predict_with_noise(
         &state,
         &designed.plan,
         &imu,
@@ -290,10 +302,12 @@ pub async fn design(
         &noise,
     )
     .map_err(|e| ApiError::invalid("plan", e))?;
-    predicted["noise"] = serde_json::to_value(&used).map_err(anyhow::Error::from)?;
     Ok(Json(DesignResponse {
         plan: designed.plan,
-        predicted,
+        predicted: PredictResponse {
+            prediction,
+            noise: used.clone(),
+        },
         worst_expanded_mm: designed.worst_expanded_mm,
         limiting: designed.limiting,
         default_plan: designed.default_plan,
@@ -340,15 +354,6 @@ pub struct NoisePlan {
 pub enum RunResult {
     LeverArm(Box<crate::openapi::CalibrationResult>),
     Noise(NoiseResult),
-}
-
-/// `POST /api/plan/predict`'s answer (schema only; built as JSON): the prediction and
-/// the noise model it was made with.
-#[derive(Serialize, ToSchema)]
-pub struct PredictResponse {
-    #[serde(flatten)]
-    pub prediction: calib_solver::Prediction,
-    pub noise: NoiseUsed,
 }
 
 /// A noise run's result (schema only; built as JSON in `noise_run.rs`). Figures the fit

@@ -57,45 +57,34 @@ pub fn solve_with_noise(
     serde_json::to_value(cal).map_err(|e| e.to_string())
 }
 
-/// `POST /api/plan/predict` body for a valid plan (observability already checked by
-/// the caller): a blind component's `std_mm`, `expanded_mm` and `random_std_mm` are null.
+/// The prediction of a valid plan (observability already checked by the caller) with
+/// the station's noise model, as JSON.
 pub fn predict(
     state: &AppState,
     plan: &Plan,
     imu: &ImuLayout,
     geometry: &TableGeometry,
 ) -> Result<serde_json::Value, String> {
-    predict_with_noise(state, plan, imu, geometry, &state.config.noise())
+    let p = predict_with_noise(state, plan, imu, geometry, &state.config.noise())?;
+    serde_json::to_value(p).map_err(|e| e.to_string())
 }
 
-/// As [`predict`] with the given noise model (a request's `noise` or a unit's noise run).
+/// The prediction of a valid plan with the given noise model (a request's `noise` or a
+/// unit's noise run) and the station's Type B inputs; a blind component's `std_mm`,
+/// `expanded_mm` and `random_std_mm` are `None` (the solver states no figure for it).
 pub fn predict_with_noise(
     state: &AppState,
     plan: &Plan,
     imu: &ImuLayout,
     geometry: &TableGeometry,
     noise: &calib_solver::NoiseModel,
-) -> Result<serde_json::Value, String> {
-    let p = calib_solver::predict::predict_allowing_unobservable(
+) -> Result<calib_solver::Prediction, String> {
+    calib_solver::predict::predict_allowing_unobservable(
         plan,
         imu,
         geometry,
         noise,
         &state.config.type_b(),
     )
-    .map_err(|e| e.to_string())?;
-    let observable: Vec<[bool; 3]> = p.accelerometers.iter().map(|a| a.observable).collect();
-    let mut v = serde_json::to_value(p).map_err(|e| e.to_string())?;
-    if let Some(accs) = v["accelerometers"].as_array_mut() {
-        for (a, obs) in accs.iter_mut().zip(&observable) {
-            for key in ["std_mm", "expanded_mm", "random_std_mm"] {
-                for (j, seen) in obs.iter().enumerate() {
-                    if !seen {
-                        a[key][j] = serde_json::Value::Null;
-                    }
-                }
-            }
-        }
-    }
-    Ok(v)
+    .map_err(|e| e.to_string())
 }
