@@ -63,6 +63,13 @@ pub struct PredictRequest {
     pub serial: Option<String>,
 }
 
+/// `GET /healthz`.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct Health {
+    /// Always `ok`.
+    pub status: &'static str,
+}
+
 /// A JSON body whose objects list their members in sorted order, as the station has
 /// always written the bodies it once built as `serde_json::Value` (serde_json without
 /// `preserve_order` keeps a map's members sorted): `GET /api/station` and the
@@ -224,21 +231,17 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 // Handlers
 
 #[utoipa::path(get, path = "/healthz",
-    responses((status = 200, description = "alive", body = crate::openapi::Health)))]
-pub async fn healthz() -> Json<serde_json::Value> {
-    Json(serde_json::json!({"status": "ok"}))
+    responses((status = 200, description = "alive", body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health { status: "ok" })
 }
 
 #[utoipa::path(get, path = "/api/station",
-    responses((status = 200, description = "devices, connection, counters", body = crate::openapi::StationView)))]
-pub async fn station(State(state): State<AppState>) -> Json<serde_json::Value> {
-    let active = state.runs.active_id().await;
-    let mut v = state.devices.view().await;
-    v["active_run"] = active.map_or(serde_json::Value::Null, |id| id.to_string().into());
-    // The wiring in force (`--table-geometry`) and the park position.
-    v["geometry"] = serde_json::to_value(crate::run::geometry(&state)).unwrap_or_default();
-    v["table"]["park_deg"] = serde_json::json!(state.config.park_deg.0);
-    Json(v)
+    responses((status = 200, description = "devices, connection, counters", body = crate::station_view::StationView)))]
+pub async fn station(
+    State(state): State<AppState>,
+) -> SortedJson<crate::station_view::StationView> {
+    SortedJson(crate::station_view::StationView::read(&state).await)
 }
 
 #[utoipa::path(get, path = "/api/runs", params(crate::handover::routes::ListQuery),

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, bail};
 use table_driver::imu::reader::{LastSample, spawn_reader_with};
 use table_driver::imu::{ImuConfig, ImuCounters, ImuCountersSnapshot, Sample};
-use table_driver::table::{AxisSel, TableHandle};
+use table_driver::table::{AxisSel, TableHandle, TableSnapshot};
 use table_driver::transport::DeviceSpec;
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
@@ -37,8 +37,10 @@ pub struct SimSide {
     pub tasks: table_driver::sim::SimTasks,
 }
 
-/// Mean of the most recent samples, for the page.
-#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+/// Mean of the most recent samples, for the page (the IMU's `live` in `GET /api/station`
+/// and in SSE `progress` events).
+#[derive(Debug, Clone, Copy, Default, serde::Serialize, utoipa::ToSchema)]
+#[schema(as = LiveSample)]
 pub struct LiveView {
     pub index: u64,
     pub accel_mps2: [f64; 3],
@@ -270,11 +272,27 @@ impl Devices {
         }
     }
 
-    /// `GET /api/station` body (without `active_run`). The table's axes are queried
+    /// The table's `*IDN?` answer, as text (`None` before one).
+    pub fn table_identity(&self) -> Option<String> {
+        self.table
+            .snapshot()
+            .identity
+            .as_ref()
+            .map(|i| i.to_string())
+    }
+
+    /// `{"table": {"identity"}}`: what the start of a run reads from it (the body of
+    /// `GET /api/station` is [`crate::station_view`]'s). Superseded by
+    /// [`Devices::table_identity`]: remove with its last caller.
+    pub async fn view(&self) -> serde_json::Value {
+        serde_json::json!({"table": {"identity": self.table_identity()}})
+    }
+
+    /// Both devices as the station view shows them. The table's axes are queried
     /// first (briefly, at most every [`VIEW_REFRESH`]; during a run too, so a spinning
     /// axis shows its angle — the client task serialises these with the procedure's
     /// commands); otherwise, or when the table does not answer, its last known state.
-    pub async fn view(&self) -> serde_json::Value {
+    pub async fn status(&self) -> DevicesStatus {
         let due = {
             let mut last = self.last_refresh.lock().unwrap_or_else(|e| e.into_inner());
             let due = last.is_none_or(|t| t.elapsed() >= VIEW_REFRESH);
@@ -286,52 +304,43 @@ impl Devices {
         if due && self.table.is_connected() {
             let _ = tokio::time::timeout(Duration::from_millis(500), self.table.refresh()).await;
         }
-        let snap = self.table.snapshot();
-        let axes: Vec<serde_json::Value> = snap
-            .axes
-            .iter()
-            .enumerate()
-            .map(|(i, a)| {
-                let st = a.status;
-                serde_json::json!({
-                    "axis": i + 1,
-                    "angle_deg": a.angle_deg,
-                    "rate_dps": a.rate_dps,
-                    "status": st.map(|s| s.bits()),
-                    "mode": a.mode.map(|m| m.as_str()),
-                    "enabled": st.map(|s| s.enabled()),
-                    "in_position": st.map(|s| s.in_position()),
-                    "at_rate": st.map(|s| s.at_rate()),
-                    "moving": st.map(|s| s.moving()),
-                    "fault": st.map(|s| s.fault()),
-                })
-            })
-            .collect();
+        let table = self.table.snapshot();
+        let table_connected = self.table.is_connected();
         let counters = self.imu_counters();
         let live = self.live();
-        serde_json::json!({
-            "simulated": self.simulated,
-            "active_run": null,
-            "table": {
-                "spec": self.table_spec,
-                "connected": self.table.is_connected(),
-                "identity": snap.identity.as_ref().map(|i| i.to_string()),
-                "error": snap.last_error,
-                "axes": axes,
-            },
-            "imu": {
-                "spec": self.imu_spec,
-                "connected": !counters.disconnected,
-                "error": self.imu_error(),
-                "format": self.imu_config.format.as_str(),
-                "rate_hz": self.imu_config.rate_hz,
-                "gyro": self.imu_config.gyro.as_str(),
-                "last_index": live.map(|l| l.index),
-                "live": live,
-                "counters": counters,
-            },
-        })
+        DevicesStatus {
+            simulated: self.simulated,
+            table_spec: self.table_spec.clone(),
+            table_connected,
+            table,
+            imu_spec: self.imu_spec.clone(),
+            imu_config: self.imu_config,
+            imu_error: self.imu_error(),
+            live,
+            counters,
+        }
     }
+}
+
+/// The devices at one moment, as [`Devices::status`] reads them.
+#[derive(Debug, Clone)]
+pub struct DevicesStatus {
+    /// The built-in simulator is in use.
+    pub simulated: bool,
+    /// `--table` as given.
+    pub table_spec: String,
+    /// The table client's connection.
+    pub table_connected: bool,
+    /// The table client's last values: identity, last error, axes 1..3.
+    pub table: TableSnapshot,
+    /// `--imu` as given.
+    pub imu_spec: String,
+    pub imu_config: ImuConfig,
+    /// Why the IMU is not connected (`None` while it is).
+    pub imu_error: Option<String>,
+    /// The newest live mean, `None` before the first sample.
+    pub live: Option<LiveView>,
+    pub counters: ImuCountersSnapshot,
 }
 
 /// A device's byte stream, whatever carries it.

@@ -6,7 +6,8 @@
 //! - [`storage`]: SQLite (all SQL) and the writer task.
 //! - [`devices`]: the table client and the IMU pump task (live stats, forwarding).
 //! - [`run`]: the run manager and the procedure task.
-//! - [`api`], [`table_api`] (manual table control), [`web`], [`openapi`]: HTTP.
+//! - [`api`], [`station_view`], [`table_api`] (manual table control), [`web`],
+//!   [`openapi`]: HTTP.
 //! - [`table_geometry`]: `--table-geometry`, the table's wiring.
 //! - [`handover`], [`certificate`]: run metadata, verdict, calibration file, unit
 //!   history, deleting; the certificate PDF.
@@ -26,6 +27,7 @@ pub mod planning;
 pub mod run;
 pub mod run_meta;
 pub mod solve;
+pub mod station_view;
 pub mod storage;
 pub mod table_api;
 pub mod table_geometry;

@@ -4,8 +4,10 @@
 //! body with the statuses served. `tests/tests/openapi.rs` validates real responses
 //! against it.
 //!
-//! The station view and the run/step state names are built as JSON or strings
-//! elsewhere; the schema-only types below describe them (what is served, field by field).
+//! Most bodies are the types their handlers build. Schema-only types remain below for
+//! what is built as JSON or strings elsewhere: the run's result (`CalibrationResult`,
+//! `GoodnessOfFit`: the stored calibration with what `handover` adds) and the run/step
+//! state names; they describe what is served, field by field.
 
 #![allow(dead_code)] // schema-only types: described, never built
 
@@ -16,6 +18,8 @@ use utoipa::openapi::{ContentBuilder, HttpMethod, RefOr, ResponseBuilder};
 use utoipa::{Modify, OpenApi, ToSchema};
 
 use crate::api;
+use crate::api::Health;
+use crate::station_view::StationView;
 
 #[derive(OpenApi)]
 #[openapi(
@@ -255,13 +259,6 @@ pub struct GoodnessOfFit {
     accelerometers: Vec<calib_solver::acceptance::FitCheck>,
 }
 
-/// `GET /healthz`.
-#[derive(ToSchema)]
-pub struct Health {
-    /// Always `ok`.
-    status: String,
-}
-
 /// A run's state (service-contract.md).
 #[derive(ToSchema)]
 #[schema(rename_all = "snake_case")]
@@ -290,143 +287,4 @@ pub enum StepStateName {
     Pending,
     Running,
     Done,
-}
-
-/// `GET /api/station`: the devices, their connection and counters, the active run.
-#[derive(ToSchema)]
-pub struct StationView {
-    /// The built-in simulated table and IMU are in use.
-    simulated: bool,
-    /// Id of the active run; null when none is.
-    #[schema(required = true)]
-    active_run: Option<String>,
-    table: TableView,
-    imu: ImuView,
-    /// The table wiring in force (`--table-geometry`).
-    geometry: calib_solver::TableGeometry,
-}
-
-#[derive(ToSchema)]
-pub struct TableView {
-    /// `sim` or `serial:PATH[?baud=N]`.
-    spec: String,
-    connected: bool,
-    /// The controller's `*IDN?` answer.
-    #[schema(required = true)]
-    identity: Option<String>,
-    /// The last error reply or failed wait, as text.
-    #[schema(required = true)]
-    error: Option<String>,
-    /// Controller axes 1, 2, 3.
-    axes: Vec<AxisView>,
-    /// Controller angles of axes 1, 2, 3 where a completed run and
-    /// `POST /api/table/park` leave the table (`--park-deg`).
-    park_deg: [f64; 3],
-}
-
-/// One controller axis as last read (null until the controller answered).
-#[derive(ToSchema)]
-pub struct AxisView {
-    /// 1..3.
-    axis: u8,
-    #[schema(required = true)]
-    angle_deg: Option<f64>,
-    #[schema(required = true)]
-    rate_dps: Option<f64>,
-    /// The status byte (table-protocol.md).
-    #[schema(required = true)]
-    status: Option<u8>,
-    #[schema(required = true)]
-    mode: Option<AxisMode>,
-    #[schema(required = true)]
-    enabled: Option<bool>,
-    #[schema(required = true)]
-    in_position: Option<bool>,
-    #[schema(required = true)]
-    at_rate: Option<bool>,
-    #[schema(required = true)]
-    moving: Option<bool>,
-    #[schema(required = true)]
-    fault: Option<bool>,
-}
-
-#[derive(ToSchema)]
-pub enum AxisMode {
-    #[schema(rename = "POS")]
-    Pos,
-    #[schema(rename = "RATE")]
-    Rate,
-}
-
-#[derive(ToSchema)]
-pub struct ImuView {
-    /// `sim` or `serial:PATH[?baud=N]`.
-    spec: String,
-    connected: bool,
-    /// Why the IMU stream is not delivering (disconnected, silent, rejected frames);
-    /// null while it is.
-    #[schema(required = true)]
-    error: Option<String>,
-    format: ImuFormatName,
-    /// The sample clock, Hz.
-    rate_hz: f64,
-    gyro: GyroWordsName,
-    /// Index of the newest sample seen; null before the first.
-    #[schema(required = true)]
-    last_index: Option<u64>,
-    /// The newest sample; null before the first.
-    #[schema(required = true)]
-    live: Option<LiveSample>,
-    counters: ImuCounters,
-}
-
-#[derive(ToSchema)]
-#[schema(rename_all = "snake_case")]
-pub enum ImuFormatName {
-    Kvh1750a,
-    Vnimu,
-}
-
-/// KVH gyro words: delta angles (rad) or rates (rad/s).
-#[derive(ToSchema)]
-#[schema(rename_all = "snake_case")]
-pub enum GyroWordsName {
-    Delta,
-    Rate,
-}
-
-/// One decoded IMU sample (also the `live` member of SSE `progress` events).
-#[derive(ToSchema)]
-pub struct LiveSample {
-    index: u64,
-    accel_mps2: [f64; 3],
-    gyro_radps: [f64; 3],
-    temperature_c: f64,
-}
-
-/// The IMU reader's counters (also the `counters` member of SSE `progress` events).
-#[derive(ToSchema)]
-pub struct ImuCounters {
-    /// Samples accepted.
-    frames: u64,
-    /// Frames or lines that failed a check (sum of `rejected_by_reason`).
-    rejected: u64,
-    rejected_by_reason: RejectedByReason,
-    /// Sample-clock slots with no frame.
-    lost: u64,
-    skipped_headers: u64,
-    device_errors: u64,
-    discarded_bytes: u64,
-    /// Times the reader found the sample channel full and had to wait.
-    consumer_full: u64,
-    /// The stream ended.
-    disconnected: bool,
-}
-
-#[derive(ToSchema)]
-pub struct RejectedByReason {
-    crc: u64,
-    checksum: u64,
-    parse: u64,
-    invalid: u64,
 }

@@ -34,6 +34,7 @@ pub struct Sample {
 
 /// Wire format of the IMU's serial stream.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema), schema(as = ImuFormatName))]
 pub enum ImuFormat {
     /// KVH 1750/1775 Format A, binary.
     #[default]
@@ -73,6 +74,7 @@ impl FromStr for ImuFormat {
 /// What the KVH gyro words carry (a station setting; the unit's factory default is
 /// delta angle). Ignored for `$VNIMU`, whose gyro fields are always rad/s.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema), schema(as = GyroWordsName))]
 pub enum GyroWords {
     /// Delta angle, rad per sample (divided by the sample period to give rad/s).
     #[default]
@@ -220,6 +222,7 @@ pub struct ImuCounters {
 
 /// Rejected frames by reason.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct RejectedByReason {
     pub crc: u64,
     pub checksum: u64,
@@ -227,28 +230,30 @@ pub struct RejectedByReason {
     pub invalid: u64,
 }
 
-/// A copy of [`ImuCounters`] at one instant.
-///
-/// - `frames`: samples accepted (each one delivered to the channel).
-/// - `rejected`: frames/lines that failed a check (sum of `rejected_by_reason`).
-/// - `lost`: sample-clock slots with no frame (KVH sequence gaps). A KVH frame failing its
-///   CRC cannot be trusted for its sequence number, so it shows in `rejected.crc` *and*,
-///   as the gap it leaves, in `lost`.
-/// - `skipped_headers`: other recognised messages skipped (KVH Format B/C/BIT, other `$VN`).
-/// - `device_errors`: `$VNERR` reports.
-/// - `discarded_bytes`: bytes dropped while resynchronising (garbage, partial frames).
-/// - `consumer_full`: times the reader found the sample channel full and had to wait.
-/// - `disconnected`: the stream ended (EOF, EIO of a closed pty, or another read error).
+/// One IMU stream's counters at one instant, as `ImuCounters::snapshot` copies them (the
+/// station serves it as is: the IMU's `counters` in `GET /api/station` and in SSE
+/// `progress` events).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema), schema(as = ImuCounters))]
 pub struct ImuCountersSnapshot {
+    /// Samples accepted (each one delivered to the channel).
     pub frames: u64,
+    /// Frames or lines that failed a check (sum of `rejected_by_reason`).
     pub rejected: u64,
     pub rejected_by_reason: RejectedByReason,
+    /// Sample-clock slots with no frame (KVH sequence gaps). A KVH frame failing its CRC
+    /// cannot be trusted for its sequence number, so it shows in `rejected_by_reason.crc`
+    /// *and*, as the gap it leaves, in `lost`.
     pub lost: u64,
+    /// Other recognised messages skipped (KVH Format B/C/BIT, other `$VN`).
     pub skipped_headers: u64,
+    /// `$VNERR` reports.
     pub device_errors: u64,
+    /// Bytes dropped while resynchronising (garbage, partial frames).
     pub discarded_bytes: u64,
+    /// Times the reader found the sample channel full and had to wait.
     pub consumer_full: u64,
+    /// The stream ended (EOF, EIO of a closed pty, or another read error).
     pub disconnected: bool,
 }
 

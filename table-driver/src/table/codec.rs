@@ -99,6 +99,7 @@ impl fmt::Display for AxisSel {
 
 /// Axis control mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema), schema(as = AxisMode))]
 pub enum Mode {
     #[serde(rename = "POS")]
     Pos,

@@ -1,0 +1,172 @@
+//! `GET /api/station` (service-contract.md "Devices come and go", "The table's wiring";
+//! ARCHITECTURE.md "REST API beyond"): the devices as [`Devices::status`](crate::devices::Devices::status) reads them,
+//! with what the API adds: the active run, the wiring in force and the park position.
+//! These types are the body served and the schema the OpenAPI document gives.
+
+use serde::Serialize;
+use table_driver::imu::{GyroWords, ImuCountersSnapshot, ImuFormat};
+use table_driver::table::{AxisSnapshot, Mode};
+use utoipa::ToSchema;
+
+use crate::AppState;
+use crate::devices::{DevicesStatus, LiveView};
+
+/// `GET /api/station`: the devices, their connection and counters, the active run.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct StationView {
+    /// The built-in simulated table and IMU are in use.
+    pub simulated: bool,
+    /// Id of the active run; null when none is.
+    #[schema(required = true)]
+    pub active_run: Option<String>,
+    pub table: TableView,
+    pub imu: ImuView,
+    /// The table wiring in force (`--table-geometry`).
+    pub geometry: calib_solver::TableGeometry,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct TableView {
+    /// `sim` or `serial:PATH[?baud=N]`.
+    pub spec: String,
+    pub connected: bool,
+    /// The controller's `*IDN?` answer.
+    #[schema(required = true)]
+    pub identity: Option<String>,
+    /// The last error reply or failed wait, as text.
+    #[schema(required = true)]
+    pub error: Option<String>,
+    /// Controller axes 1, 2, 3.
+    pub axes: Vec<AxisView>,
+    /// Controller angles of axes 1, 2, 3 where a completed run and
+    /// `POST /api/table/park` leave the table (`--park-deg`).
+    pub park_deg: [f64; 3],
+}
+
+/// One controller axis as last read (null until the controller answered).
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct AxisView {
+    /// 1..3.
+    pub axis: u8,
+    #[schema(required = true)]
+    pub angle_deg: Option<f64>,
+    #[schema(required = true)]
+    pub rate_dps: Option<f64>,
+    /// The status byte (table-protocol.md).
+    #[schema(required = true)]
+    pub status: Option<u8>,
+    #[schema(required = true)]
+    pub mode: Option<Mode>,
+    #[schema(required = true)]
+    pub enabled: Option<bool>,
+    #[schema(required = true)]
+    pub in_position: Option<bool>,
+    #[schema(required = true)]
+    pub at_rate: Option<bool>,
+    #[schema(required = true)]
+    pub moving: Option<bool>,
+    #[schema(required = true)]
+    pub fault: Option<bool>,
+}
+
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ImuView {
+    /// `sim` or `serial:PATH[?baud=N]`.
+    pub spec: String,
+    pub connected: bool,
+    /// Why the IMU stream is not delivering (disconnected, silent, rejected frames);
+    /// null while it is.
+    #[schema(required = true)]
+    pub error: Option<String>,
+    pub format: ImuFormat,
+    /// The sample clock, Hz.
+    pub rate_hz: f64,
+    pub gyro: GyroWords,
+    /// Index of the newest sample seen; null before the first.
+    #[schema(required = true)]
+    pub last_index: Option<u64>,
+    /// The newest sample; null before the first.
+    #[schema(required = true)]
+    pub live: Option<LiveView>,
+    pub counters: ImuCountersSnapshot,
+}
+
+impl AxisView {
+    /// Controller axis `axis` (1..3) from the table client's last values.
+    fn new(axis: u8, a: &AxisSnapshot) -> AxisView {
+        let st = a.status;
+        AxisView {
+            axis,
+            angle_deg: a.angle_deg,
+            rate_dps: a.rate_dps,
+            status: st.map(|s| s.bits()),
+            mode: a.mode,
+            enabled: st.map(|s| s.enabled()),
+            in_position: st.map(|s| s.in_position()),
+            at_rate: st.map(|s| s.at_rate()),
+            moving: st.map(|s| s.moving()),
+            fault: st.map(|s| s.fault()),
+        }
+    }
+}
+
+impl StationView {
+    /// The body for the devices as read, the active run and the station's settings.
+    pub fn new(
+        devices: DevicesStatus,
+        active_run: Option<i64>,
+        geometry: calib_solver::TableGeometry,
+        park_deg: [f64; 3],
+    ) -> StationView {
+        let DevicesStatus {
+            simulated,
+            table_spec,
+            table_connected,
+            table,
+            imu_spec,
+            imu_config,
+            imu_error,
+            live,
+            counters,
+        } = devices;
+        StationView {
+            simulated,
+            active_run: active_run.map(|id| id.to_string()),
+            table: TableView {
+                spec: table_spec,
+                connected: table_connected,
+                identity: table.identity.as_ref().map(|i| i.to_string()),
+                error: table.last_error,
+                axes: (1..)
+                    .zip(&table.axes)
+                    .map(|(n, a)| AxisView::new(n, a))
+                    .collect(),
+                park_deg,
+            },
+            imu: ImuView {
+                spec: imu_spec,
+                connected: !counters.disconnected,
+                error: imu_error,
+                format: imu_config.format,
+                rate_hz: imu_config.rate_hz,
+                gyro: imu_config.gyro,
+                last_index: live.map(|l| l.index),
+                live,
+                counters,
+            },
+            geometry,
+        }
+    }
+
+    /// The station's view now (the table's axes queried first, see [`Devices::status`](crate::devices::Devices::status)).
+    pub async fn read(state: &AppState) -> StationView {
+        let active = state.runs.active_id().await;
+        let devices = state.devices.status().await;
+        StationView::new(
+            devices,
+            active,
+            crate::table_geometry::configured(&state.config),
+            state.config.park_deg.0,
+        )
+    }
+}
