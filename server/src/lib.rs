@@ -7,7 +7,8 @@
 //! - [`devices`]: the table client and the IMU pump task (live stats, forwarding).
 //! - [`run`]: the run manager, request checks, and the run tasks (lever-arm procedure,
 //!   noise run) on a shared sample source, recorder and progress.
-//! - [`api`], [`table_api`] (manual table control), [`web`], [`openapi`]: HTTP.
+//! - [`api`], [`station_view`], [`table_api`] (manual table control), [`web`],
+//!   [`openapi`]: HTTP.
 //! - [`table_geometry`]: `--table-geometry`, the table's wiring.
 //! - [`handover`], [`certificate`]: run metadata, verdict, calibration file, unit
 //!   history, deleting; the certificate PDF.
@@ -26,6 +27,7 @@ pub mod planning;
 pub mod run;
 pub mod run_meta;
 pub mod solve;
+pub mod station_view;
 pub mod storage;
 pub mod table_api;
 pub mod table_geometry;
