@@ -22,31 +22,7 @@ use crate::storage;
 // ---------------------------------------------------------------------------------
 // Bodies
 
-/// `POST /api/runs` body: every field optional (the spec's default plan and timing).
-#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct CreateRun {
-    pub label: Option<String>,
-    pub plan: Option<Plan>,
-    pub imu: Option<ImuLayout>,
-    /// IMU warm-up before the first position, s of the sample clock (default: the
-    /// station's `--warmup-s`).
-    pub warmup_s: Option<f64>,
-    /// The operator accepts a rank-deficient plan (default false: refused with 422);
-    /// the result then reports the blind components `observable: false`.
-    pub allow_unobservable: Option<bool>,
-    /// The unit under test: `{"model", "serial"}`, both optional.
-    pub unit: Option<crate::handover::Unit>,
-    /// Who runs the calibration (stated on the certificate).
-    pub operator: Option<String>,
-    /// `{"nominal_rho_mm": [[x, y, z] per accelerometer], "tolerance_mm": t}`: the
-    /// result then carries the verdict by ILAC-G8's guarded rule.
-    pub acceptance: Option<calib_solver::acceptance::Criterion>,
-    /// `lever_arm` (default) or `noise` (the IMU at rest for `duration_s`; no `plan`).
-    pub kind: Option<String>,
-    /// Noise runs: seconds of the sample clock to record (default 3600, ≤ 86400).
-    pub duration_s: Option<f64>,
-}
+pub use crate::run::request::CreateRun;
 
 /// `POST /api/plan/predict` body.
 #[derive(Debug, Clone, Default, Deserialize, ToSchema)]
@@ -128,8 +104,7 @@ pub struct RunView {
     /// `unit`, `operator`, `acceptance` as given with the run.
     #[serde(flatten)]
     pub handover: crate::handover::RunMetadata,
-    /// `lever_arm` or `noise`.
-    pub kind: String,
+    pub kind: RunKind,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -142,8 +117,7 @@ pub struct RunSummary {
     /// `unit`, `operator`, `acceptance` as given with the run.
     #[serde(flatten)]
     pub handover: crate::handover::RunMetadata,
-    /// `lever_arm` or `noise`.
-    pub kind: String,
+    pub kind: RunKind,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -263,12 +237,7 @@ pub async fn list_runs(
             created_at: r.created_at,
             finished_at: r.finished_at,
             handover,
-            kind: kinds
-                .get(&r.id)
-                .copied()
-                .unwrap_or(RunKind::LeverArm)
-                .as_str()
-                .into(),
+            kind: kinds.get(&r.id).copied().unwrap_or(RunKind::LeverArm),
         });
     }
     Ok(Json(out))
@@ -374,10 +343,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
             .unwrap_or(false),
         samples_logged,
         handover: crate::handover::store::metadata(&state.pool, id).await?,
-        kind: crate::run_meta::kind(&state.pool, id)
-            .await?
-            .as_str()
-            .into(),
+        kind: crate::run_meta::kind(&state.pool, id).await?,
     })
 }
 

@@ -296,7 +296,7 @@ pub struct UnitNoise {
     pub run: String,
     pub finished_at: Option<String>,
     /// Its result (`GET /api/runs/{run}/result`).
-    #[schema(value_type = NoiseResult)]
+    #[schema(value_type = crate::run::noise::NoiseResult)]
     pub result: serde_json::Value,
 }
 
@@ -323,76 +323,7 @@ pub struct NoisePlan {
 #[serde(untagged)]
 pub enum RunResult {
     LeverArm(Box<crate::openapi::CalibrationResult>),
-    Noise(NoiseResult),
-}
-
-/// A noise run's result (schema only; built as JSON in `noise_run.rs`). Figures the fit
-/// cannot state (non-finite) are null; every `*_u` is a standard uncertainty.
-#[derive(Serialize, ToSchema)]
-pub struct NoiseResult {
-    /// Always `noise`.
-    pub kind: String,
-    pub duration_s: f64,
-    pub rate_hz: f64,
-    pub first_index: u64,
-    pub last_index: u64,
-    pub samples: u64,
-    pub lost: u64,
-    pub tau0_s: f64,
-    /// The Allan convention of the figures, in words.
-    pub convention: String,
-    pub accelerometers: Vec<NoiseAccelerometer>,
-    pub gyros: Vec<NoiseGyro>,
-}
-
-/// One accelerometer's noise figures, µg units.
-#[derive(Serialize, ToSchema)]
-pub struct NoiseAccelerometer {
-    pub index: usize,
-    pub white_ug_rthz: Option<f64>,
-    pub white_ug_rthz_u: Option<f64>,
-    pub bias_walk_ug_rts: Option<f64>,
-    pub bias_walk_ug_rts_u: Option<f64>,
-    pub bias_instability_ug: Option<f64>,
-    pub bias_instability_ug_u: Option<f64>,
-    pub bias_instability_ieee952_ug: Option<f64>,
-    pub reduced_chi2: Option<f64>,
-    pub allan: Vec<AllanPointUg>,
-}
-
-/// One τ of an accelerometer's overlapping Allan deviation, µg, with its 68 % band.
-#[derive(Serialize, ToSchema)]
-pub struct AllanPointUg {
-    pub tau_s: f64,
-    pub adev_ug: Option<f64>,
-    pub adev_low_ug: Option<f64>,
-    pub adev_high_ug: Option<f64>,
-    pub edf: Option<f64>,
-}
-
-/// One gyro's noise figures: angle random walk °/√h, bias instability °/h, rate random
-/// walk °/h/√h.
-#[derive(Serialize, ToSchema)]
-pub struct NoiseGyro {
-    pub index: usize,
-    pub arw_deg_rth: Option<f64>,
-    pub arw_deg_rth_u: Option<f64>,
-    pub bias_instability_deg_h: Option<f64>,
-    pub bias_instability_deg_h_u: Option<f64>,
-    pub rate_random_walk_deg_h_rth: Option<f64>,
-    pub rate_random_walk_deg_h_rth_u: Option<f64>,
-    pub reduced_chi2: Option<f64>,
-    pub allan: Vec<AllanPointDegH>,
-}
-
-/// One τ of a gyro's overlapping Allan deviation, °/h, with its 68 % band.
-#[derive(Serialize, ToSchema)]
-pub struct AllanPointDegH {
-    pub tau_s: f64,
-    pub adev_deg_h: Option<f64>,
-    pub adev_low_deg_h: Option<f64>,
-    pub adev_high_deg_h: Option<f64>,
-    pub edf: Option<f64>,
+    Noise(crate::run::noise::NoiseResult),
 }
 
 #[utoipa::path(get, path = "/api/units/{serial}/noise", params(("serial" = String, Path)),

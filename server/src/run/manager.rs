@@ -13,11 +13,11 @@ use tokio_util::sync::CancellationToken;
 
 use super::progress::RunProgress;
 use super::record::StationRecord;
+use super::request::CreateRun;
 use super::{
     RunContext, RunEnv, RunError, RunKind, RunState, StepState, geometry, noise, procedure, request,
 };
 use crate::AppState;
-use crate::api::CreateRun;
 use crate::storage::{self, NewRun, StepRow, Write};
 
 /// Longest wait of a new run for the previous one to finish stopping the table.

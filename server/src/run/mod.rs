@@ -16,7 +16,7 @@
 pub mod error;
 pub mod manager;
 mod motion;
-mod noise;
+pub mod noise;
 mod procedure;
 pub mod progress;
 pub mod record;
@@ -143,10 +143,14 @@ impl std::fmt::Display for StepState {
     }
 }
 
-/// A run's kind (migration 0004's `runs.kind`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type)]
+/// A run's kind (migration 0004's `runs.kind`): a lever-arm calibration or a noise
+/// recording.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
+)]
 #[serde(rename_all = "snake_case")]
 #[sqlx(type_name = "TEXT", rename_all = "snake_case")]
+#[schema(as = RunKindName)]
 pub enum RunKind {
     LeverArm,
     Noise,

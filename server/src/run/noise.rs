@@ -14,8 +14,9 @@ use std::time::Duration;
 
 use calib_solver::allan::{AllanAccumulator, AllanAnalysis, block_samples_for};
 use calib_solver::geometry::G;
-use serde_json::{Value, json};
+use serde::Serialize;
 use table_driver::table::{AxisSel, TableHandle};
+use utoipa::ToSchema;
 
 use super::progress::Publisher;
 use super::recorder::Recorder;
@@ -172,7 +173,7 @@ impl NoiseRun {
         self.progress.state(RunState::Solving);
         self.progress.words("fitting the noise model");
         let result = tokio::task::spawn_blocking(move || {
-            result_json(&acc, rate_hz, duration_s, first, last, recorded, lost)
+            noise_result(&acc, rate_hz, duration_s, first, last, recorded, lost)
         })
         .await
         .map_err(|e| Stop::Analysis(e.to_string()))?
@@ -193,58 +194,71 @@ const UG_PER_MPS2: f64 = 1.0 / (1e-6 * G);
 /// °/h per rad/s.
 const DPH_PER_RADPS: f64 = 180.0 / std::f64::consts::PI * 3600.0;
 
+/// A figure the fit could state; `None` (null) where it is not finite.
+fn finite(x: f64) -> Option<f64> {
+    x.is_finite().then_some(x)
+}
+
 /// One accelerometer's figures (µg units) from its Allan analysis.
-fn accel_json(index: usize, a: &AllanAnalysis) -> Value {
+fn accelerometer(index: usize, a: &AllanAnalysis) -> NoiseAccelerometer {
     let k = UG_PER_MPS2;
     let f = &a.fit;
-    json!({
-        "index": index,
-        "white_ug_rthz": f.white.value * k,
-        "white_ug_rthz_u": f.white.u * k,
-        "bias_walk_ug_rts": f.bias_walk.value * k,
-        "bias_walk_ug_rts_u": f.bias_walk.u * k,
-        "bias_instability_ug": f.bias_instability.value * k,
-        "bias_instability_ug_u": f.bias_instability.u * k,
-        "bias_instability_ieee952_ug": f.bias_instability_ieee952() * k,
-        "reduced_chi2": f.reduced_chi2,
-        "allan": a.points.iter().map(|p| json!({
-            "tau_s": p.tau_s,
-            "adev_ug": p.adev * k,
-            "adev_low_ug": p.adev_low * k,
-            "adev_high_ug": p.adev_high * k,
-            "edf": p.edf,
-        })).collect::<Vec<_>>(),
-    })
+    NoiseAccelerometer {
+        index,
+        white_ug_rthz: finite(f.white.value * k),
+        white_ug_rthz_u: finite(f.white.u * k),
+        bias_walk_ug_rts: finite(f.bias_walk.value * k),
+        bias_walk_ug_rts_u: finite(f.bias_walk.u * k),
+        bias_instability_ug: finite(f.bias_instability.value * k),
+        bias_instability_ug_u: finite(f.bias_instability.u * k),
+        bias_instability_ieee952_ug: finite(f.bias_instability_ieee952() * k),
+        reduced_chi2: finite(f.reduced_chi2),
+        allan: a
+            .points
+            .iter()
+            .map(|p| AllanPointUg {
+                tau_s: p.tau_s,
+                adev_ug: finite(p.adev * k),
+                adev_low_ug: finite(p.adev_low * k),
+                adev_high_ug: finite(p.adev_high * k),
+                edf: finite(p.edf),
+            })
+            .collect(),
+    }
 }
 
 /// One gyro's figures: angle random walk °/√h (= N in °/h·√h / 60), bias instability
 /// °/h, rate random walk °/h/√h; the ADEV in °/h.
-fn gyro_json(index: usize, a: &AllanAnalysis) -> Value {
+fn gyro(index: usize, a: &AllanAnalysis) -> NoiseGyro {
     let d = DPH_PER_RADPS;
     let f = &a.fit;
     // N (rad/s·√s) → °/√h: ×(180/π)·60; K (rad/s/√s) → °/h/√h: ×(180/π)·3600·60.
     let arw = d / 60.0;
     let rrw = d * 60.0;
-    json!({
-        "index": index,
-        "arw_deg_rth": f.white.value * arw,
-        "arw_deg_rth_u": f.white.u * arw,
-        "bias_instability_deg_h": f.bias_instability.value * d,
-        "bias_instability_deg_h_u": f.bias_instability.u * d,
-        "rate_random_walk_deg_h_rth": f.bias_walk.value * rrw,
-        "rate_random_walk_deg_h_rth_u": f.bias_walk.u * rrw,
-        "reduced_chi2": f.reduced_chi2,
-        "allan": a.points.iter().map(|p| json!({
-            "tau_s": p.tau_s,
-            "adev_deg_h": p.adev * d,
-            "adev_low_deg_h": p.adev_low * d,
-            "adev_high_deg_h": p.adev_high * d,
-            "edf": p.edf,
-        })).collect::<Vec<_>>(),
-    })
+    NoiseGyro {
+        index,
+        arw_deg_rth: finite(f.white.value * arw),
+        arw_deg_rth_u: finite(f.white.u * arw),
+        bias_instability_deg_h: finite(f.bias_instability.value * d),
+        bias_instability_deg_h_u: finite(f.bias_instability.u * d),
+        rate_random_walk_deg_h_rth: finite(f.bias_walk.value * rrw),
+        rate_random_walk_deg_h_rth_u: finite(f.bias_walk.u * rrw),
+        reduced_chi2: finite(f.reduced_chi2),
+        allan: a
+            .points
+            .iter()
+            .map(|p| AllanPointDegH {
+                tau_s: p.tau_s,
+                adev_deg_h: finite(p.adev * d),
+                adev_low_deg_h: finite(p.adev_low * d),
+                adev_high_deg_h: finite(p.adev_high * d),
+                edf: finite(p.edf),
+            })
+            .collect(),
+    }
 }
 
-fn result_json(
+fn noise_result(
     acc: &[AllanAccumulator],
     rate_hz: f64,
     duration_s: f64,
@@ -252,51 +266,119 @@ fn result_json(
     last: u64,
     samples: u64,
     lost: u64,
-) -> Result<Value, String> {
+) -> Result<NoiseResult, String> {
     let mut accels = Vec::new();
     let mut gyros = Vec::new();
     for (c, a) in acc.iter().enumerate() {
         let an = a.finish().map_err(|e| e.to_string())?;
         if c < 3 {
-            accels.push(accel_json(c + 1, &an));
+            accels.push(accelerometer(c + 1, &an));
         } else {
-            gyros.push(gyro_json(c - 2, &an));
+            gyros.push(gyro(c - 2, &an));
         }
     }
-    Ok(json!({
-        "kind": "noise",
-        "duration_s": duration_s,
-        "rate_hz": rate_hz,
-        "first_index": first,
-        "last_index": last,
-        "samples": samples,
-        "lost": lost,
-        "tau0_s": acc[0].tau0_s(),
-        "convention": "IEEE Std 952 overlapping Allan deviation: ADEV² = N²/τ + B² + K²·τ/3; \
-                       B is the ADEV floor (IEEE 952's coefficient is B/0.664); every *_u is a \
-                       standard uncertainty (k = 1); the allan band is 68.3 %",
-        "accelerometers": accels,
-        "gyros": gyros,
-    }))
+    Ok(NoiseResult {
+        kind: "noise".into(),
+        duration_s,
+        rate_hz,
+        first_index: first,
+        last_index: last,
+        samples,
+        lost,
+        tau0_s: acc[0].tau0_s(),
+        convention: "IEEE Std 952 overlapping Allan deviation: ADEV² = N²/τ + B² + K²·τ/3; \
+                     B is the ADEV floor (IEEE 952's coefficient is B/0.664); every *_u is a \
+                     standard uncertainty (k = 1); the allan band is 68.3 %"
+            .into(),
+        accelerometers: accels,
+        gyros,
+    })
 }
 
-fn summary(result: &Value) -> String {
-    let accs = result["accelerometers"]
-        .as_array()
-        .cloned()
-        .unwrap_or_default();
-    let parts: Vec<String> = accs
+fn summary(result: &NoiseResult) -> String {
+    let f = |x: Option<f64>| x.unwrap_or(f64::NAN);
+    let parts: Vec<String> = result
+        .accelerometers
         .iter()
         .map(|a| {
             format!(
                 "accelerometer {}: N = {:.1} ± {:.1} µg/√Hz, K = {:.3} ± {:.3} µg/√s",
-                a["index"],
-                a["white_ug_rthz"].as_f64().unwrap_or(f64::NAN),
-                a["white_ug_rthz_u"].as_f64().unwrap_or(f64::NAN),
-                a["bias_walk_ug_rts"].as_f64().unwrap_or(f64::NAN),
-                a["bias_walk_ug_rts_u"].as_f64().unwrap_or(f64::NAN),
+                a.index,
+                f(a.white_ug_rthz),
+                f(a.white_ug_rthz_u),
+                f(a.bias_walk_ug_rts),
+                f(a.bias_walk_ug_rts_u),
             )
         })
         .collect();
     format!("noise figures: {}", parts.join("; "))
+}
+
+/// A noise run's result, as stored and served. Figures the fit cannot state
+/// (non-finite) are null; every `*_u` is a standard uncertainty.
+#[derive(Serialize, ToSchema)]
+pub struct NoiseResult {
+    /// Always `noise`.
+    pub kind: String,
+    pub duration_s: f64,
+    pub rate_hz: f64,
+    pub first_index: u64,
+    pub last_index: u64,
+    pub samples: u64,
+    pub lost: u64,
+    pub tau0_s: f64,
+    /// The Allan convention of the figures, in words.
+    pub convention: String,
+    pub accelerometers: Vec<NoiseAccelerometer>,
+    pub gyros: Vec<NoiseGyro>,
+}
+
+/// One accelerometer's noise figures, µg units.
+#[derive(Serialize, ToSchema)]
+pub struct NoiseAccelerometer {
+    pub index: usize,
+    pub white_ug_rthz: Option<f64>,
+    pub white_ug_rthz_u: Option<f64>,
+    pub bias_walk_ug_rts: Option<f64>,
+    pub bias_walk_ug_rts_u: Option<f64>,
+    pub bias_instability_ug: Option<f64>,
+    pub bias_instability_ug_u: Option<f64>,
+    pub bias_instability_ieee952_ug: Option<f64>,
+    pub reduced_chi2: Option<f64>,
+    pub allan: Vec<AllanPointUg>,
+}
+
+/// One τ of an accelerometer's overlapping Allan deviation, µg, with its 68 % band.
+#[derive(Serialize, ToSchema)]
+pub struct AllanPointUg {
+    pub tau_s: f64,
+    pub adev_ug: Option<f64>,
+    pub adev_low_ug: Option<f64>,
+    pub adev_high_ug: Option<f64>,
+    pub edf: Option<f64>,
+}
+
+/// One gyro's noise figures: angle random walk °/√h, bias instability °/h, rate random
+/// walk °/h/√h.
+#[derive(Serialize, ToSchema)]
+pub struct NoiseGyro {
+    pub index: usize,
+    pub arw_deg_rth: Option<f64>,
+    pub arw_deg_rth_u: Option<f64>,
+    pub bias_instability_deg_h: Option<f64>,
+    pub bias_instability_deg_h_u: Option<f64>,
+    pub rate_random_walk_deg_h_rth: Option<f64>,
+    pub rate_random_walk_deg_h_rth_u: Option<f64>,
+    pub reduced_chi2: Option<f64>,
+    pub allan: Vec<AllanPointDegH>,
+}
+
+/// One τ of a gyro's overlapping Allan deviation, °/h, with its 68 % band.
+#[derive(Serialize, ToSchema)]
+pub struct AllanPointDegH {
+    pub tau_s: f64,
+    pub adev_deg_h: Option<f64>,
+    pub adev_low_deg_h: Option<f64>,
+    pub adev_high_deg_h: Option<f64>,
+    pub edf: Option<f64>,
 }

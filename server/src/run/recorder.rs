@@ -164,10 +164,12 @@ impl Recorder {
         self.writer.flush().await
     }
 
-    pub async fn result(&self, result: &serde_json::Value) -> Result<(), StorageError> {
+    pub async fn result(&self, result: &impl serde::Serialize) -> Result<(), StorageError> {
+        let result_json = serde_json::to_string(result)
+            .map_err(|e| StorageError::Fault(format!("the result does not serialise: {e}")))?;
         self.send(Write::Result {
             run_id: self.run_id,
-            result_json: result.to_string(),
+            result_json,
         })
         .await
     }

@@ -233,6 +233,32 @@ pub fn noise_steps() -> Vec<StepRow> {
     vec![pending_step(0, 1, 0.0, 0.0, StepKind::Static, None)]
 }
 
+/// `POST /api/runs` body: every field optional (the spec's default plan and timing).
+#[derive(Debug, Clone, Default, serde::Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateRun {
+    pub label: Option<String>,
+    pub plan: Option<calib_solver::Plan>,
+    pub imu: Option<calib_solver::ImuLayout>,
+    /// IMU warm-up before the first position, s of the sample clock (default: the
+    /// station's `--warmup-s`).
+    pub warmup_s: Option<f64>,
+    /// The operator accepts a rank-deficient plan (default false: refused with 422);
+    /// the result then reports the blind components `observable: false`.
+    pub allow_unobservable: Option<bool>,
+    /// The unit under test: `{"model", "serial"}`, both optional.
+    pub unit: Option<crate::handover::Unit>,
+    /// Who runs the calibration (stated on the certificate).
+    pub operator: Option<String>,
+    /// `{"nominal_rho_mm": [[x, y, z] per accelerometer], "tolerance_mm": t}`: the
+    /// result then carries the verdict by ILAC-G8's guarded rule.
+    pub acceptance: Option<calib_solver::acceptance::Criterion>,
+    /// `lever_arm` (default) or `noise` (the IMU at rest for `duration_s`; no `plan`).
+    pub kind: Option<String>,
+    /// Noise runs: seconds of the sample clock to record (default 3600, ≤ 86400).
+    pub duration_s: Option<f64>,
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
