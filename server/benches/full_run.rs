@@ -1,7 +1,9 @@
 //! The full default plan (calibration-method.md: 5 positions, 8 azimuths × 60 s,
 //! 64 revolutions at 90 °/s) on the built-in simulator at maximum speed, through the
 //! whole station (devices, procedure, SQLite logging of every sample, solve): wall time
-//! and peak memory (VmHWM).
+//! and peak memory (VmHWM); then the time `GET /api/runs/{id}` and `GET
+//! /api/runs/{id}/steps` take on that run of millions of samples, through the station's
+//! router (service-contract.md: milliseconds for any run size).
 //!
 //! `cargo bench -p server --bench full_run`
 
@@ -59,6 +61,12 @@ async fn main() -> anyhow::Result<()> {
     if let Some(kib) = vm_hwm_kib() {
         println!("  peak memory (VmHWM) {:.1} MiB", kib as f64 / 1024.0);
     }
+    for path in [format!("/api/runs/{id}"), format!("/api/runs/{id}/steps")] {
+        let (median, max) = time_get(&state, &path, 50).await?;
+        println!(
+            "  GET {path}: median {median:.2} ms, max {max:.2} ms over 50 requests ({samples} samples logged)"
+        );
+    }
     if let Some(truth) = truth {
         for (k, a) in result["accelerometers"]
             .as_array()
@@ -86,4 +94,23 @@ async fn main() -> anyhow::Result<()> {
     }
     station.stop().await;
     Ok(())
+}
+
+/// Median and largest time of `n` GETs of `path` through the station's router.
+async fn time_get(state: &server::AppState, path: &str, n: usize) -> anyhow::Result<(f64, f64)> {
+    use tower::ServiceExt;
+    let app = server::app(state.clone());
+    let mut ms = Vec::with_capacity(n);
+    for _ in 0..n {
+        let req = axum::http::Request::get(path)
+            .header("host", "localhost")
+            .body(axum::body::Body::empty())?;
+        let t = Instant::now();
+        let resp = app.clone().oneshot(req).await?;
+        anyhow::ensure!(resp.status().is_success(), "GET {path}: {}", resp.status());
+        axum::body::to_bytes(resp.into_body(), usize::MAX).await?;
+        ms.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok((ms[n / 2], ms[n - 1]))
 }

@@ -2,13 +2,14 @@
 //! logs every IMU sample to SQLite, solves the lever arms and serves the REST API of
 //! `service-contract.md` (plus ARCHITECTURE.md's) and the technician's page.
 //!
-//! - [`config`]: flags and `STATION_*` variables.
+//! - [`config`]: flags and `STATION_*` variables; [`dblock`]: one station per database.
 //! - [`storage`]: SQLite (all SQL) and the writer task.
 //! - [`devices`]: the table client and the IMU pump task (live stats, forwarding).
 //! - [`run`]: the run manager, request checks, and the run tasks (lever-arm procedure,
-//!   noise run) on a shared sample source, recorder and progress.
+//!   noise run) on a shared sample source, recorder and progress; [`solve`]: steps →
+//!   solver, predictions; [`planning`], [`run_meta`]: plan design, noise models, kinds.
 //! - [`api`], [`station_view`], [`table_api`] (manual table control), [`web`],
-//!   [`openapi`]: HTTP.
+//!   [`openapi`]: HTTP, behind [`guard`] and served by [`http`].
 //! - [`table_geometry`]: `--table-geometry`, the table's wiring.
 //! - [`handover`], [`certificate`]: run metadata, verdict, calibration file, unit
 //!   history, deleting; the certificate PDF.
