@@ -46,28 +46,6 @@ pub struct Health {
     pub status: &'static str,
 }
 
-/// A JSON body whose objects list their members in sorted order, as the station has
-/// always written the bodies it once built as `serde_json::Value` (serde_json without
-/// `preserve_order` keeps a map's members sorted): `GET /api/station` and the
-/// predictions. The page lists some members in the order it reads them.
-pub struct SortedJson<T>(pub T);
-
-impl<T: Serialize> IntoResponse for SortedJson<T> {
-    fn into_response(self) -> Response {
-        match serde_json::to_value(&self.0) {
-            Ok(v) => Json(v).into_response(),
-            Err(e) => ApiError::Internal(e.into()).into_response(),
-        }
-    }
-}
-
-/// `serialize_with` for a member written as [`SortedJson`] writes a body.
-pub fn sorted<T: Serialize, S: serde::Serializer>(value: &T, s: S) -> Result<S::Ok, S::Error> {
-    serde_json::to_value(value)
-        .map_err(serde::ser::Error::custom)?
-        .serialize(s)
-}
-
 #[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct ProgressView {
     pub fraction: f64,
@@ -208,10 +186,8 @@ pub async fn healthz() -> Json<Health> {
 
 #[utoipa::path(get, path = "/api/station",
     responses((status = 200, description = "devices, connection, counters", body = crate::station_view::StationView)))]
-pub async fn station(
-    State(state): State<AppState>,
-) -> SortedJson<crate::station_view::StationView> {
-    SortedJson(crate::station_view::StationView::read(&state).await)
+pub async fn station(State(state): State<AppState>) -> Json<crate::station_view::StationView> {
+    Json(crate::station_view::StationView::read(&state).await)
 }
 
 #[utoipa::path(get, path = "/api/runs", params(crate::handover::routes::ListQuery),
@@ -533,8 +509,8 @@ pub async fn samples_csv(
 pub async fn predict(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<PredictRequest>,
-) -> Result<SortedJson<crate::planning::PredictResponse>, ApiError> {
-    Ok(SortedJson(crate::planning::predict(&state, req).await?))
+) -> Result<Json<crate::planning::PredictResponse>, ApiError> {
+    Ok(Json(crate::planning::predict(&state, req).await?))
 }
 
 // ---------------------------------------------------------------------------------

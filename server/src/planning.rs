@@ -207,8 +207,6 @@ pub struct DesignResponse {
     /// Valid for `POST /api/runs` as it stands.
     pub plan: Plan,
     /// As `POST /api/plan/predict` answers for this plan.
-    // Its members in predict's order too.
-    #[serde(serialize_with = "crate::api::sorted")]
     pub predicted: PredictResponse,
     /// Largest expanded U (k = 2) over all components, mm.
     pub worst_expanded_mm: f64,

@@ -93,7 +93,7 @@ export function countersList(c) {
     ["discarded_bytes", "Discarded bytes", c.discarded_bytes, "bytes dropped while resynchronising (garbage, partial frames)"],
     ["device_errors", "Device errors", c.device_errors, "$VNERR reports from the IMU"],
   ];
-  const reasons = c.rejected_by_reason && typeof c.rejected_by_reason === "object" ? Object.entries(c.rejected_by_reason).filter(([, v]) => v) : [];
+  const reasons = c.rejected_by_reason && typeof c.rejected_by_reason === "object" ? Object.entries(c.rejected_by_reason).filter(([, v]) => v).sort(([a], [b]) => a.localeCompare(b)) : [];
   return [
     ...items.flatMap(([key, label, v, help]) => [
       el("dt", { title: help }, label),
