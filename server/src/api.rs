@@ -520,7 +520,7 @@ pub async fn predict(
 const PROGRESS_EVERY: Duration = Duration::from_millis(200);
 
 #[utoipa::path(get, path = "/api/runs/{id}/events", params(("id" = String, Path)),
-    responses((status = 200, description = "SSE: `progress` events, then `end`", content_type = "text/event-stream"),
+    responses((status = 200, description = "SSE: `progress` events (data: the `ProgressEvent` schema), then `end` (data: `RunView`)", content_type = "text/event-stream"),
         (status = 404, body = ErrorBody)))]
 pub async fn run_events(
     State(state): State<AppState>,
@@ -594,19 +594,35 @@ async fn next_event(mut s: SseState) -> Option<(Result<Event, Infallible>, SseSt
     }
 }
 
+/// An SSE `progress` event's data: the run body with the live progress, the IMU's
+/// newest sample and its reader's counters.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct ProgressEvent {
+    #[serde(flatten)]
+    pub run: RunView,
+    /// The IMU's newest sample (10 ms means), null before the first.
+    pub live: Option<crate::devices::LiveView>,
+    pub counters: table_driver::imu::ImuCountersSnapshot,
+}
+
 async fn progress_event(state: &AppState, id: i64, p: &RunProgress) -> Event {
-    let mut body = match run_view(state, id).await {
-        Ok(v) => serde_json::to_value(v).unwrap_or_default(),
-        Err(_) => serde_json::json!({"id": id.to_string()}),
-    };
-    body["state"] = p.state.as_str().into();
-    body["progress"] = serde_json::to_value(progress_view(p)).unwrap_or_default();
-    body["live"] = state.devices.live_json();
-    body["counters"] = serde_json::to_value(state.devices.imu_counters()).unwrap_or_default();
-    Event::default()
-        .event("progress")
-        .json_data(body)
-        .unwrap_or_default()
+    let event = Event::default().event("progress");
+    match run_view(state, id).await {
+        Ok(mut run) => {
+            run.state = p.state;
+            run.progress = progress_view(p);
+            event.json_data(ProgressEvent {
+                run,
+                live: state.devices.live(),
+                counters: state.devices.imu_counters(),
+            })
+        }
+        // The run's row could not be read (a storage fault): say so, keep streaming.
+        Err(e) => {
+            event.json_data(serde_json::json!({"id": id.to_string(), "error": e.to_string()}))
+        }
+    }
+    .unwrap_or_default()
 }
 
 async fn end_event(state: &AppState, id: i64) -> Event {

@@ -218,10 +218,6 @@ impl Devices {
         *self.live.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub fn live_json(&self) -> serde_json::Value {
-        serde_json::to_value(self.live()).unwrap_or_default()
-    }
-
     /// Why the IMU is not connected, or `None` while it is.
     pub fn imu_error(&self) -> Option<String> {
         if self.imu_counters.is_disconnected() {

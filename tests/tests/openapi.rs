@@ -6,6 +6,8 @@
 
 use std::time::Duration;
 
+use eventsource_stream::Eventsource;
+use futures::StreamExt;
 use serde_json::{Value, json};
 use station_tests::InProcess;
 
@@ -70,6 +72,24 @@ impl Doc {
         schema["$schema"] = json!("https://json-schema.org/draft/2020-12/schema");
         let validator = jsonschema::validator_for(&schema)
             .unwrap_or_else(|e| panic!("{method} {path} {status}: schema does not compile: {e}"));
+        validator
+            .iter_errors(body)
+            .map(|e| format!("at {}: {e}", e.instance_path()))
+            .collect()
+    }
+
+    /// How `body` departs from the component schema `name` (every object closed).
+    fn component_errors(&self, name: &str, body: &Value) -> Vec<String> {
+        let schemas = &self.doc["components"]["schemas"];
+        assert!(
+            schemas[name].is_object(),
+            "the document has no schema {name}"
+        );
+        let mut schema = json!({"$ref": format!("#/components/schemas/{name}")});
+        schema["components"] = closed(&self.doc["components"], schemas);
+        schema["$schema"] = json!("https://json-schema.org/draft/2020-12/schema");
+        let validator = jsonschema::validator_for(&schema)
+            .unwrap_or_else(|e| panic!("{name}: schema does not compile: {e}"));
         validator
             .iter_errors(body)
             .map(|e| format!("at {}: {e}", e.instance_path()))
@@ -312,11 +332,47 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     .await;
     assert_eq!(s, 201, "{v}");
     let noise_id = v["id"].as_str().unwrap().to_string();
-    let end = st
+    // Its live events: each `progress` event's data is a ProgressEvent, `end`'s a RunView.
+    let resp = st
         .api()
-        .wait_end(&noise_id, std::time::Duration::from_secs(120))
+        .http
+        .get(format!("{}/api/runs/{noise_id}/events", st.base))
+        .send()
         .await
         .unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    d.seen
+        .push(("get".into(), "/api/runs/{id}/events".into(), 200));
+    let (mut progress, mut end) = (0, None);
+    let mut events = resp.bytes_stream().eventsource();
+    let read = async {
+        while let Some(ev) = events.next().await {
+            let ev = ev.expect("a well-formed SSE event");
+            let v: Value = serde_json::from_str(&ev.data).expect("SSE data is JSON");
+            let schema = match ev.event.as_str() {
+                "progress" => "ProgressEvent",
+                "end" => "RunView",
+                other => panic!("unexpected SSE event `{other}`: {v}"),
+            };
+            let errors = d.component_errors(schema, &v);
+            assert!(
+                errors.is_empty(),
+                "SSE `{}` does not match {schema}:\n{}\ndata: {v}",
+                ev.event,
+                errors.join("\n")
+            );
+            if ev.event == "end" {
+                end = Some(v);
+                break;
+            }
+            progress += 1;
+        }
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(120), read)
+        .await
+        .expect("the noise run's events end within 120 s");
+    let end = end.expect("an `end` event");
+    assert!(progress > 0, "no `progress` event before the end");
     assert_eq!(end["state"], "completed", "{end}");
     let (s, _) = checked(
         d,
