@@ -8,44 +8,25 @@ use crate::AppState;
 use crate::run::StepStats;
 use crate::storage::StepRow;
 
-/// Solves the lever arms from the finished steps; the JSON is the result body.
-pub fn solve(
-    state: &AppState,
-    plan: &Plan,
-    imu: &ImuLayout,
-    geometry: &TableGeometry,
-    steps: &[(StepRow, StepStats)],
-) -> Result<serde_json::Value, String> {
-    solve_with_noise(state, plan, imu, geometry, steps, &state.config.noise())
-}
-
-/// As [`solve`] with the run's own noise model (its unit's noise run, when it has one).
-pub fn solve_with_noise(
-    state: &AppState,
-    plan: &Plan,
-    imu: &ImuLayout,
-    geometry: &TableGeometry,
-    steps: &[(StepRow, StepStats)],
-    noise: &calib_solver::NoiseModel,
-) -> Result<serde_json::Value, String> {
-    solve_steps(plan, imu, geometry, steps, noise, &state.config.type_b())
-}
-
-/// Solves the lever arms from the finished steps with the given noise model and Type B
-/// inputs (what a run task holds); the JSON is the result body.
+/// Solves the lever arms from a run's steps (every one finished, its statistics in
+/// [`StepRow::stats`]) with the run's noise model and Type B inputs.
 pub fn solve_steps(
     plan: &Plan,
     imu: &ImuLayout,
     geometry: &TableGeometry,
-    steps: &[(StepRow, StepStats)],
+    steps: &[StepRow],
     noise: &calib_solver::NoiseModel,
     type_b: &calib_solver::TypeBInputs,
-) -> Result<serde_json::Value, String> {
+) -> Result<calib_solver::Calibration, String> {
     let mut positions = Vec::with_capacity(plan.positions.len());
     for k in 1..=plan.positions.len() as i64 {
         let mut statics: Vec<(f64, StaticStats)> = Vec::new();
         let mut rotation = None;
-        for (row, stats) in steps.iter().filter(|(r, _)| r.position == k) {
+        for row in steps.iter().filter(|r| r.position == k) {
+            let stats = row
+                .stats
+                .as_ref()
+                .ok_or_else(|| format!("step {} has no statistics", row.index))?;
             match stats {
                 StepStats::Static(s) => statics.push((row.azimuth_deg.unwrap_or(0.0), s.clone())),
                 StepStats::Rotation(r) => rotation = Some(r.clone()),
@@ -67,8 +48,7 @@ pub fn solve_steps(
         type_b: *type_b,
         positions,
     };
-    let cal = calib_solver::solve(&input).map_err(|e| e.to_string())?;
-    serde_json::to_value(cal).map_err(|e| e.to_string())
+    calib_solver::solve(&input).map_err(|e| e.to_string())
 }
 
 /// The prediction of a valid plan with the given noise model (a request's `noise` or a

@@ -250,6 +250,29 @@ pub(crate) struct RunContext {
     pub samples: mpsc::Receiver<Sample>,
 }
 
+impl RunContext {
+    /// The pieces every run task works with: the station it runs on, its sample source
+    /// (abort, shutdown, IMU timeout), its one write path and its progress publisher.
+    fn into_parts(
+        self,
+    ) -> (
+        RunEnv,
+        source::SampleSource,
+        recorder::Recorder,
+        progress::Publisher,
+    ) {
+        let src = source::SampleSource::new(
+            self.samples,
+            self.abort,
+            self.env.shutdown.clone(),
+            self.env.timing.imu_timeout_s,
+            self.env.devices.clone(),
+        );
+        let rec = recorder::Recorder::new(self.env.writer.clone(), self.id);
+        (self.env, src, rec, progress::Publisher::new(self.progress))
+    }
+}
+
 /// Why a procedure stopped before its end (internal: it ends the run `aborted`,
 /// `interrupted` or `failed` with these words as its `error`).
 #[derive(Debug, thiserror::Error)]

@@ -35,21 +35,16 @@ pub(super) struct Spec {
 
 /// Carries out the noise run to its end (the end written and published).
 pub(super) async fn run(ctx: RunContext, spec: Spec) {
-    let env = ctx.env;
+    let id = ctx.id;
+    let (env, src, rec, progress) = ctx.into_parts();
     let mut run = NoiseRun {
-        id: ctx.id,
+        id,
         spec,
         timing: env.timing,
         table: env.devices.table.clone(),
-        src: SampleSource::new(
-            ctx.samples,
-            ctx.abort,
-            env.shutdown.clone(),
-            env.timing.imu_timeout_s,
-            env.devices.clone(),
-        ),
-        rec: Recorder::new(env.writer.clone(), ctx.id),
-        progress: Publisher::new(ctx.progress),
+        src,
+        rec,
+        progress,
     };
     run.execute().await;
 }

@@ -61,21 +61,16 @@ struct Procedure {
 
 impl Procedure {
     fn new(ctx: RunContext, spec: Spec) -> Self {
-        let env = ctx.env;
+        let id = ctx.id;
+        let (env, src, rec, progress) = ctx.into_parts();
         let mut p = Procedure {
-            id: ctx.id,
+            id,
             timing: env.timing,
             // Pinned: a table unplugged and replugged under the run fails it.
             table: env.devices.table.pinned(),
-            src: SampleSource::new(
-                ctx.samples,
-                ctx.abort,
-                env.shutdown.clone(),
-                env.timing.imu_timeout_s,
-                env.devices.clone(),
-            ),
-            rec: Recorder::new(env.writer.clone(), ctx.id),
-            progress: Publisher::new(ctx.progress),
+            src,
+            rec,
+            progress,
             plan_s: 0.0,
             done_s: 0.0,
             spec,
@@ -499,20 +494,12 @@ impl Procedure {
         self.rec.flush_batch().await?;
         self.set_state(RunState::Solving, false).await?;
         self.progress.label("solving".into(), None);
-        let mut stats = Vec::with_capacity(self.spec.steps.len());
-        for s in &self.spec.steps {
-            let st = s
-                .stats
-                .clone()
-                .ok_or_else(|| Stop::Solve(format!("step {} has no statistics", s.index)))?;
-            stats.push((s.clone(), st));
-        }
         let spec = &self.spec;
         let result = crate::solve::solve_steps(
             &spec.plan,
             &spec.imu,
             &spec.geometry,
-            &stats,
+            &spec.steps,
             &spec.noise,
             &spec.type_b,
         )
