@@ -15,6 +15,39 @@ use tokio::sync::oneshot;
 
 pub mod no_socket;
 
+/// Polls run `id`'s body (`fetch`) every 50 ms until `pred` holds; fails naming the last
+/// body once `timeout` has passed. Shared by [`Api`] and [`no_socket::OneShot`].
+pub async fn poll_run<F, Fut>(
+    id: &str,
+    timeout: Duration,
+    mut fetch: F,
+    pred: impl Fn(&Value) -> bool,
+) -> Result<Value>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<Value>>,
+{
+    let deadline = Instant::now() + timeout;
+    loop {
+        let v = fetch().await?;
+        if pred(&v) {
+            return Ok(v);
+        }
+        if Instant::now() > deadline {
+            bail!("run {id}: condition not reached within {timeout:?}; last {v}");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Whether a run body shows a terminal state.
+pub fn has_ended(v: &Value) -> bool {
+    matches!(
+        v["state"].as_str(),
+        Some("completed" | "failed" | "aborted" | "interrupted")
+    )
+}
+
 /// The short plan of the issue: 3 s dwell, 1 s settle, 12 revolutions at 180 °/s,
 /// the default five positions and eight azimuths.
 pub fn short_plan() -> Value {
@@ -191,28 +224,12 @@ impl Api {
         timeout: Duration,
         pred: impl Fn(&Value) -> bool,
     ) -> Result<Value> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            let v = self.run(id).await?;
-            if pred(&v) {
-                return Ok(v);
-            }
-            if Instant::now() > deadline {
-                bail!("run {id}: condition not reached within {timeout:?}; last {v}");
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        poll_run(id, timeout, || self.run(id), pred).await
     }
 
     /// Waits for a terminal state and returns the run body.
     pub async fn wait_end(&self, id: &str, timeout: Duration) -> Result<Value> {
-        self.wait_run(id, timeout, |v| {
-            matches!(
-                v["state"].as_str(),
-                Some("completed" | "failed" | "aborted" | "interrupted")
-            )
-        })
-        .await
+        self.wait_run(id, timeout, has_ended).await
     }
 }
 

@@ -2,7 +2,7 @@
 //! station's `Router` with `tower::ServiceExt::oneshot` (the HTTP guard, body limits,
 //! token check and handlers all run; only the TCP server is left out).
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
 use axum::Router;
@@ -157,28 +157,12 @@ impl OneShot {
         timeout: Duration,
         pred: impl Fn(&Value) -> bool,
     ) -> Result<Value> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            let v = self.run(id).await?;
-            if pred(&v) {
-                return Ok(v);
-            }
-            if Instant::now() > deadline {
-                bail!("run {id}: condition not reached within {timeout:?}; last {v}");
-            }
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        crate::poll_run(id, timeout, || self.run(id), pred).await
     }
 
     /// Waits for a terminal state and returns the run body.
     pub async fn wait_end(&self, id: &str, timeout: Duration) -> Result<Value> {
-        self.wait_run(id, timeout, |v| {
-            matches!(
-                v["state"].as_str(),
-                Some("completed" | "failed" | "aborted" | "interrupted")
-            )
-        })
-        .await
+        self.wait_run(id, timeout, crate::has_ended).await
     }
 
     /// Ends the run (the table left stopped), the device tasks and the writer.
