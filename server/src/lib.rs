@@ -32,6 +32,7 @@ pub mod station_view;
 pub mod storage;
 pub mod table_api;
 pub mod table_geometry;
+pub mod table_rest;
 pub mod web;
 
 use std::future::Future;
@@ -58,6 +59,8 @@ pub struct AppState {
     pub runs: run::RunManager,
     /// Cancelled when the station shuts down (ends SSE streams and runs).
     pub shutdown: CancellationToken,
+    /// The latest stop of a table found moving with no run of this station's own.
+    pub table_rest: table_rest::TableRest,
 }
 
 /// Every route of the station.
@@ -163,7 +166,7 @@ impl Station {
         }
         let (writer, _stats, writer_task) = storage::Writer::spawn(pool.clone(), 256);
         let shutdown = CancellationToken::new();
-        let (devices, sim_side, background) =
+        let (devices, sim_side, mut background) =
             devices::Devices::connect(&config, sim, shutdown.clone()).await?;
         let state = AppState {
             config: Arc::new(config),
@@ -172,7 +175,22 @@ impl Station {
             devices,
             runs: run::RunManager::default(),
             shutdown,
+            table_rest: table_rest::TableRest::default(),
         };
+        // A table left moving (a station killed mid-spin) is stopped before anything
+        // else may use it; one that connects later, or again, is checked then.
+        let table = state.devices.table.snapshot();
+        let (checked, pending) = if state.devices.table.is_connected() {
+            table_rest::bring_to_rest(&state, "at start-up", &interrupted).await;
+            (table.link, Vec::new())
+        } else {
+            (0, interrupted)
+        };
+        background.push(tokio::spawn(table_rest::watch_links(
+            state.clone(),
+            checked,
+            pending,
+        )));
         Ok(Station {
             state,
             sim: sim_side,

@@ -41,6 +41,10 @@ pub struct TableView {
     /// Controller angles of axes 1, 2, 3 where a completed run and
     /// `POST /api/table/park` leave the table (`--park-deg`).
     pub park_deg: [f64; 3],
+    /// The latest time since start-up the station found the table moving with no run of
+    /// its own (at start-up, or when the link came back) and stopped it; null if never.
+    #[schema(required = true)]
+    pub found_moving: Option<crate::table_rest::FoundMoving>,
 }
 
 /// One controller axis as last read (null until the controller answered).
@@ -142,6 +146,7 @@ impl StationView {
                     .map(|(n, a)| AxisView::new(n, a))
                     .collect(),
                 park_deg,
+                found_moving: None,
             },
             imu: ImuView {
                 spec: imu_spec,
@@ -162,11 +167,13 @@ impl StationView {
     pub async fn read(state: &AppState) -> StationView {
         let active = state.runs.active_id().await;
         let devices = state.devices.status().await;
-        StationView::new(
+        let mut view = StationView::new(
             devices,
             active,
             crate::table_geometry::configured(&state.config),
             state.config.park_deg.0,
-        )
+        );
+        view.table.found_moving = state.table_rest.last();
+        view
     }
 }

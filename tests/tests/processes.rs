@@ -3,7 +3,7 @@
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use serde_json::json;
 use station_tests::{Api, Proc, assert_within_k_uncertainty, csv_rows, short_plan, spawn_station};
@@ -11,9 +11,12 @@ use station_tests::{Api, Proc, assert_within_k_uncertainty, csv_rows, short_plan
 const STATION: &str = env!("CARGO_BIN_EXE_station");
 const PTY_SIM: &str = env!("CARGO_BIN_EXE_pty-sim");
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
+/// How long a table stopped from 180 °/s may take to show at rest (it brakes in well
+/// under a second of simulated time; the rest is a loaded machine's slack).
+const REST_TIMEOUT: Duration = Duration::from_secs(60);
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn short_plan_over_real_ptys_completes_within_2u() {
+/// The pty simulator as a process: it, and its table and IMU pty paths and truth.
+fn spawn_pty_sim() -> (Proc, String, String, table_driver::sim::SimTruth) {
     let mut sim = Command::new(PTY_SIM)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -30,8 +33,13 @@ async fn short_plan_over_real_ptys_completes_within_2u() {
             .to_string()
     };
     let (table, imu, truth) = (get("TABLE"), get("IMU"), get("TRUTH"));
-    let truth: table_driver::sim::SimTruth = serde_json::from_str(&truth).unwrap();
+    let truth = serde_json::from_str(&truth).unwrap();
+    (sim, table, imu, truth)
+}
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn short_plan_over_real_ptys_completes_within_2u() {
+    let (sim, table, imu, truth) = spawn_pty_sim();
     let dir = tempfile::tempdir().unwrap();
     let db = format!("sqlite://{}/station.db", dir.path().display());
     let table = format!("serial:{table}?baud=115200");
@@ -194,6 +202,87 @@ async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
         });
     assert!(stopped, "the table was stopped before exit: {log}");
     drop(station);
+}
+
+/// Issue 19: a station killed (SIGKILL) while the table spins at 180 °/s leaves the
+/// controller spinning (the simulator is its own process, like hardware); the station
+/// started again finds it moving with no run of its own, stops it, says so in the
+/// interrupted run's log and in `GET /api/station`, and the table comes to rest.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_station_restarted_after_sigkill_mid_spin_brings_the_table_to_rest() {
+    let (sim, table, imu, _) = spawn_pty_sim();
+    let dir = tempfile::tempdir().unwrap();
+    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let table = format!("serial:{table}?baud=115200");
+    let imu = format!("serial:{imu}");
+    let args = [
+        "--listen", "127.0.0.1:0", "--db", &db, "--table", &table, "--imu", &imu,
+    ];
+    let (mut station, base) = spawn_station(STATION, &args).unwrap();
+    let api = Api::new(base);
+    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, |v| {
+        v["progress"]["step"]
+            .as_str()
+            .is_some_and(|s| s.contains("rotation"))
+    })
+    .await
+    .unwrap();
+    // At rate: the controller itself says 180 °/s on axis 1.
+    let deadline = Instant::now() + RUN_TIMEOUT;
+    loop {
+        let (_, st) = api.get("/api/station").await.unwrap();
+        let rate = st["table"]["axes"][0]["rate_dps"].as_f64().unwrap_or(0.0);
+        if (rate - 180.0).abs() < 0.01 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "never at 180 °/s: {st}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    station.0.kill().unwrap(); // SIGKILL mid-spin
+    station.0.wait().unwrap();
+    drop(station);
+
+    let (station, base) = spawn_station(STATION, &args).unwrap();
+    let api = Api::new(base);
+    // The table comes to rest (read from the controller: VEL? and STAT? of every axis).
+    let deadline = Instant::now() + REST_TIMEOUT;
+    let st = loop {
+        let (_, st) = api.get("/api/station").await.unwrap();
+        let axes = st["table"]["axes"].as_array().unwrap();
+        if axes
+            .iter()
+            .all(|a| a["rate_dps"].as_f64() == Some(0.0) && a["moving"] == false)
+        {
+            break st;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the restarted station left the table moving: {st}"
+        );
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let found = &st["table"]["found_moving"];
+    assert_eq!(found["axes"], json!([1]), "shown in /api/station: {st}");
+    assert_eq!(found["stopped"], true, "{st}");
+    assert_eq!(found["interrupted_runs"], json!([id]), "{st}");
+    let run = api.run(&id).await.unwrap();
+    assert_eq!(run["state"], "interrupted", "{run}");
+    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    let event = log
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|e| e["kind"] == "table")
+        .filter_map(|e| e["message"].as_str())
+        .find(|m| m.contains("found moving"));
+    let event = event.unwrap_or_else(|| panic!("the run's log says so: {log}"));
+    assert!(
+        event.contains("axis 1 at 180.000 °/s") && event.contains("STOP ALL sent"),
+        "{event}"
+    );
+    drop(station);
+    drop(sim);
 }
 
 /// (A station whose serial devices are absent starts and keeps retrying them, as
