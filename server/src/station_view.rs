@@ -52,6 +52,10 @@ pub struct TableView {
 pub struct AxisView {
     /// 1..3.
     pub axis: u8,
+    /// The controller angle to 0.001° (the in-position tolerance), in one convention
+    /// per axis, after the rounding: [0, 360) for the continuous axis (wired as outer),
+    /// (−180, 180] for the limited ones, as `POS?` reports them (table-protocol.md).
+    /// 359.9996° is 0.000°, never 360.000°.
     #[schema(required = true)]
     pub angle_deg: Option<f64>,
     #[schema(required = true)]
@@ -65,6 +69,8 @@ pub struct AxisView {
     pub enabled: Option<bool>,
     #[schema(required = true)]
     pub in_position: Option<bool>,
+    /// The controller's at-rate bit while the axis turns (never at 0 °/s: an axis
+    /// stopped in rate mode is not "at rate").
     #[schema(required = true)]
     pub at_rate: Option<bool>,
     #[schema(required = true)]
@@ -95,19 +101,38 @@ pub struct ImuView {
     pub counters: ImuCountersSnapshot,
 }
 
+/// A controller angle to 0.001°, wrapped after the rounding into [0, 360) (the
+/// continuous axis) or (−180, 180] (a limited one).
+pub fn shown_angle(deg: f64, continuous: bool) -> f64 {
+    let r = (deg * 1000.0).round() / 1000.0;
+    let w = if continuous {
+        r.rem_euclid(360.0)
+    } else {
+        let w = (r + 180.0).rem_euclid(360.0) - 180.0;
+        if w == -180.0 { 180.0 } else { w }
+    };
+    // rem_euclid of a value just below a multiple can give the modulus itself, and the
+    // subtraction above may leave 1e-13 digits: round again, 0.0 for −0.0.
+    let w = (w * 1000.0).round() / 1000.0;
+    if continuous && w >= 360.0 { 0.0 } else { w + 0.0 }
+}
+
 impl AxisView {
     /// Controller axis `axis` (1..3) from the table client's last values.
-    fn new(axis: u8, a: &AxisSnapshot) -> AxisView {
+    fn new(axis: u8, a: &AxisSnapshot, continuous: bool) -> AxisView {
         let st = a.status;
+        let turning = a
+            .rate_dps
+            .is_some_and(|r| r.abs() >= crate::table_rest::MOVING_DPS);
         AxisView {
             axis,
-            angle_deg: a.angle_deg,
+            angle_deg: a.angle_deg.map(|d| shown_angle(d, continuous)),
             rate_dps: a.rate_dps,
             status: st.map(|s| s.bits()),
             mode: a.mode,
             enabled: st.map(|s| s.enabled()),
             in_position: st.map(|s| s.in_position()),
-            at_rate: st.map(|s| s.at_rate()),
+            at_rate: st.map(|s| s.at_rate() && turning),
             moving: st.map(|s| s.moving()),
             fault: st.map(|s| s.fault()),
         }
@@ -143,7 +168,7 @@ impl StationView {
                 error: table.last_error,
                 axes: (1..)
                     .zip(&table.axes)
-                    .map(|(n, a)| AxisView::new(n, a))
+                    .map(|(n, a)| AxisView::new(n, a, n == geometry.outer.controller_axis))
                     .collect(),
                 park_deg,
                 found_moving: None,
@@ -175,5 +200,36 @@ impl StationView {
         );
         view.table.found_moving = state.table_rest.last();
         view
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::shown_angle;
+
+    #[test]
+    fn angles_are_shown_in_one_convention_per_axis_after_rounding() {
+        for (deg, want) in [
+            (359.9996, 0.0),
+            (360.0, 0.0),
+            (-0.0002, 0.0),
+            (-0.4, 359.6),
+            (359.9994, 359.999),
+            (720.25, 0.25),
+            (12.3456789, 12.346),
+        ] {
+            assert_eq!(shown_angle(deg, true), want, "continuous {deg}");
+        }
+        for (deg, want) in [
+            (-179.9996, 180.0),
+            (180.0, 180.0),
+            (-180.0, 180.0),
+            (-179.9994, -179.999),
+            (190.0, -170.0),
+            (-0.0001, 0.0),
+            (45.0, 45.0),
+        ] {
+            assert_eq!(shown_angle(deg, false), want, "limited {deg}");
+        }
     }
 }

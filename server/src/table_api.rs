@@ -214,6 +214,227 @@ fn finite(field: &str, v: f64) -> Result<(), ApiError> {
 }
 
 // ---------------------------------------------------------------------------------
+// Limits, and commands that change nothing when refused
+
+/// The table's travel limits as the station knows them: the table protocol's angle
+/// ranges (`POS?`: the continuous axis, the one wired as outer, in [0, 360) and
+/// commanded within ±360°; the limited axes in (−180, 180]) and `--max-rate-dps`.
+/// The controller may refuse tighter limits of its own (`!3,OUT OF RANGE`); what was
+/// changed for that command is then undone.
+#[derive(Debug, Clone, Copy)]
+struct Limits {
+    /// Controller axis (1..3) that turns without end (the one wired as outer).
+    continuous: u8,
+    max_rate_dps: f64,
+}
+
+/// Largest |target| of the continuous axis, deg.
+const CONTINUOUS_DEG: f64 = 360.0;
+/// Largest |target| of a limited axis, deg: the protocol's (−180, 180].
+const LIMITED_DEG: f64 = 180.0;
+
+impl Limits {
+    fn of(state: &AppState) -> Limits {
+        Limits {
+            continuous: crate::table_geometry::configured(&state.config)
+                .outer
+                .controller_axis,
+            max_rate_dps: state.config.max_rate_dps,
+        }
+    }
+
+    fn is_continuous(&self, a: Axis) -> bool {
+        a.number() == self.continuous
+    }
+
+    /// A move target of `a`, in the range of its axis.
+    fn check_target(&self, field: &str, a: Axis, deg: f64) -> Result<(), ApiError> {
+        finite(field, deg)?;
+        let n = a.number();
+        if self.is_continuous(a) {
+            if deg.abs() > CONTINUOUS_DEG {
+                return Err(ApiError::invalid(
+                    field,
+                    format!(
+                        "{field} {deg}° is beyond the travel of axis {n}: the continuous axis \
+                         takes targets within ±{CONTINUOUS_DEG}°"
+                    ),
+                ));
+            }
+        } else if !(deg > -LIMITED_DEG && deg <= LIMITED_DEG) {
+            return Err(ApiError::invalid(
+                field,
+                format!(
+                    "{field} {deg}° is beyond the travel limits of axis {n}: (−{LIMITED_DEG}°, \
+                     {LIMITED_DEG}°] (a limited axis, table-protocol.md)"
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// A speed (move velocity or rate), within `--max-rate-dps`.
+    fn check_speed(&self, field: &str, v: f64, positive: bool) -> Result<(), ApiError> {
+        finite(field, v)?;
+        if positive && v <= 0.0 {
+            return Err(ApiError::invalid(
+                field,
+                format!("{field} {v} °/s must be positive"),
+            ));
+        }
+        if v.abs() > self.max_rate_dps {
+            return Err(ApiError::invalid(
+                field,
+                format!(
+                    "{field} {v} °/s is above the table's rate limit of {} °/s \
+                     (--max-rate-dps)",
+                    self.max_rate_dps
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// An axis as found before a manual command changes it.
+#[derive(Debug, Clone, Copy)]
+struct Before {
+    axis: Axis,
+    mode: Mode,
+    enabled: bool,
+}
+
+/// Reads each axis (`MODE?`, `STAT?`, `VEL?`); refuses to switch the mode of one that
+/// moves (the switch would brake it: stop it first).
+async fn before(table: &TableHandle, wanted: &[(Axis, Mode)]) -> Result<Vec<Before>, ApiError> {
+    let mut out = Vec::with_capacity(wanted.len());
+    for &(a, want) in wanted {
+        let q = |c: Command| move |e| table_error(&c, e);
+        let mode = table.mode(a).await.map_err(q(Command::QueryMode(a)))?;
+        let st = table.status(a).await.map_err(q(Command::QueryStatus(a)))?;
+        let rate = table.rate(a).await.map_err(q(Command::QueryVelocity(a)))?;
+        if mode != want && (st.moving() || rate.abs() >= crate::table_rest::MOVING_DPS) {
+            return Err(ApiError::Conflict(format!(
+                "axis {} is moving ({rate:.3} °/s in {} mode): stop it first \
+                 (POST /api/table/stop); nothing was sent",
+                a.number(),
+                mode.as_str()
+            )));
+        }
+        out.push(Before {
+            axis: a,
+            mode,
+            enabled: st.enabled(),
+        });
+    }
+    Ok(out)
+}
+
+/// Sends `cmds` in order; if one is refused, undoes what the accepted ones changed
+/// (motions stopped, modes switched back, axes enabled for it disabled again) and
+/// returns the refusal, saying what was undone.
+async fn send_undoing(
+    table: &TableHandle,
+    found: &[Before],
+    cmds: &[Command],
+) -> Result<Vec<String>, ApiError> {
+    let mut sent = Vec::with_capacity(cmds.len());
+    for (i, cmd) in cmds.iter().enumerate() {
+        if let Err(e) = table.command(*cmd).await {
+            let err = table_error(cmd, e);
+            let undone = undo(table, found, &cmds[..i]).await;
+            return Err(match err {
+                ApiError::Invalid { field, message } => ApiError::Invalid {
+                    field,
+                    message: format!("{message}; {undone}"),
+                },
+                other => other,
+            });
+        }
+        sent.push(cmd.to_string());
+    }
+    Ok(sent)
+}
+
+/// Undoes `accepted` (the commands before a refused one); the words of what it did.
+async fn undo(table: &TableHandle, found: &[Before], accepted: &[Command]) -> String {
+    let mut undo = Vec::new();
+    for c in accepted {
+        if let Command::MoveAbs { axis, .. } | Command::Rate { axis, .. } | Command::Home(AxisSel::One(axis)) = c {
+            undo.push(Command::Stop(AxisSel::One(*axis)));
+        }
+        if let Command::Home(AxisSel::All) = c {
+            undo.push(Command::Stop(AxisSel::All));
+        }
+    }
+    let changed_mode = |b: &Before| {
+        accepted
+            .iter()
+            .any(|c| matches!(c, Command::SetMode(x, m) if *x == b.axis && *m != b.mode))
+    };
+    let enabled = |a: Axis| {
+        accepted.iter().any(|c| match c {
+            Command::Enable(AxisSel::All) => true,
+            Command::Enable(AxisSel::One(x)) => *x == a,
+            _ => false,
+        })
+    };
+    for b in found {
+        if changed_mode(b) {
+            undo.push(Command::SetMode(b.axis, b.mode));
+        }
+        if enabled(b.axis) && !b.enabled {
+            undo.push(Command::Disable(AxisSel::One(b.axis)));
+        }
+    }
+    if undo.is_empty() {
+        return "nothing was changed".into();
+    }
+    let mut done = Vec::new();
+    for c in &undo {
+        match table.command(*c).await {
+            Ok(_) => done.push(c.to_string()),
+            Err(e) => {
+                tracing::warn!(%c, error = %e, "undoing a refused manual command");
+                done.push(format!("{c} (failed: {e})"));
+            }
+        }
+    }
+    format!("undone: {}", done.join(", "))
+}
+
+/// A manual command on the axes `wanted` (each left in the given mode): the axes read,
+/// then `cmds` sent while no run is active (`409` otherwise), undone if refused.
+async fn manual_undoing(
+    state: &AppState,
+    wanted: Vec<(Axis, Mode)>,
+    cmds: Vec<Command>,
+) -> Result<(StatusCode, Json<Accepted>), ApiError> {
+    let table = state.devices.table.clone();
+    require_connected(&table)?;
+    let sent = state
+        .runs
+        .when_idle(async {
+            let found = before(&table, &wanted).await?;
+            send_undoing(&table, &found, &cmds).await
+        })
+        .await
+        .map_err(|id| {
+            ApiError::Conflict(format!(
+                "run {id} is active: the table is the run's until it ends (POST /api/table/stop aborts it)"
+            ))
+        })??;
+    tracing::info!(commands = ?sent, "manual table command");
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(Accepted {
+            commands: sent,
+            aborted_run: None,
+        }),
+    ))
+}
+
+// ---------------------------------------------------------------------------------
 // Handlers
 
 #[utoipa::path(post, path = "/api/table/move", request_body = MoveRequest,
@@ -229,12 +450,14 @@ pub async fn table_move(
     JsonBody(req): JsonBody<MoveRequest>,
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
     let a = axis(req.axis)?;
-    finite("deg", req.deg)?;
+    let limits = Limits::of(&state);
+    limits.check_target("deg", a, req.deg)?;
     if let Some(v) = req.vel_dps {
-        finite("vel_dps", v)?;
+        limits.check_speed("vel_dps", v, true)?;
     }
-    manual(
+    manual_undoing(
         &state,
+        vec![(a, Mode::Pos)],
         vec![
             Command::Enable(a.into()),
             Command::SetMode(a, Mode::Pos),
@@ -261,12 +484,32 @@ pub async fn table_rate(
     JsonBody(req): JsonBody<RateRequest>,
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
     let a = axis(req.axis)?;
-    finite("dps", req.dps)?;
+    let limits = Limits::of(&state);
+    limits.check_speed("dps", req.dps, false)?;
+    if !limits.is_continuous(a) && req.dps != 0.0 {
+        return Err(ApiError::invalid(
+            "axis",
+            format!(
+                "axis {n} has travel limits (−{LIMITED_DEG}°, {LIMITED_DEG}°]: a constant rate \
+                 would drive it into them; only the continuous axis (controller axis {c}, \
+                 wired as outer) spins — move axis {n} instead",
+                n = a.number(),
+                c = limits.continuous
+            ),
+        ));
+    }
     if let Some(v) = req.acc_dps2 {
         finite("acc_dps2", v)?;
+        if v <= 0.0 {
+            return Err(ApiError::invalid(
+                "acc_dps2",
+                format!("acc_dps2 {v} °/s² must be positive"),
+            ));
+        }
     }
-    manual(
+    manual_undoing(
         &state,
+        vec![(a, Mode::Rate)],
         vec![
             Command::Enable(a.into()),
             Command::SetMode(a, Mode::Rate),
@@ -338,7 +581,10 @@ pub async fn table_home(
     JsonBody(req): JsonBody<AxisRequest>,
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
     let sel = axis_sel(req.axis)?;
-    manual(&state, vec![Command::Enable(sel), Command::Home(sel)]).await
+    // HOME puts the axis in position mode and moves it: like a move, not on a moving
+    // axis of another mode, and undone if refused.
+    let wanted = sel.axes().into_iter().map(|a| (a, Mode::Pos)).collect();
+    manual_undoing(&state, wanted, vec![Command::Enable(sel), Command::Home(sel)]).await
 }
 
 #[utoipa::path(post, path = "/api/table/park", request_body = ParkRequest,
@@ -355,6 +601,20 @@ pub async fn table_park(
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
     let park = state.config.park_deg.0;
     let vel = state.config.move_dps;
+    let limits = Limits::of(&state);
+    for a in Axis::ALL {
+        limits
+            .check_target("park_deg", a, park[a.index()])
+            .map_err(|e| match e {
+                ApiError::Invalid { message, .. } => {
+                    ApiError::Invalid {
+                        field: None,
+                        message: format!("--park-deg: {message}"),
+                    }
+                }
+                other => other,
+            })?;
+    }
     let mut cmds = vec![Command::Enable(AxisSel::All)];
     for a in Axis::ALL {
         cmds.push(Command::SetMode(a, Mode::Pos));
@@ -366,7 +626,8 @@ pub async fn table_park(
             vel_dps: Some(vel),
         });
     }
-    manual(&state, cmds).await
+    let wanted = Axis::ALL.iter().map(|&a| (a, Mode::Pos)).collect();
+    manual_undoing(&state, wanted, cmds).await
 }
 
 #[utoipa::path(post, path = "/api/table/clear",

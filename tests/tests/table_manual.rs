@@ -68,9 +68,20 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
     let beta = st.monitor.gimbal_state().angle_rad[1].to_degrees();
     assert!((beta - 30.0).abs() < 0.05, "true β {beta}");
 
-    // A value the controller refuses: 422 quoting its text.
+    // Beyond the protocol's travel of a limited axis: 422 naming the limit.
     let (status, v) = api
         .post("/api/table/move", Some(&json!({"axis": 2, "deg": 300.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert_eq!(v["field"], "deg", "{v}");
+    assert!(
+        v["error"].as_str().unwrap().contains("travel limits of axis 2"),
+        "{v}"
+    );
+    // Within it but beyond the controller's own (the simulator's ±170°): its text quoted.
+    let (status, v) = api
+        .post("/api/table/move", Some(&json!({"axis": 2, "deg": 175.0})))
         .await
         .unwrap();
     assert_eq!(status, 422, "{v}");
@@ -99,7 +110,7 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
         .await
         .unwrap();
     assert_eq!(status, 422, "{v}");
-    assert!(v["error"].as_str().unwrap().contains("!3,"), "{v}");
+    assert!(v["error"].as_str().unwrap().contains("--max-rate-dps"), "{v}");
 
     // Stop one axis: a controlled stop, the axis comes to rest.
     let (status, v) = api
@@ -281,5 +292,106 @@ async fn a_completed_run_leaves_the_table_parked() {
             .any(|e| e["message"].as_str().unwrap().contains("table parked")),
         "{log}"
     );
+    st.shutdown().await;
+}
+
+/// Issue 19: manual commands obey `--max-rate-dps` and the travel limits (422 naming
+/// the limit), and a refused command changes nothing on the table: the station's own
+/// checks come before any line is sent, and what the controller refuses is undone (the
+/// axis keeps its mode). "At rate" is never lit at 0 °/s; the continuous axis's angle is
+/// shown in [0, 360) after rounding (359.9996° is 0.000°).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn refused_manual_commands_change_nothing_on_the_table() {
+    // The station allows 600 °/s; the simulated controller only 500 °/s.
+    let st = InProcess::start(&["--max-rate-dps", "600"]).await.unwrap();
+    let api = st.api();
+    let mode = |n: usize| st.monitor.with_table(|t| t.mode(table_driver::table::Axis::ALL[n - 1]));
+    assert_eq!(mode(1), table_driver::table::Mode::Pos);
+
+    // Above --max-rate-dps: 422 naming it, nothing sent.
+    let (status, v) = api
+        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 650.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert_eq!(v["field"], "dps", "{v}");
+    let e = v["error"].as_str().unwrap();
+    assert!(e.contains("--max-rate-dps") && e.contains("600"), "{v}");
+    assert_eq!(mode(1), table_driver::table::Mode::Pos, "still in position mode");
+    // A move faster than it, likewise.
+    let (status, v) = api
+        .post(
+            "/api/table/move",
+            Some(&json!({"axis": 1, "deg": 10.0, "vel_dps": 700})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert_eq!(v["field"], "vel_dps", "{v}");
+    // A rate on a limited axis would run into its travel limits.
+    let (status, v) = api
+        .post("/api/table/rate", Some(&json!({"axis": 2, "dps": 5.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("travel limits"), "{v}");
+    assert_eq!(mode(2), table_driver::table::Mode::Pos);
+
+    // Within the station's limit, above the controller's: refused by it (!3), and the
+    // MODE 1 RATE sent before it undone.
+    let (status, v) = api
+        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 550.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    let e = v["error"].as_str().unwrap();
+    assert!(e.contains("!3,OUT OF RANGE") && e.contains("MODE 1 POS"), "{v}");
+    assert_eq!(mode(1), table_driver::table::Mode::Pos, "the mode was restored");
+    assert!(st.monitor.with_table(|t| t.at_rest()), "nothing moves");
+
+    // A spinning axis is not switched to a move (that would brake it): stop it first.
+    let (status, v) = api
+        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 30.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+    wait_station(&api, "axis 1 at rate", |v| axis(v, 1)["at_rate"] == true).await;
+    let (status, v) = api
+        .post("/api/table/move", Some(&json!({"axis": 1, "deg": 10.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 409, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("stop it first"), "{v}");
+    assert_eq!(mode(1), table_driver::table::Mode::Rate, "still spinning");
+
+    // Stopped in rate mode: "at rate" is not lit at 0 °/s, however long it rests.
+    let (status, v) = api
+        .post("/api/table/stop", Some(&json!({"axis": 1})))
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+    wait_station(&api, "axis 1 at rest", |v| {
+        axis(v, 1)["rate_dps"].as_f64() == Some(0.0)
+    })
+    .await;
+    let t0 = st.monitor.time_s();
+    let v = wait_station(&api, "a second of simulated time at rest", |_| {
+        st.monitor.time_s() > t0 + 1.0
+    })
+    .await;
+    assert_eq!(axis(&v, 1)["mode"], "RATE", "{v}");
+    assert_eq!(axis(&v, 1)["at_rate"], false, "not at rate at 0 °/s: {v}");
+
+    // One convention: 359.9996° shows as 0.0, not 360.0.
+    let (status, v) = api
+        .post("/api/table/move", Some(&json!({"axis": 1, "deg": 359.9996})))
+        .await
+        .unwrap();
+    assert_eq!(status, 202, "{v}");
+    let v = wait_station(&api, "axis 1 at 359.9996°", |v| {
+        axis(v, 1)["in_position"] == true
+    })
+    .await;
+    assert_eq!(axis(&v, 1)["angle_deg"], json!(0.0), "{v}");
     st.shutdown().await;
 }
