@@ -191,6 +191,7 @@ impl Station {
             checked,
             pending,
         )));
+        background.push(tokio::spawn(sweep_orphans(state.pool.clone())));
         Ok(Station {
             state,
             sim: sim_side,
@@ -249,6 +250,28 @@ pub async fn serve(
     })
     .await?;
     Ok(())
+}
+
+/// Removes what a crash left of deleted runs (samples, steps, events, results of runs
+/// that no longer exist) and gives the space back, in the background after start-up.
+async fn sweep_orphans(pool: SqlitePool) {
+    match storage::sweep_orphans(&pool).await {
+        Ok(s) if s.is_empty() => {}
+        Ok(s) => {
+            tracing::warn!(
+                samples = s.samples,
+                steps = s.steps,
+                events = s.events,
+                results = s.results,
+                "removed the rows of runs deleted before (a crash during DELETE left them)"
+            );
+            match handover::store::reclaim(&pool).await {
+                Ok(pages) => tracing::info!(freed_pages = pages, "space given back"),
+                Err(e) => tracing::warn!(error = %e, "swept, but the space was not given back"),
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "start-up sweep of deleted runs' rows failed"),
+    }
 }
 
 /// Settings no station may start with.

@@ -285,6 +285,81 @@ pub async fn mark_interrupted(pool: &SqlitePool) -> Result<Vec<i64>> {
     Ok(rows.into_iter().map(|r| r.0).collect())
 }
 
+/// What [`sweep_orphans`] removed: rows whose run is gone (a crash in the middle of
+/// `DELETE /api/runs/{id}`, which deletes the run row first and its samples after).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Swept {
+    pub samples: u64,
+    pub steps: u64,
+    pub events: u64,
+    pub results: u64,
+}
+
+impl Swept {
+    pub fn is_empty(&self) -> bool {
+        *self == Swept::default()
+    }
+}
+
+/// Rows deleted per statement by [`sweep_orphans`]: each chunk is a short write
+/// transaction, so a run's writer is never held up for long.
+const SWEEP_CHUNK: i64 = 20_000;
+
+/// Deletes every sample, step, event and result whose run no longer exists, samples in
+/// chunks of [`SWEEP_CHUNK`] (the station runs this at start-up, in the background).
+/// Run ids are never reused (`AUTOINCREMENT`), so an orphan never joins a later run.
+pub async fn sweep_orphans(pool: &SqlitePool) -> Result<Swept> {
+    let mut swept = Swept::default();
+    // The distinct run ids of the samples, one index seek each.
+    let mut after = i64::MIN;
+    loop {
+        let next: Option<(i64,)> = sqlx::query_as(
+            "SELECT run_id FROM samples WHERE run_id > ? ORDER BY run_id LIMIT 1",
+        )
+        .bind(after)
+        .fetch_optional(pool)
+        .await?;
+        let Some((run_id,)) = next else { break };
+        after = run_id;
+        let exists: Option<(i64,)> = sqlx::query_as("SELECT id FROM runs WHERE id = ?")
+            .bind(run_id)
+            .fetch_optional(pool)
+            .await?;
+        if exists.is_some() {
+            continue;
+        }
+        loop {
+            let r = sqlx::query(
+                "DELETE FROM samples WHERE rowid IN \
+                 (SELECT rowid FROM samples WHERE run_id = ? LIMIT ?) \
+                 AND NOT EXISTS (SELECT 1 FROM runs WHERE id = ?)",
+            )
+            .bind(run_id)
+            .bind(SWEEP_CHUNK)
+            .bind(run_id)
+            .execute(pool)
+            .await?;
+            swept.samples += r.rows_affected();
+            if r.rows_affected() == 0 {
+                break;
+            }
+        }
+    }
+    for (table, n) in [
+        ("steps", &mut swept.steps),
+        ("events", &mut swept.events),
+        ("results", &mut swept.results),
+    ] {
+        let r = sqlx::query(&format!(
+            "DELETE FROM {table} WHERE run_id NOT IN (SELECT id FROM runs)"
+        ))
+        .execute(pool)
+        .await?;
+        *n = r.rows_affected();
+    }
+    Ok(swept)
+}
+
 pub async fn run(pool: &SqlitePool, id: i64) -> Result<Option<RunRow>> {
     Ok(sqlx::query_as::<_, RunRow>(
         "SELECT id, label, state, error, plan_json, imu_json, station_json, warmup_s, \

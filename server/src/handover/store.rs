@@ -163,8 +163,10 @@ pub async fn delete_samples(pool: &SqlitePool, id: i64) -> Result<u64> {
 
 /// Deletes run `id` with its steps, events and result (foreign keys cascade), not its
 /// samples ([`delete_samples`] next); returns false when there was no such run. The run
-/// row goes first: once it is gone nothing shows a half-deleted run; samples left behind
-/// by a crash in between belong to no run and are never shown.
+/// row goes first, in one statement: once it is gone nothing shows a half-deleted run
+/// (the deletion is all-or-nothing); samples left behind by a crash in between belong
+/// to no run, are never shown, and the next start-up sweeps them
+/// (`storage::sweep_orphans`) and gives the space back.
 pub async fn delete_run_row(pool: &SqlitePool, id: i64) -> Result<bool> {
     let r = sqlx::query("DELETE FROM runs WHERE id = ?")
         .bind(id)
