@@ -115,3 +115,57 @@ async fn abort_answers_at_once_and_the_run_is_aborted_shortly_after() {
     st.faults.stall_replies(false);
     st.shutdown().await;
 }
+
+/// Issue 19: a run's end and its steps' final states land in one write. With the table
+/// frozen the failed run's controlled stop takes its timeouts (STOP ALL, then ABORT:
+/// seconds); from the moment the run shows `failed`, no step of it is `running` (the
+/// step in progress is `pending` again) and `samples_logged` is what the export holds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn when_a_failed_run_s_end_is_visible_no_step_is_running() {
+    let st = InProcess::start(&["--imu-timeout-s", "2"]).await.unwrap();
+    let api = st.api();
+    let id = started(&st).await;
+    let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+    assert!(
+        steps.as_array().unwrap().iter().any(|s| s["state"] == "running"),
+        "a step is in progress: {steps}"
+    );
+    st.faults.stall_replies(true);
+    st.faults.stop_imu(true);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let run = loop {
+        let run = api.run(&id).await.unwrap();
+        if run["state"] != "running" {
+            break run;
+        }
+        assert!(Instant::now() < deadline, "never ended: {run}");
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    };
+    // Read at once: the end is visible now.
+    let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+    assert_eq!(run["state"], "failed", "{run}");
+    let running: Vec<_> = steps
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|s| s["state"] == "running")
+        .collect();
+    assert!(
+        running.is_empty(),
+        "the end is visible but steps are still running: {running:?} ({run})"
+    );
+    let (_, listed) = api.get("/api/runs").await.unwrap();
+    assert_eq!(listed[0]["state"], "failed", "the list agrees: {listed}");
+    st.faults.stall_replies(false);
+    st.faults.stop_imu(false);
+    let (_, csv) = api
+        .get_text(&format!("/api/runs/{id}/samples.csv"))
+        .await
+        .unwrap();
+    assert_eq!(
+        Some(station_tests::csv_rows(&csv) as i64),
+        run["samples_logged"].as_i64(),
+        "samples_logged final once the end is visible"
+    );
+    st.shutdown().await;
+}

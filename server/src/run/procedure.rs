@@ -103,18 +103,27 @@ impl Procedure {
             if let Some(e) = &error {
                 tracing::warn!(run = self.id, "run ends {state}: {e}");
             }
-            // The run's samples go to disk first (quick: the writer is not waiting for
-            // the table), so `samples_logged` is final once the end is visible.
-            let _ = self.rec.flush_batch().await;
-            let _ = tokio::time::timeout(Duration::from_secs(2), self.rec.writer().flush()).await;
-            // Published at once: the table may take seconds to stop (or not answer).
-            self.progress.ended(state, error.clone(), self.rec.logged());
             let words = error
                 .as_deref()
                 .map(|e| format!(": {e}"))
                 .unwrap_or_default();
             self.rec.event("stop", format!("{state}{words}")).await;
-            self.safe_stop().await;
+            // The run's last samples and its end go to the writer together: one
+            // transaction writes the final state and puts the step in progress back to
+            // pending, so `samples_logged` is final and no step is `running` once the
+            // end is visible. The end is published as soon as that is on disk, while
+            // the table is being stopped (which may take seconds, or not answer).
+            self.rec.end_write(state, error.clone()).await;
+            let (rec, progress, src) = (&self.rec, &self.progress, &mut self.src);
+            let persisted = async {
+                rec.persist_end().await;
+                progress.ended(state, error.clone(), rec.logged());
+            };
+            let ((), stopped) = tokio::join!(persisted, stop_table(self.table.clone(), src, self.id));
+            self.rec.event("table", stopped).await;
+            let _ = tokio::time::timeout(Duration::from_secs(5), self.rec.writer().flush()).await;
+            tracing::info!(run = self.id, samples = self.rec.logged(), "run {state}");
+            return;
         }
         // Samples first, then the final state, then tell the watchers.
         self.rec.end(state, error.clone()).await;
@@ -316,34 +325,6 @@ impl Procedure {
             t.stop_and_wait(axis, timeout),
         )
         .await
-    }
-
-    /// Controlled stop of every axis after a failure; ABORT if that fails.
-    async fn safe_stop(&mut self) {
-        let t = self.table.clone();
-        let stop = tokio::time::timeout(Duration::from_secs(5), t.stop(AxisSel::All));
-        match self.src.drain_while(stop).await {
-            Ok(Ok(())) => {
-                self.rec
-                    .event("table", "table stopped (STOP ALL)".to_string())
-                    .await
-            }
-            other => {
-                let why = match other {
-                    Ok(Err(e)) => e.to_string(),
-                    _ => "no reply within 5 s".into(),
-                };
-                tracing::warn!(run = self.id, "STOP ALL failed ({why}); sending ABORT");
-                let t = self.table.clone();
-                let abort = tokio::time::timeout(Duration::from_secs(5), t.abort());
-                let msg = match self.src.drain_while(abort).await {
-                    Ok(Ok(())) => format!("STOP ALL failed ({why}); ABORT sent"),
-                    Ok(Err(e)) => format!("STOP ALL failed ({why}); ABORT failed too: {e}"),
-                    Err(_) => format!("STOP ALL failed ({why}); ABORT got no reply"),
-                };
-                self.rec.event("table", msg).await;
-            }
-        }
     }
 
     // ---- windows ----
@@ -589,4 +570,22 @@ fn command_deg(axis: Axis, deg: f64) -> f64 {
 fn wrap_180(deg: f64) -> f64 {
     let w = (deg + 180.0).rem_euclid(360.0) - 180.0;
     if w == -180.0 { 180.0 } else { w }
+}
+
+/// Controlled stop of every axis after a failure (ABORT if that fails), consuming the
+/// samples that still arrive; the words for the run's log.
+async fn stop_table(table: TableHandle, src: &mut SampleSource, run: i64) -> String {
+    let stop = tokio::time::timeout(Duration::from_secs(5), table.stop(AxisSel::All));
+    let why = match src.drain_while(stop).await {
+        Ok(Ok(())) => return "table stopped (STOP ALL)".to_string(),
+        Ok(Err(e)) => e.to_string(),
+        Err(_) => "no reply within 5 s".into(),
+    };
+    tracing::warn!(run, "STOP ALL failed ({why}); sending ABORT");
+    let abort = tokio::time::timeout(Duration::from_secs(5), table.abort());
+    match src.drain_while(abort).await {
+        Ok(Ok(())) => format!("STOP ALL failed ({why}); ABORT sent"),
+        Ok(Err(e)) => format!("STOP ALL failed ({why}); ABORT failed too: {e}"),
+        Err(_) => format!("STOP ALL failed ({why}); ABORT got no reply"),
+    }
 }

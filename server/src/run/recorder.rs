@@ -8,6 +8,10 @@ use table_driver::imu::Sample;
 use super::{RunState, Stop};
 use crate::storage::{StepDone, StorageError, Write, Writer};
 
+/// Longest wait for a run's end to reach the disk before it is published anyway (a
+/// storage fault: the writer retries it).
+const END_WRITE_WAIT: std::time::Duration = std::time::Duration::from_secs(30);
+
 /// Samples per message to the writer.
 pub(super) const BATCH: usize = 1000;
 
@@ -112,6 +116,14 @@ impl Recorder {
     /// The run's end: its last samples, then its final state, on disk before the end is
     /// published (a failure is logged: the writer keeps retrying the state).
     pub async fn end(&mut self, state: RunState, error: Option<String>) {
+        self.end_write(state, error).await;
+        self.persist_end().await;
+    }
+
+    /// The run's last samples and its final state to the writer (not waited for): the
+    /// state's write also puts a step left `running` back to `pending`, in the same
+    /// transaction.
+    pub async fn end_write(&mut self, state: RunState, error: Option<String>) {
         let _ = self.flush_batch().await;
         let _ = self
             .send(Write::State {
@@ -122,13 +134,24 @@ impl Recorder {
                 finished: true,
             })
             .await;
-        if let Err(e) = self.writer.flush().await {
-            tracing::error!(
+    }
+
+    /// Waits until what [`Recorder::end_write`] sent is on disk, at most
+    /// [`END_WRITE_WAIT`] (a failure is logged: the writer keeps retrying the state).
+    pub async fn persist_end(&self) {
+        match tokio::time::timeout(END_WRITE_WAIT, self.writer.flush()).await {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::error!(
                 run = self.run_id,
                 error = %e,
                 "could not persist the run's end yet: the writer retries it until the \
                  database accepts writes"
-            );
+            ),
+            Err(_) => tracing::error!(
+                run = self.run_id,
+                "the run's end not on disk within {END_WRITE_WAIT:?}: published anyway; \
+                 the writer goes on with it"
+            ),
         }
     }
 
