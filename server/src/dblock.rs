@@ -216,7 +216,11 @@ mod tests {
         let dotted = dir.path().join(".").join("station.db");
         for p in [&sym, &hard, &dotted] {
             let e = DbLock::acquire_path(p).unwrap_err().to_string();
-            assert!(e.contains("in use by another station"), "{}: {e}", p.display());
+            assert!(
+                e.contains("in use by another station"),
+                "{}: {e}",
+                p.display()
+            );
         }
     }
 

@@ -114,7 +114,11 @@ pub fn shown_angle(deg: f64, continuous: bool) -> f64 {
     // rem_euclid of a value just below a multiple can give the modulus itself, and the
     // subtraction above may leave 1e-13 digits: round again, 0.0 for −0.0.
     let w = (w * 1000.0).round() / 1000.0;
-    if continuous && w >= 360.0 { 0.0 } else { w + 0.0 }
+    if continuous && w >= 360.0 {
+        0.0
+    } else {
+        w + 0.0
+    }
 }
 
 impl AxisView {

@@ -313,12 +313,11 @@ pub async fn sweep_orphans(pool: &SqlitePool) -> Result<Swept> {
     // The distinct run ids of the samples, one index seek each.
     let mut after = i64::MIN;
     loop {
-        let next: Option<(i64,)> = sqlx::query_as(
-            "SELECT run_id FROM samples WHERE run_id > ? ORDER BY run_id LIMIT 1",
-        )
-        .bind(after)
-        .fetch_optional(pool)
-        .await?;
+        let next: Option<(i64,)> =
+            sqlx::query_as("SELECT run_id FROM samples WHERE run_id > ? ORDER BY run_id LIMIT 1")
+                .bind(after)
+                .fetch_optional(pool)
+                .await?;
         let Some((run_id,)) = next else { break };
         after = run_id;
         let exists: Option<(i64,)> = sqlx::query_as("SELECT id FROM runs WHERE id = ?")

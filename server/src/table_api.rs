@@ -304,23 +304,14 @@ struct Before {
     enabled: bool,
 }
 
-/// Reads each axis (`MODE?`, `STAT?`, `VEL?`); refuses to switch the mode of one that
-/// moves (the switch would brake it: stop it first).
+/// Reads each axis (`MODE?`, `STAT?`) before a command changes it, so that a refusal
+/// can be undone.
 async fn before(table: &TableHandle, wanted: &[(Axis, Mode)]) -> Result<Vec<Before>, ApiError> {
     let mut out = Vec::with_capacity(wanted.len());
-    for &(a, want) in wanted {
+    for &(a, _) in wanted {
         let q = |c: Command| move |e| table_error(&c, e);
         let mode = table.mode(a).await.map_err(q(Command::QueryMode(a)))?;
         let st = table.status(a).await.map_err(q(Command::QueryStatus(a)))?;
-        let rate = table.rate(a).await.map_err(q(Command::QueryVelocity(a)))?;
-        if mode != want && (st.moving() || rate.abs() >= crate::table_rest::MOVING_DPS) {
-            return Err(ApiError::Conflict(format!(
-                "axis {} is moving ({rate:.3} °/s in {} mode): stop it first \
-                 (POST /api/table/stop); nothing was sent",
-                a.number(),
-                mode.as_str()
-            )));
-        }
         out.push(Before {
             axis: a,
             mode,
@@ -360,7 +351,10 @@ async fn send_undoing(
 async fn undo(table: &TableHandle, found: &[Before], accepted: &[Command]) -> String {
     let mut undo = Vec::new();
     for c in accepted {
-        if let Command::MoveAbs { axis, .. } | Command::Rate { axis, .. } | Command::Home(AxisSel::One(axis)) = c {
+        if let Command::MoveAbs { axis, .. }
+        | Command::Rate { axis, .. }
+        | Command::Home(AxisSel::One(axis)) = c
+        {
             undo.push(Command::Stop(AxisSel::One(*axis)));
         }
         if let Command::Home(AxisSel::All) = c {
@@ -581,10 +575,14 @@ pub async fn table_home(
     JsonBody(req): JsonBody<AxisRequest>,
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
     let sel = axis_sel(req.axis)?;
-    // HOME puts the axis in position mode and moves it: like a move, not on a moving
-    // axis of another mode, and undone if refused.
+    // HOME puts the axis in position mode and moves it: like a move, undone if refused.
     let wanted = sel.axes().into_iter().map(|a| (a, Mode::Pos)).collect();
-    manual_undoing(&state, wanted, vec![Command::Enable(sel), Command::Home(sel)]).await
+    manual_undoing(
+        &state,
+        wanted,
+        vec![Command::Enable(sel), Command::Home(sel)],
+    )
+    .await
 }
 
 #[utoipa::path(post, path = "/api/table/park", request_body = ParkRequest,
@@ -606,12 +604,10 @@ pub async fn table_park(
         limits
             .check_target("park_deg", a, park[a.index()])
             .map_err(|e| match e {
-                ApiError::Invalid { message, .. } => {
-                    ApiError::Invalid {
-                        field: None,
-                        message: format!("--park-deg: {message}"),
-                    }
-                }
+                ApiError::Invalid { message, .. } => ApiError::Invalid {
+                    field: None,
+                    message: format!("--park-deg: {message}"),
+                },
                 other => other,
             })?;
     }

@@ -103,7 +103,10 @@ async fn stop_all(table: &TableHandle) -> (bool, String) {
             match tokio::time::timeout(t, table.abort()).await {
                 Ok(Ok(())) => (true, format!("STOP ALL failed ({why}); ABORT sent")),
                 Ok(Err(e)) => (false, format!("STOP ALL failed ({why}); ABORT failed: {e}")),
-                Err(_) => (false, format!("STOP ALL failed ({why}); ABORT got no reply")),
+                Err(_) => (
+                    false,
+                    format!("STOP ALL failed ({why}); ABORT got no reply"),
+                ),
             }
         }
     }
@@ -178,6 +181,10 @@ pub async fn bring_to_rest(
                 message: message.clone(),
             })
             .await;
+    }
+    if !interrupted.is_empty() {
+        // In the run's log before the station says it is ready.
+        let _ = tokio::time::timeout(Duration::from_secs(5), state.writer.flush()).await;
     }
     let found = FoundMoving {
         message,

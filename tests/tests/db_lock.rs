@@ -99,7 +99,12 @@ async fn the_same_database_through_a_symlink_or_a_hard_link_is_refused() {
     ] {
         let t0 = Instant::now();
         let out = Command::new(STATION)
-            .args(["--listen", "127.0.0.1:0", "--db", &format!("sqlite://{path}")])
+            .args([
+                "--listen",
+                "127.0.0.1:0",
+                "--db",
+                &format!("sqlite://{path}"),
+            ])
             .output()
             .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
@@ -116,7 +121,10 @@ async fn the_same_database_through_a_symlink_or_a_hard_link_is_refused() {
         );
     }
     let v = api.wait_end(&id, Duration::from_secs(150)).await.unwrap();
-    assert_eq!(v["state"], "completed", "the first station's run is untouched: {v}");
+    assert_eq!(
+        v["state"], "completed",
+        "the first station's run is untouched: {v}"
+    );
     let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
     assert!(!log.to_string().contains("interrupted"), "{log}");
     drop(first);

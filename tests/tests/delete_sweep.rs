@@ -34,7 +34,11 @@ async fn pool(db: &Path, foreign_keys: bool) -> sqlx::SqlitePool {
 }
 
 async fn count(p: &sqlx::SqlitePool, sql: &str) -> i64 {
-    sqlx::query_as::<_, (i64,)>(sql).fetch_one(p).await.unwrap().0
+    sqlx::query_as::<_, (i64,)>(sql)
+        .fetch_one(p)
+        .await
+        .unwrap()
+        .0
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -43,9 +47,14 @@ async fn rows_a_crash_left_of_a_deleted_run_are_swept_at_start_up_and_the_file_s
     let db = dir.path().join("station.db");
     let url = format!("sqlite://{}", db.display());
     // A real run to keep.
-    let st = InProcess::start_on(&url, &[], SimConfig::default(), tempfile::tempdir().unwrap())
-        .await
-        .unwrap();
+    let st = InProcess::start_on(
+        &url,
+        &[],
+        SimConfig::default(),
+        tempfile::tempdir().unwrap(),
+    )
+    .await
+    .unwrap();
     let plan = json!({"static_dwell_s": 1, "settle_s": 0.5, "rate_dps": 180, "revolutions": 4,
                       "azimuths": 4});
     let id = st.api().start_run(&json!({"plan": plan})).await.unwrap();
@@ -90,9 +99,14 @@ async fn rows_a_crash_left_of_a_deleted_run_are_swept_at_start_up_and_the_file_s
     let before = on_disk(&db);
     eprintln!("with the orphans: {before} bytes");
 
-    let st = InProcess::start_on(&url, &[], SimConfig::default(), tempfile::tempdir().unwrap())
-        .await
-        .unwrap();
+    let st = InProcess::start_on(
+        &url,
+        &[],
+        SimConfig::default(),
+        tempfile::tempdir().unwrap(),
+    )
+    .await
+    .unwrap();
     let p = pool(&db, true).await;
     let deadline = Instant::now() + Duration::from_secs(120);
     let orphans = "SELECT (SELECT COUNT(*) FROM samples WHERE run_id NOT IN (SELECT id FROM runs)) \

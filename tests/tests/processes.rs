@@ -216,7 +216,14 @@ async fn a_station_restarted_after_sigkill_mid_spin_brings_the_table_to_rest() {
     let table = format!("serial:{table}?baud=115200");
     let imu = format!("serial:{imu}");
     let args = [
-        "--listen", "127.0.0.1:0", "--db", &db, "--table", &table, "--imu", &imu,
+        "--listen",
+        "127.0.0.1:0",
+        "--db",
+        &db,
+        "--table",
+        &table,
+        "--imu",
+        &imu,
     ];
     let (mut station, base) = spawn_station(STATION, &args).unwrap();
     let api = Api::new(base);

@@ -125,11 +125,21 @@ async fn when_a_failed_run_s_end_is_visible_no_step_is_running() {
     let st = InProcess::start(&["--imu-timeout-s", "2"]).await.unwrap();
     let api = st.api();
     let id = started(&st).await;
-    let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
-    assert!(
-        steps.as_array().unwrap().iter().any(|s| s["state"] == "running"),
-        "a step is in progress: {steps}"
-    );
+    // A step in progress on disk (the writer flushes within 200 ms).
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let (_, steps) = api.get(&format!("/api/runs/{id}/steps")).await.unwrap();
+        if steps
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|s| s["state"] == "running")
+        {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no step in progress: {steps}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
     st.faults.stall_replies(true);
     st.faults.stop_imu(true);
     let deadline = Instant::now() + Duration::from_secs(30);

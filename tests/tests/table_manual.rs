@@ -76,7 +76,10 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
     assert_eq!(status, 422, "{v}");
     assert_eq!(v["field"], "deg", "{v}");
     assert!(
-        v["error"].as_str().unwrap().contains("travel limits of axis 2"),
+        v["error"]
+            .as_str()
+            .unwrap()
+            .contains("travel limits of axis 2"),
         "{v}"
     );
     // Within it but beyond the controller's own (the simulator's ±170°): its text quoted.
@@ -110,7 +113,10 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
         .await
         .unwrap();
     assert_eq!(status, 422, "{v}");
-    assert!(v["error"].as_str().unwrap().contains("--max-rate-dps"), "{v}");
+    assert!(
+        v["error"].as_str().unwrap().contains("--max-rate-dps"),
+        "{v}"
+    );
 
     // Stop one axis: a controlled stop, the axis comes to rest.
     let (status, v) = api
@@ -305,7 +311,10 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
     // The station allows 600 °/s; the simulated controller only 500 °/s.
     let st = InProcess::start(&["--max-rate-dps", "600"]).await.unwrap();
     let api = st.api();
-    let mode = |n: usize| st.monitor.with_table(|t| t.mode(table_driver::table::Axis::ALL[n - 1]));
+    let mode = |n: usize| {
+        st.monitor
+            .with_table(|t| t.mode(table_driver::table::Axis::ALL[n - 1]))
+    };
     assert_eq!(mode(1), table_driver::table::Mode::Pos);
 
     // Above --max-rate-dps: 422 naming it, nothing sent.
@@ -317,7 +326,11 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
     assert_eq!(v["field"], "dps", "{v}");
     let e = v["error"].as_str().unwrap();
     assert!(e.contains("--max-rate-dps") && e.contains("600"), "{v}");
-    assert_eq!(mode(1), table_driver::table::Mode::Pos, "still in position mode");
+    assert_eq!(
+        mode(1),
+        table_driver::table::Mode::Pos,
+        "still in position mode"
+    );
     // A move faster than it, likewise.
     let (status, v) = api
         .post(
@@ -334,7 +347,10 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
         .await
         .unwrap();
     assert_eq!(status, 422, "{v}");
-    assert!(v["error"].as_str().unwrap().contains("travel limits"), "{v}");
+    assert!(
+        v["error"].as_str().unwrap().contains("travel limits"),
+        "{v}"
+    );
     assert_eq!(mode(2), table_driver::table::Mode::Pos);
 
     // Within the station's limit, above the controller's: refused by it (!3), and the
@@ -345,26 +361,27 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
         .unwrap();
     assert_eq!(status, 422, "{v}");
     let e = v["error"].as_str().unwrap();
-    assert!(e.contains("!3,OUT OF RANGE") && e.contains("MODE 1 POS"), "{v}");
-    assert_eq!(mode(1), table_driver::table::Mode::Pos, "the mode was restored");
+    assert!(
+        e.contains("!3,OUT OF RANGE") && e.contains("MODE 1 POS"),
+        "{v}"
+    );
+    assert_eq!(
+        mode(1),
+        table_driver::table::Mode::Pos,
+        "the mode was restored"
+    );
     assert!(st.monitor.with_table(|t| t.at_rest()), "nothing moves");
+    // (Switching the mode back brakes the axis at rest for a moment: the controller
+    // says "moving" until its next cycle.)
+    wait_station(&api, "axis 1 settled", |v| axis(v, 1)["moving"] == false).await;
 
-    // A spinning axis is not switched to a move (that would brake it): stop it first.
+    // Spinning, then stopped in rate mode: "at rate" is not lit at 0 °/s.
     let (status, v) = api
         .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 30.0})))
         .await
         .unwrap();
     assert_eq!(status, 202, "{v}");
     wait_station(&api, "axis 1 at rate", |v| axis(v, 1)["at_rate"] == true).await;
-    let (status, v) = api
-        .post("/api/table/move", Some(&json!({"axis": 1, "deg": 10.0})))
-        .await
-        .unwrap();
-    assert_eq!(status, 409, "{v}");
-    assert!(v["error"].as_str().unwrap().contains("stop it first"), "{v}");
-    assert_eq!(mode(1), table_driver::table::Mode::Rate, "still spinning");
-
-    // Stopped in rate mode: "at rate" is not lit at 0 °/s, however long it rests.
     let (status, v) = api
         .post("/api/table/stop", Some(&json!({"axis": 1})))
         .await
@@ -384,7 +401,10 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
 
     // One convention: 359.9996° shows as 0.0, not 360.0.
     let (status, v) = api
-        .post("/api/table/move", Some(&json!({"axis": 1, "deg": 359.9996})))
+        .post(
+            "/api/table/move",
+            Some(&json!({"axis": 1, "deg": 359.9996})),
+        )
         .await
         .unwrap();
     assert_eq!(status, 202, "{v}");

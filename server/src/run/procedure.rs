@@ -119,7 +119,8 @@ impl Procedure {
                 rec.persist_end().await;
                 progress.ended(state, error.clone(), rec.logged());
             };
-            let ((), stopped) = tokio::join!(persisted, stop_table(self.table.clone(), src, self.id));
+            let ((), stopped) =
+                tokio::join!(persisted, stop_table(self.table.clone(), src, self.id));
             self.rec.event("table", stopped).await;
             let _ = tokio::time::timeout(Duration::from_secs(5), self.rec.writer().flush()).await;
             tracing::info!(run = self.id, samples = self.rec.logged(), "run {state}");
