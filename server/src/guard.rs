@@ -14,6 +14,9 @@
 //!    and no `Content-Type`, gets `415`. A body-less request without `Content-Type`
 //!    (`curl -X POST …/abort`) passes.
 //!
+//! `POST /api/table/stop` passes all three whatever it carries: stopping the table is
+//! never refused (the bearer token, when set, still applies).
+//!
 //! Every response (the refusals too) carries `X-Content-Type-Options: nosniff`,
 //! `X-Frame-Options: DENY`, a `Content-Security-Policy` (same-origin scripts, styles,
 //! fetches; `frame-ancestors 'none'`; no forms, no plugins) that the embedded page
@@ -163,6 +166,15 @@ where
     }
 
     fn call(&mut self, req: Request) -> Self::Future {
+        if is_stop(req.method(), req.uri().path()) {
+            // STOP is never refused here (only the bearer token, further in, applies).
+            let fut = self.inner.call(req);
+            return Box::pin(async move {
+                let mut resp = fut.await?;
+                secure_headers(resp.headers_mut());
+                Ok(resp)
+            });
+        }
         // A body the headers do not announce (HTTP/2 needs neither Content-Length nor
         // Transfer-Encoding) is still a body: the stream itself says whether one follows.
         let unannounced_body = {
@@ -199,6 +211,13 @@ where
             }
         }
     }
+}
+
+/// `POST /api/table/stop`: the one request the guard lets through whatever its
+/// `Host`, `Origin`, `Sec-Fetch-Site`, `Content-Type` or body (service-contract.md
+/// "STOP is never refused"): a foreign page can at worst stop the table.
+pub fn is_stop(method: &Method, path: &str) -> bool {
+    method == Method::POST && path == "/api/table/stop"
 }
 
 /// Adds the protective headers (keeping any a handler set itself).

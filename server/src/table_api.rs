@@ -282,17 +282,15 @@ pub async fn table_rate(
 
 #[utoipa::path(post, path = "/api/table/stop", request_body = AxisRequest,
     security(("bearer" = [])),
-    responses((status = 202, description = "stopping (and the active run aborted)", body = Accepted),
+    responses((status = 202, description = "stopping (and the active run aborted); any body \
+        or none, any Content-Type or none: a body that is not `{\"axis\": 1..3}` stops every axis", body = Accepted),
         (status = 401, body = ErrorBody),
-        (status = 400, description = "the body is not JSON", body = ErrorBody),
-        (status = 413, description = "body too large", body = ErrorBody),
-        (status = 422, description = "bad body", body = ErrorBody),
-        (status = 503, description = "table disconnected", body = ErrorBody)))]
+        (status = 503, description = "table disconnected (the active run is aborted all the same)", body = ErrorBody)))]
 pub async fn table_stop(
     State(state): State<AppState>,
-    JsonBody(req): JsonBody<AxisRequest>,
+    body: axum::body::Body,
 ) -> Result<(StatusCode, Json<Accepted>), ApiError> {
-    let sel = axis_sel(req.axis)?;
+    let sel = stop_selection(body, state.config.body_limit).await;
     let table = state.devices.table.clone();
     // The stop first (a controlled stop right now), then the run's own abort.
     let cmd = Command::Stop(sel);
@@ -323,6 +321,49 @@ pub async fn table_stop(
             aborted_run: active.map(|id| id.to_string()),
         }),
     ))
+}
+
+/// Longest wait for a STOP's body: a client that announces one and sends it slowly
+/// gets every axis stopped once this has passed.
+const STOP_BODY_WAIT: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// What a STOP stops: the one axis of a body that is exactly `{"axis": 1..3}`; every
+/// axis for anything else (no body, `{}`, `null`, `[]`, text, a form, a body too large
+/// or too slow): the safe reading, never a refusal that stops nothing.
+async fn stop_selection(body: axum::body::Body, limit: usize) -> AxisSel {
+    use axum::body::HttpBody;
+    if body.is_end_stream() {
+        return AxisSel::All;
+    }
+    let bytes = match tokio::time::timeout(STOP_BODY_WAIT, axum::body::to_bytes(body, limit)).await
+    {
+        Ok(Ok(b)) => b,
+        Ok(Err(e)) => {
+            tracing::warn!(error = %e, "STOP: unreadable body: stopping every axis");
+            return AxisSel::All;
+        }
+        Err(_) => {
+            tracing::warn!("STOP: body not received within {STOP_BODY_WAIT:?}: stopping every axis");
+            return AxisSel::All;
+        }
+    };
+    let sel = single_axis(&bytes).map_or(AxisSel::All, AxisSel::One);
+    if sel == AxisSel::All && !bytes.iter().all(u8::is_ascii_whitespace) && bytes.as_ref() != b"{}" {
+        tracing::info!("STOP: the body names no single axis: stopping every axis");
+    }
+    sel
+}
+
+/// The axis of a STOP body that is exactly `{"axis": n}` with n in 1..3.
+fn single_axis(bytes: &[u8]) -> Option<Axis> {
+    let serde_json::Value::Object(m) = serde_json::from_slice(bytes).ok()? else {
+        return None;
+    };
+    if m.len() != 1 {
+        return None;
+    }
+    let n = m.get("axis")?.as_u64()?;
+    Axis::from_number(u8::try_from(n).ok()?)
 }
 
 #[utoipa::path(post, path = "/api/table/home", request_body = AxisRequest,
@@ -413,5 +454,28 @@ mod tests {
         }
         let e = "0,400,0".parse::<ParkDeg>().unwrap_err();
         assert!(e.contains("axis 2"), "{e}");
+    }
+
+    #[test]
+    fn a_stop_body_names_one_axis_or_stops_them_all() {
+        assert_eq!(single_axis(br#"{"axis": 2}"#), Axis::from_number(2));
+        for all in [
+            &b""[..],
+            b"{}",
+            b"null",
+            b"[]",
+            b"[1]",
+            b"1",
+            b"garbage",
+            b"axis=1",
+            br#"{"axis": 0}"#,
+            br#"{"axis": 4}"#,
+            br#"{"axis": 1.5}"#,
+            br#"{"axis": "1"}"#,
+            br#"{"axis": null}"#,
+            br#"{"axis": 1, "also": 2}"#,
+        ] {
+            assert_eq!(single_axis(all), None, "{}", String::from_utf8_lossy(all));
+        }
     }
 }
