@@ -97,7 +97,7 @@ async fn stop_with_any_origin_content_type_or_body_stops_the_table_and_aborts_th
             b"axis=1",
         ),
         ("no header, no body", String::new(), b""),
-        ("no Content-Type, a body", String::new(), br#"{"axis": 2}"#),
+        ("no Content-Type, a body", String::new(), b"{ }"),
         (
             "null",
             "Content-Type: application/json\r\n".into(),

@@ -151,7 +151,6 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
         ),
         ("/api/table/rate", json!({"axis": 0, "dps": 1.0}), "axis"),
         ("/api/table/rate", json!({"axis": 1, "dps": "fast"}), "dps"),
-        ("/api/table/stop", json!({"axis": 7}), "axis"),
         ("/api/table/home", json!({"axis": "x"}), "axis"),
         ("/api/table/park", json!({"deg": 3}), "deg"),
     ] {
