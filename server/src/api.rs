@@ -138,7 +138,9 @@ impl From<storage::StepRow> for StepView {
 // Auth
 
 /// Mutating requests need `Authorization: Bearer <token>` when `--api-token` is set
-/// (`POST /api/plan/predict` computes and changes nothing, so it is open like a GET).
+/// (`POST /api/plan/predict` and `/design` compute and change nothing, so they count as
+/// reads); with `--read-token`, every read of the API needs the read token or the API
+/// token (the page's files and `/healthz` stay open: this layer wraps `/api/*` only).
 pub async fn require_token(
     State(state): State<AppState>,
     req: Request,
@@ -148,13 +150,26 @@ pub async fn require_token(
     let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS)
         && req.uri().path() != "/api/plan/predict"
         && req.uri().path() != "/api/plan/design";
-    if let (true, Some(token)) = (mutating, state.config.api_token.as_deref()) {
-        let given = req
+    let api = state.config.api_token.as_deref();
+    let accepted: Vec<&str> = if mutating {
+        api.into_iter().collect()
+    } else {
+        match state.config.read_token.as_deref() {
+            Some(read) => [Some(read), api].into_iter().flatten().collect(),
+            None => Vec::new(),
+        }
+    };
+    if !accepted.is_empty() {
+        // Every Authorization value is looked at (the guard refuses two on every
+        // route but STOP, where any one with the token will do).
+        let ok = req
             .headers()
-            .get(header::AUTHORIZATION)
-            .and_then(|v| v.to_str().ok())
-            .and_then(bearer_token);
-        if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
+            .get_all(header::AUTHORIZATION)
+            .iter()
+            .filter_map(|v| v.to_str().ok())
+            .filter_map(bearer_token)
+            .any(|g| accepted.iter().any(|t| constant_time_eq(g.as_bytes(), t.as_bytes())));
+        if !ok {
             return Err(ApiError::Unauthorized);
         }
     }
@@ -537,6 +552,7 @@ pub async fn run_events(
             rx,
             last_step: None,
             last_sent: None,
+            ended: false,
             done: false,
         },
         next_event,
@@ -551,8 +567,15 @@ struct SseState {
     rx: Option<tokio::sync::watch::Receiver<RunProgress>>,
     last_step: Option<(Option<i64>, RunState)>,
     last_sent: Option<tokio::time::Instant>,
+    /// The run's end was published (and sent as a `progress` event): `end` follows once
+    /// it is on disk.
+    ended: bool,
     done: bool,
 }
+
+/// Longest wait of the `end` event for the run's end to be on disk (its `finished_at`):
+/// a run publishes its end at once but writes it once the table has stopped.
+const END_WRITE_WAIT: Duration = Duration::from_secs(30);
 
 async fn next_event(mut s: SseState) -> Option<(Result<Event, Infallible>, SseState)> {
     if s.done {
@@ -566,8 +589,18 @@ async fn next_event(mut s: SseState) -> Option<(Result<Event, Infallible>, SseSt
         };
         let p = rx.borrow_and_update().clone();
         if p.state.is_terminal() {
+            if !s.ended && !end_on_disk(&s.state, s.id).await {
+                // Published at once, written once the table has stopped: say so now,
+                // the `end` event (the run as stored, `finished_at` set) follows.
+                s.ended = true;
+                let ev = progress_event(&s.state, s.id, &p).await;
+                return Some((Ok(ev), s));
+            }
+            let deadline = tokio::time::Instant::now() + END_WRITE_WAIT;
+            while !end_on_disk(&s.state, s.id).await && tokio::time::Instant::now() < deadline {
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
             s.done = true;
-            // The run task writes its final state before it publishes it.
             return Some((Ok(end_event(&s.state, s.id).await), s));
         }
         let key = (p.step_index, p.state);
@@ -623,6 +656,16 @@ async fn progress_event(state: &AppState, id: i64, p: &RunProgress) -> Event {
         }
     }
     .unwrap_or_default()
+}
+
+/// Whether run `id`'s end is written (its `finished_at` set; a vanished run counts).
+async fn end_on_disk(state: &AppState, id: i64) -> bool {
+    match storage::run(&state.pool, id).await {
+        Ok(Some(row)) => row.finished_at.is_some(),
+        Ok(None) => true,
+        // A storage fault: nothing to wait for.
+        Err(_) => true,
+    }
 }
 
 async fn end_event(state: &AppState, id: i64) -> Event {

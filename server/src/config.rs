@@ -162,6 +162,13 @@ pub struct Config {
         allow_hyphen_values = true
     )]
     pub park_deg: crate::table_api::ParkDeg,
+
+    /// When set, every read of the API (`GET /api/*`, plan prediction and design) needs
+    /// `Authorization: Bearer <this token or the --api-token>`; the page's files and
+    /// `/healthz` stay open. Needs `--api-token` too. Prefer the variable: a flag's
+    /// value shows in the process list.
+    #[arg(long, env = "STATION_READ_TOKEN")]
+    pub read_token: Option<String>,
 }
 
 fn positive_f64(s: &str) -> Result<f64, String> {

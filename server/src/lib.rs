@@ -243,6 +243,17 @@ fn check_config(config: &Config) -> anyhow::Result<()> {
              refused; give a token, or leave the flag out to run without one"
         );
     }
+    match &config.read_token {
+        Some(t) if t.trim().is_empty() => anyhow::bail!(
+            "--read-token (STATION_READ_TOKEN) is empty: every read would be refused; give \
+             a token, or leave the flag out"
+        ),
+        Some(_) if config.api_token.is_none() => anyhow::bail!(
+            "--read-token (STATION_READ_TOKEN) without --api-token (STATION_API_TOKEN) would \
+             guard the records but leave the table open to anyone: set both"
+        ),
+        _ => {}
+    }
     Ok(())
 }
 
@@ -305,6 +316,14 @@ async fn run_main(config: Config) -> anyhow::Result<()> {
     // The database lock comes first: a second station on a held database exits before
     // it binds, opens a device or touches the database.
     let db_lock = dblock::DbLock::acquire(&config.db)?;
+    // The common soft limit of 1,024 open files is few for a server: up to the hard one.
+    match http::raise_nofile_limit() {
+        Ok((before, after)) if before < after => {
+            tracing::info!("open-file limit raised from {before} to {after}")
+        }
+        Ok(_) => {}
+        Err(e) => tracing::warn!(error = %e, "could not raise the open-file limit"),
+    }
     let listen = config.listen;
     let listener = TcpListener::bind(listen)
         .await
