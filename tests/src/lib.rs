@@ -307,8 +307,15 @@ impl Drop for Proc {
 /// Spawns the station binary with `args`; waits for its "station ready" log line and
 /// returns the process with its base URL.
 pub fn spawn_station(exe: &str, args: &[&str]) -> Result<(Proc, String)> {
-    let mut child = Command::new(exe)
-        .args(args)
+    let mut cmd = Command::new(exe);
+    cmd.args(args);
+    spawn_station_cmd(cmd)
+}
+
+/// As [`spawn_station`], for a command the caller has set up (limits, environment).
+pub fn spawn_station_cmd(mut cmd: Command) -> Result<(Proc, String)> {
+    let exe = cmd.get_program().to_string_lossy().to_string();
+    let mut child = cmd
         .env("RUST_LOG", "info")
         .env("NO_COLOR", "1")
         .stdin(Stdio::null())
