@@ -30,6 +30,10 @@ pub enum ApiError {
     /// A device the request needs is disconnected (named in the message).
     #[error("{0}")]
     Unavailable(String),
+    /// The database refused or failed (disk full, I/O error, file gone): `503` naming
+    /// the storage and the reason, never a bare `500`.
+    #[error("storage: {0}")]
+    Storage(String),
     #[error(transparent)]
     Internal(#[from] anyhow::Error),
 }
@@ -50,7 +54,8 @@ impl ApiError {
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::Conflict(_) => StatusCode::CONFLICT,
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
-            ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Unavailable(_) | ApiError::Storage(_) => StatusCode::SERVICE_UNAVAILABLE,
+            ApiError::Internal(e) if storage_cause(e).is_some() => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -65,7 +70,7 @@ impl From<crate::run::RunError> for ApiError {
             RunError::Conflict(m) => ApiError::Conflict(m),
             RunError::NotFound(m) => ApiError::NotFound(m),
             RunError::Unavailable(m) => ApiError::Unavailable(m),
-            RunError::Storage(e) => ApiError::Internal(e.into()),
+            RunError::Storage(e) => e.into(),
             RunError::Internal(e) => ApiError::Internal(e),
         }
     }
@@ -73,8 +78,28 @@ impl From<crate::run::RunError> for ApiError {
 
 impl From<crate::storage::StorageError> for ApiError {
     fn from(e: crate::storage::StorageError) -> Self {
-        ApiError::Internal(e.into())
+        tracing::error!(error = %e, "storage error");
+        ApiError::Storage(e.to_string())
     }
+}
+
+impl From<sqlx::Error> for ApiError {
+    fn from(e: sqlx::Error) -> Self {
+        crate::storage::StorageError::from(e).into()
+    }
+}
+
+/// The storage failure behind an internal error, if that is what it is.
+fn storage_cause(e: &anyhow::Error) -> Option<String> {
+    e.chain().find_map(|c| {
+        if c.downcast_ref::<crate::storage::StorageError>().is_some()
+            || c.downcast_ref::<sqlx::Error>().is_some()
+        {
+            Some(c.to_string())
+        } else {
+            None
+        }
+    })
 }
 
 /// The error body (also used in the OpenAPI document).
@@ -90,13 +115,22 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
         let body = match &self {
-            ApiError::Internal(e) => {
-                tracing::error!(error = ?e, "internal error");
-                ErrorBody {
-                    error: "internal error (see the station's log)".into(),
-                    field: None,
+            ApiError::Internal(e) => match storage_cause(e) {
+                Some(cause) => {
+                    tracing::error!(error = ?e, "storage error");
+                    ErrorBody {
+                        error: format!("storage: {cause}"),
+                        field: None,
+                    }
                 }
-            }
+                None => {
+                    tracing::error!(error = ?e, "internal error");
+                    ErrorBody {
+                        error: "internal error (see the station's log)".into(),
+                        field: None,
+                    }
+                }
+            },
             ApiError::Invalid { field, message } => ErrorBody {
                 error: message.clone(),
                 field: field.clone(),
@@ -141,10 +175,48 @@ where
                 .map(JsonBody)
                 .map_err(|e| ApiError::BadRequest(format!("empty body: {e}")));
         }
+        // A body is one JSON object: serde would also read a struct from an array
+        // (`[1]` as `{"axis": 1}`) or `null`.
+        match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+            Some(b'{') => {}
+            Some(first) => {
+                let what = match first {
+                    b'[' => "an array",
+                    b'n' => "null",
+                    b'"' => "a string",
+                    b't' | b'f' => "a boolean",
+                    b'-' | b'0'..=b'9' => "a number",
+                    _ => "not JSON",
+                };
+                return Err(ApiError::Invalid {
+                    field: None,
+                    message: format!(
+                        "the request body must be a JSON object ({{\"field\": value, …}}), got {what}"
+                    ),
+                });
+            }
+            None => unreachable!("a body of whitespace is handled above"),
+        }
         let de = &mut serde_json::Deserializer::from_slice(&bytes);
         match serde_path_to_error::deserialize(&mut *de) {
             Ok(v) => match de.end() {
-                Ok(()) => Ok(JsonBody(v)),
+                Ok(()) => {
+                    // Text fields never carry control characters (NUL, CR, LF, TAB, ESC,
+                    // DEL, C1): they end up in logs, certificates and CSV files.
+                    let value: serde_json::Value = serde_json::from_slice(&bytes)
+                        .map_err(|e| ApiError::BadRequest(format!("malformed JSON: {e}")))?;
+                    if let Some((path, c)) = control_character(&value, &mut String::new()) {
+                        let field = if path.is_empty() { ".".to_string() } else { path };
+                        return Err(ApiError::Invalid {
+                            message: format!(
+                                "{field}: control character U+{:04X} refused in a text field",
+                                c as u32
+                            ),
+                            field: Some(field),
+                        });
+                    }
+                    Ok(JsonBody(v))
+                }
                 // `{"label": "x"} garbage`: one JSON value, nothing after it.
                 Err(e) => Err(ApiError::BadRequest(format!(
                     "malformed JSON: {e} after the body's JSON value"
@@ -163,5 +235,61 @@ where
                 }
             }
         }
+    }
+}
+
+/// The first string (or member name) in `v` holding a control character (Unicode Cc:
+/// C0, DEL, C1), with its path as serde_path_to_error writes it (`unit.serial`,
+/// `plan.positions[0]`).
+fn control_character(v: &serde_json::Value, path: &mut String) -> Option<(String, char)> {
+    use serde_json::Value;
+    let bad = |s: &str| s.chars().find(|c| c.is_control());
+    match v {
+        Value::String(s) => bad(s).map(|c| (path.clone(), c)),
+        Value::Array(items) => items.iter().enumerate().find_map(|(i, item)| {
+            let len = path.len();
+            path.push_str(&format!("[{i}]"));
+            let found = control_character(item, path);
+            path.truncate(len);
+            found
+        }),
+        Value::Object(members) => members.iter().find_map(|(k, item)| {
+            let len = path.len();
+            if !path.is_empty() {
+                path.push('.');
+            }
+            path.push_str(k);
+            let found = bad(k)
+                .map(|c| (path.clone(), c))
+                .or_else(|| control_character(item, path));
+            path.truncate(len);
+            found
+        }),
+        _ => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn control_characters_are_found_with_their_path() {
+        let v = serde_json::json!({"label": "ok", "unit": {"serial": "SN\u{1b}[31m"}});
+        assert_eq!(
+            control_character(&v, &mut String::new()),
+            Some(("unit.serial".into(), '\u{1b}'))
+        );
+        let v = serde_json::json!({"plan": {"positions": [{}, {"x": "a\nb"}]}});
+        assert_eq!(
+            control_character(&v, &mut String::new()),
+            Some(("plan.positions[1].x".into(), '\n'))
+        );
+        for c in ['\0', '\r', '\t', '\u{7f}', '\u{85}', '\u{9f}'] {
+            let v = serde_json::json!({ "operator": format!("J.{c}Doe") });
+            assert!(control_character(&v, &mut String::new()).is_some(), "{c:?}");
+        }
+        let v = serde_json::json!({"label": "unit 0042 — ρ, 東京, ไทย"});
+        assert_eq!(control_character(&v, &mut String::new()), None);
     }
 }

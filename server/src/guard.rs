@@ -3,9 +3,12 @@
 //! the technician's browser send away from the table.
 //!
 //! In order, before any handler runs:
-//! 1. On a loopback listen address (or whenever `--allow-host` is given) a `Host` other
-//!    than `localhost`, `127.0.0.1`, `[::1]` (any port) or an `--allow-host` name gets
-//!    `403` (DNS rebinding), whatever the method.
+//! 0. A request carrying `Host`, `Origin`, `Content-Type`, `Sec-Fetch-Site` or
+//!    `Authorization` more than once gets `400` naming the header.
+//! 1. On a loopback listen address (or whenever `--allow-host` is given) an authority
+//!    other than `localhost`, `127.0.0.1`, `[::1]` (any port) or an `--allow-host` name
+//!    gets `403` (DNS rebinding), whatever the method and HTTP version: the `Host`
+//!    header, HTTP/2's `:authority` and an absolute-form URI are each checked.
 //! 2. A `POST`, `PUT`, `PATCH` or `DELETE` with `Sec-Fetch-Site: cross-site`, or with an
 //!    `Origin` that is neither the station's own (`http://` + the `Host` it was addressed
 //!    to; on loopback any loopback name with that port) nor an `--allow-origin` URL, gets
@@ -32,7 +35,7 @@ use std::task::{Context, Poll};
 
 use axum::Json;
 use axum::extract::Request;
-use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, header};
+use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, Uri, header};
 use axum::response::{IntoResponse, Response};
 use tower::{Layer, Service};
 
@@ -182,7 +185,13 @@ where
             let b = req.body();
             !b.is_end_stream() && b.size_hint().upper() != Some(0)
         };
-        match check_request(&self.cfg, req.method(), req.headers(), unannounced_body) {
+        match check_request(
+            &self.cfg,
+            req.method(),
+            req.uri(),
+            req.headers(),
+            unannounced_body,
+        ) {
             Err((status, message)) => {
                 tracing::warn!(
                     method = %req.method(),
@@ -244,27 +253,73 @@ pub fn check(
     method: &Method,
     h: &HeaderMap,
 ) -> Result<(), (StatusCode, String)> {
-    check_request(cfg, method, h, false)
+    check_request(cfg, method, &Uri::from_static("/"), h, false)
+}
+
+/// Headers a request may carry once only: with two, which one a check reads would
+/// decide whether it passes.
+const SINGLE_HEADERS: [&str; 5] = [
+    "host",
+    "origin",
+    "content-type",
+    "sec-fetch-site",
+    "authorization",
+];
+
+/// Every authority the request names: the `Host` header, and the URI's authority
+/// (HTTP/2 `:authority`, or an HTTP/1 absolute-form target), as (host, port).
+fn authorities(uri: &Uri, h: &HeaderMap) -> Result<Vec<(String, Option<u16>)>, String> {
+    let mut out = Vec::new();
+    if let Some(a) = uri.authority() {
+        let host = a.host().to_ascii_lowercase();
+        // `http` gives an IPv6 literal with its brackets; keep that form.
+        let host = if host.contains(':') && !host.starts_with('[') {
+            format!("[{host}]")
+        } else {
+            host
+        };
+        let named = if a.as_str().contains('@') {
+            // `user@host`: the name before `@` is no host; refuse it as written.
+            a.as_str().to_ascii_lowercase()
+        } else {
+            host
+        };
+        out.push((named, a.port_u16()));
+    }
+    if let Some(v) = h.get(header::HOST) {
+        match v.to_str() {
+            Ok(s) => out.push(split_host_port(s)),
+            Err(_) => return Err("the Host header is not readable text".into()),
+        }
+    }
+    Ok(out)
 }
 
 /// As [`check`], knowing whether a body follows that no header announces.
 fn check_request(
     cfg: &GuardConfig,
     method: &Method,
+    uri: &Uri,
     h: &HeaderMap,
     unannounced_body: bool,
 ) -> Result<(), (StatusCode, String)> {
     let forbidden = |m: String| Err((StatusCode::FORBIDDEN, m));
-    let host = match h.get(header::HOST) {
-        Some(v) => match v.to_str() {
-            Ok(s) => Some(split_host_port(s)),
-            Err(_) => return forbidden("the Host header is not readable text".into()),
-        },
-        None => None,
+    for name in SINGLE_HEADERS {
+        if h.get_all(name).iter().nth(1).is_some() {
+            return Err((
+                StatusCode::BAD_REQUEST,
+                format!("the {name} header appears more than once: send it once"),
+            ));
+        }
+    }
+    let all = match authorities(uri, h) {
+        Ok(a) => a,
+        Err(m) => return forbidden(m),
     };
-    if cfg.host_rule_applies()
-        && let Some((name, _)) = &host
-    {
+    // The Origin rule compares with the authority the request is addressed to: the
+    // URI's when it has one (RFC 9112 §3.2.2, RFC 9113 §8.3.1), else Host.
+    let host = all.first().cloned();
+    for (name, _) in all.iter().filter(|_| cfg.host_rule_applies()) {
         let bare = name.trim_end_matches('.');
         let listen_ip = cfg
             .listen
@@ -469,6 +524,52 @@ mod tests {
         assert_eq!(resp.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
         let resp = app.oneshot(post(Body::empty())).await.unwrap();
         assert_eq!(resp.status(), StatusCode::OK);
+    }
+
+    #[test]
+    fn every_authority_is_checked_and_duplicates_refused() {
+        let c = loopback();
+        let get = Method::GET;
+        let check_uri = |uri: &'static str, h: &HeaderMap| {
+            check_request(&c, &get, &Uri::from_static(uri), h, false)
+        };
+        // HTTP/2: `:authority` only (no Host header).
+        let none = HeaderMap::new();
+        assert_eq!(
+            check_uri("http://evil.example:8080/api/station", &none)
+                .unwrap_err()
+                .0,
+            403
+        );
+        assert!(check_uri("http://localhost:8080/api/station", &none).is_ok());
+        assert!(check_uri("http://[::1]:8080/api/station", &none).is_ok());
+        // Absolute-form with a loopback Host: the URI's authority is checked too.
+        let lo = headers(&[("host", "localhost:8080")]);
+        assert_eq!(
+            check_uri("http://evil.example:8080/", &lo).unwrap_err().0,
+            403
+        );
+        assert_eq!(
+            check_uri("http://localhost@evil.example/", &none)
+                .unwrap_err()
+                .0,
+            403
+        );
+        // Duplicated security headers: 400 naming the header.
+        for name in SINGLE_HEADERS {
+            let mut h = headers(&[("host", "localhost:8080")]);
+            h.append(
+                header::HeaderName::from_static(name),
+                HeaderValue::from_static("a"),
+            );
+            h.append(
+                header::HeaderName::from_static(name),
+                HeaderValue::from_static("b"),
+            );
+            let (status, m) = check(&c, &Method::POST, &h).unwrap_err();
+            assert_eq!(status, 400, "{name}");
+            assert!(m.contains(name), "{m}");
+        }
     }
 
     #[test]

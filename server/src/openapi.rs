@@ -135,8 +135,9 @@ impl Modify for BearerScheme {
 /// What the HTTP guard (`guard.rs`) answers before any handler runs, on every route:
 /// `403` for a rebound `Host` (any method) or a foreign `Origin`/`Sec-Fetch-Site`
 /// (mutating methods), `415` for a mutating request whose body is not
-/// `application/json`; and `500` (the generic error body) wherever a handler can fail
-/// inside. Added to each operation so no route's list can forget them.
+/// `application/json`, `400` for a duplicated security header; `401` on `/api/*`
+/// (`--read-token`); `500` (the generic error body) wherever a handler can fail inside and
+/// `503` for a named storage failure. `POST /api/table/stop` gets none of the guard's. Added to each operation so no route's list can forget them.
 struct GuardAnswers;
 
 impl Modify for GuardAnswers {
@@ -166,6 +167,23 @@ impl Modify for GuardAnswers {
                 let Some(op) = op.as_mut() else { continue };
                 let mutating = method != HttpMethod::Get;
                 let responses = &mut op.responses.responses;
+                if path == "/api/table/stop" {
+                    // STOP is never refused by the guard (only the token applies).
+                    continue;
+                }
+                responses.entry("400".into()).or_insert_with(|| {
+                    RefOr::T(answer(
+                        "refused by the guard: Host, Origin, Content-Type, Sec-Fetch-Site \
+                         or Authorization given more than once (named); or a malformed body",
+                    ))
+                });
+                if path.starts_with("/api/") {
+                    responses.entry("401".into()).or_insert_with(|| {
+                        RefOr::T(answer(
+                            "missing or wrong bearer token (reads too, with --read-token)",
+                        ))
+                    });
+                }
                 responses.entry("403".into()).or_insert_with(|| {
                     RefOr::T(answer(if mutating {
                         "refused by the guard: a foreign Origin or Sec-Fetch-Site: \
@@ -185,6 +203,12 @@ impl Modify for GuardAnswers {
                 if path != "/healthz" {
                     responses.entry("500".into()).or_insert_with(|| {
                         RefOr::T(answer("internal error (details in the station's log)"))
+                    });
+                    responses.entry("503".into()).or_insert_with(|| {
+                        RefOr::T(answer(
+                            "storage: the database failed (disk full, I/O error), named; or \
+                             a device is disconnected",
+                        ))
                     });
                 }
             }

@@ -919,6 +919,14 @@ async fn document_names_every_property_state_and_the_bearer_scheme() {
                 names_bearer, mutating,
                 "{method} {path}: bearer scheme {names_bearer}, mutating {mutating}"
             );
+            if path == "/api/table/stop" {
+                // STOP is never refused by the guard: only the token's 401 applies.
+                for status in ["403", "415"] {
+                    assert!(op["responses"][status].is_null(), "STOP lists {status}");
+                }
+                assert!(op["responses"]["401"].is_object(), "STOP lists 401");
+                continue;
+            }
             assert!(
                 op["responses"]["403"].is_object(),
                 "{method} {path} lists the guard's 403"

@@ -46,6 +46,7 @@ impl From<ApiError> for RunError {
             ApiError::Conflict(m) => RunError::Conflict(m),
             ApiError::NotFound(m) => RunError::NotFound(m),
             ApiError::Unavailable(m) => RunError::Unavailable(m),
+            ApiError::Storage(m) => RunError::Storage(crate::storage::StorageError::Fault(m)),
             ApiError::Internal(e) => RunError::Internal(e),
             other => RunError::Internal(anyhow::anyhow!("{other}")),
         }
