@@ -168,7 +168,11 @@ pub async fn require_token(
             .iter()
             .filter_map(|v| v.to_str().ok())
             .filter_map(bearer_token)
-            .any(|g| accepted.iter().any(|t| constant_time_eq(g.as_bytes(), t.as_bytes())));
+            .any(|g| {
+                accepted
+                    .iter()
+                    .any(|t| constant_time_eq(g.as_bytes(), t.as_bytes()))
+            });
         if !ok {
             return Err(ApiError::Unauthorized);
         }

@@ -206,7 +206,11 @@ where
                     let value: serde_json::Value = serde_json::from_slice(&bytes)
                         .map_err(|e| ApiError::BadRequest(format!("malformed JSON: {e}")))?;
                     if let Some((path, c)) = control_character(&value, &mut String::new()) {
-                        let field = if path.is_empty() { ".".to_string() } else { path };
+                        let field = if path.is_empty() {
+                            ".".to_string()
+                        } else {
+                            path
+                        };
                         return Err(ApiError::Invalid {
                             message: format!(
                                 "{field}: control character U+{:04X} refused in a text field",

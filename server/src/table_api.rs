@@ -343,12 +343,15 @@ async fn stop_selection(body: axum::body::Body, limit: usize) -> AxisSel {
             return AxisSel::All;
         }
         Err(_) => {
-            tracing::warn!("STOP: body not received within {STOP_BODY_WAIT:?}: stopping every axis");
+            tracing::warn!(
+                "STOP: body not received within {STOP_BODY_WAIT:?}: stopping every axis"
+            );
             return AxisSel::All;
         }
     };
     let sel = single_axis(&bytes).map_or(AxisSel::All, AxisSel::One);
-    if sel == AxisSel::All && !bytes.iter().all(u8::is_ascii_whitespace) && bytes.as_ref() != b"{}" {
+    if sel == AxisSel::All && !bytes.iter().all(u8::is_ascii_whitespace) && bytes.as_ref() != b"{}"
+    {
         tracing::info!("STOP: the body names no single axis: stopping every axis");
     }
     sel

@@ -16,7 +16,8 @@ use tokio::net::TcpStream;
 const STATION: &str = env!("CARGO_BIN_EXE_station");
 
 /// HTTP/2 with prior knowledge: the client preface and an empty SETTINGS frame.
-const H2_PREFACE_AND_SETTINGS: &[u8] = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00";
+const H2_PREFACE_AND_SETTINGS: &[u8] =
+    b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00";
 
 /// Raises this process's open-file soft limit to its hard limit; returns it.
 fn raise_own_nofile() -> u64 {
@@ -42,7 +43,9 @@ async fn closed_by(s: &mut TcpStream, deadline: Instant) -> bool {
 }
 
 fn rate_of_axis1(v: &Value) -> f64 {
-    v["table"]["axes"][0]["rate_dps"].as_f64().unwrap_or(f64::NAN)
+    v["table"]["axes"][0]["rate_dps"]
+        .as_f64()
+        .unwrap_or(f64::NAN)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -93,7 +96,10 @@ async fn an_idle_http2_flood_under_1024_open_files_leaves_stop_answering_within_
         s.write_all(H2_PREFACE_AND_SETTINGS).await.unwrap();
         flood.push(s);
     }
-    eprintln!("{FLOOD} idle HTTP/2 connections opened in {:?}", t0.elapsed());
+    eprintln!(
+        "{FLOOD} idle HTTP/2 connections opened in {:?}",
+        t0.elapsed()
+    );
 
     // STOP, as curl sends it, answers within a second.
     let stop = format!(
@@ -110,7 +116,9 @@ async fn an_idle_http2_flood_under_1024_open_files_leaves_stop_answering_within_
     .await;
     let took = t1.elapsed();
     let answer = answer
-        .unwrap_or_else(|_| panic!("STOP got no answer within 1 s under {FLOOD} idle HTTP/2 connections"))
+        .unwrap_or_else(|_| {
+            panic!("STOP got no answer within 1 s under {FLOOD} idle HTTP/2 connections")
+        })
         .unwrap();
     assert!(answer.starts_with("HTTP/1.1 202"), "{answer}");
     eprintln!(
@@ -169,8 +177,14 @@ async fn idle_connections_close_after_a_few_seconds_and_a_live_sse_stream_does_n
         .unwrap();
     let t0 = Instant::now();
     let deadline = t0 + Duration::from_secs(15);
-    assert!(closed_by(&mut h2, deadline).await, "an idle HTTP/2 connection held 15 s");
-    assert!(closed_by(&mut h1, deadline).await, "an idle HTTP/1 connection held 15 s");
+    assert!(
+        closed_by(&mut h2, deadline).await,
+        "an idle HTTP/2 connection held 15 s"
+    );
+    assert!(
+        closed_by(&mut h1, deadline).await,
+        "an idle HTTP/1 connection held 15 s"
+    );
     eprintln!("idle connections closed within {:?}", t0.elapsed());
 
     // The SSE stream lives on past the idle timeout, events still arriving.
@@ -185,7 +199,10 @@ async fn idle_connections_close_after_a_few_seconds_and_a_live_sse_stream_does_n
             got += 1;
         }
     }
-    let (status, _) = api.post(&format!("/api/runs/{id}/abort"), None).await.unwrap();
+    let (status, _) = api
+        .post(&format!("/api/runs/{id}/abort"), None)
+        .await
+        .unwrap();
     assert_eq!(status, 202);
     api.wait_end(&id, Duration::from_secs(60)).await.unwrap();
     st.shutdown().await;

@@ -194,25 +194,37 @@ async fn bodies_are_json_objects_and_text_fields_have_no_control_characters() {
         assert_eq!(status, 422, "{path} {body}: {b}");
         let v: Value = serde_json::from_str(&b).unwrap();
         assert!(
-            v["error"].as_str().unwrap().contains("body must be a JSON object"),
+            v["error"]
+                .as_str()
+                .unwrap()
+                .contains("body must be a JSON object"),
             "{path} {body}: {v}"
         );
     }
     let rates = st.monitor.gimbal_state().rate_rads;
-    assert!(rates.iter().all(|r| r.abs() < 1e-9), "the table never moved");
+    assert!(
+        rates.iter().all(|r| r.abs() < 1e-9),
+        "the table never moved"
+    );
 
     for (field, body) in [
         ("label", json!({"label": "unit\u{0}42"})),
         ("label", json!({"label": "line\r\nForged: yes"})),
         ("operator", json!({"operator": "J.\tDoe"})),
-        ("unit.serial", json!({"unit": {"serial": "SN-\u{1b}[2J0042"}})),
+        (
+            "unit.serial",
+            json!({"unit": {"serial": "SN-\u{1b}[2J0042"}}),
+        ),
         ("unit.model", json!({"unit": {"model": "KVH\u{7f}"}})),
         ("operator", json!({"operator": "J.\u{85}Doe"})),
     ] {
         let (status, v) = st.api().post("/api/runs", Some(&body)).await.unwrap();
         assert_eq!(status, 422, "{body}: {v}");
         assert_eq!(v["field"], field, "{body}: {v}");
-        assert!(v["error"].as_str().unwrap().contains("control character"), "{v}");
+        assert!(
+            v["error"].as_str().unwrap().contains("control character"),
+            "{v}"
+        );
     }
     assert_eq!(run_count(&st).await, 0, "no refused request created a run");
     // Letters of every script are fine.
@@ -278,7 +290,10 @@ async fn the_sse_end_event_carries_finished_at() {
         end["finished_at"].as_str().is_some_and(|t| !t.is_empty()),
         "the end event's run has no finished_at: {end}"
     );
-    assert_eq!(end["finished_at"], api.run(&id).await.unwrap()["finished_at"]);
+    assert_eq!(
+        end["finished_at"],
+        api.run(&id).await.unwrap()["finished_at"]
+    );
     st.shutdown().await;
 }
 
@@ -295,7 +310,10 @@ impl Tmpfs {
         match out {
             Ok(o) if o.status.success() => Some(Tmpfs(at.to_path_buf())),
             _ => {
-                eprintln!("SKIPPED: cannot mount a tmpfs at {}; this test needs root", at.display());
+                eprintln!(
+                    "SKIPPED: cannot mount a tmpfs at {}; this test needs root",
+                    at.display()
+                );
                 None
             }
         }
@@ -335,7 +353,10 @@ async fn a_full_disk_answers_a_named_storage_error_not_a_bare_500() {
     api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
     fill(&mnt.join("filler"));
     let (status, v) = api
-        .post("/api/runs", Some(&json!({"label": "x".repeat(200), "plan": short_plan()})))
+        .post(
+            "/api/runs",
+            Some(&json!({"label": "x".repeat(200), "plan": short_plan()})),
+        )
         .await
         .unwrap();
     assert_eq!(status, 503, "POST /api/runs on a full disk: {v}");

@@ -26,7 +26,11 @@ async fn with_a_read_token_every_api_read_needs_a_token_and_the_page_stays_open(
         "/api/units/SN-1/repeatability",
     ] {
         assert_eq!(get(path, None).await, 401, "{path} without a token");
-        assert_eq!(get(path, Some("nope")).await, 401, "{path} with a wrong token");
+        assert_eq!(
+            get(path, Some("nope")).await,
+            401,
+            "{path} with a wrong token"
+        );
         let with_read = get(path, Some("r-s3cret")).await;
         assert_ne!(with_read, 401, "{path} with the read token");
         assert_eq!(
@@ -78,13 +82,18 @@ async fn with_a_read_token_every_api_read_needs_a_token_and_the_page_stays_open(
     st.shutdown().await;
 
     // Without a token every read is open, as before.
-    let st = InProcess::start(&["--api-token", "w-s3cret"]).await.unwrap();
+    let st = InProcess::start(&["--api-token", "w-s3cret"])
+        .await
+        .unwrap();
     let (status, _) = st.api().get("/api/runs").await.unwrap();
     assert_eq!(status, 200);
     st.shutdown().await;
 
     // A read token alone would leave the table open: refused at start, naming both.
-    for args in [&["--read-token", "r"][..], &["--api-token", "w", "--read-token", " "]] {
+    for args in [
+        &["--read-token", "r"][..],
+        &["--api-token", "w", "--read-token", " "],
+    ] {
         match InProcess::start(args).await {
             Ok(s) => {
                 s.shutdown().await;

@@ -22,8 +22,7 @@ fn readme_curls(readme: &str) -> Vec<String> {
         let t = line.trim_start();
         if line.starts_with("    ") && t.starts_with("curl ") {
             let mut cmd = t.to_string();
-            while (cmd.ends_with('\\') || cmd.matches('\'').count() % 2 == 1)
-                && i + 1 < lines.len()
+            while (cmd.ends_with('\\') || cmd.matches('\'').count() % 2 == 1) && i + 1 < lines.len()
             {
                 i += 1;
                 cmd.push('\n');
@@ -59,8 +58,9 @@ async fn settle(api: &Api) {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_curl_in_the_readme_succeeds_as_printed() {
-    let readme = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../README.md"))
-        .unwrap();
+    let readme =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../README.md"))
+            .unwrap();
     let cmds = readme_curls(&readme);
     assert!(cmds.len() >= 10, "the README's curl examples: {cmds:#?}");
     let st = InProcess::start(&[]).await.unwrap();
@@ -84,7 +84,11 @@ async fn every_curl_in_the_readme_succeeds_as_printed() {
         std::fs::set_permissions(&wrapper, std::fs::Permissions::from_mode(0o755)).unwrap();
     }
     let body_file = dir.path().join("body");
-    let path = format!("{}:{}", dir.path().display(), std::env::var("PATH").unwrap_or_default());
+    let path = format!(
+        "{}:{}",
+        dir.path().display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
     for cmd in cmds {
         settle(&api).await;
         if cmd.contains("/api/plan/design") && cmd.contains("SN-0042") {
@@ -123,10 +127,18 @@ async fn every_curl_in_the_readme_succeeds_as_printed() {
         // Manual commands: let the table finish before the next one.
         if cmd.contains("/api/table/") {
             let deadline = std::time::Instant::now() + Duration::from_secs(60);
-            while st.monitor.gimbal_state().rate_rads.iter().any(|r| r.abs() > 1e-9)
+            while st
+                .monitor
+                .gimbal_state()
+                .rate_rads
+                .iter()
+                .any(|r| r.abs() > 1e-9)
                 && !cmd.contains("/rate")
             {
-                assert!(std::time::Instant::now() < deadline, "{cmd}: the table never settled");
+                assert!(
+                    std::time::Instant::now() < deadline,
+                    "{cmd}: the table never settled"
+                );
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
         }

@@ -98,11 +98,7 @@ async fn stop_with_any_origin_content_type_or_body_stops_the_table_and_aborts_th
         ),
         ("no header, no body", String::new(), b""),
         ("no Content-Type, a body", String::new(), b"{ }"),
-        (
-            "null",
-            "Content-Type: application/json\r\n".into(),
-            b"null",
-        ),
+        ("null", "Content-Type: application/json\r\n".into(), b"null"),
         ("[]", "Content-Type: application/json\r\n".into(), b"[]"),
         (
             "[1], foreign Origin",
@@ -151,7 +147,10 @@ async fn stop_with_any_origin_content_type_or_body_stops_the_table_and_aborts_th
     let v: Value = serde_json::from_str(&b).unwrap();
     assert_eq!(v["commands"], json!(["STOP 1"]), "{v}");
     assert_eq!(v["aborted_run"], json!(id), "{v}");
-    assert_eq!(api.wait_end(&id, RUN_TIMEOUT).await.unwrap()["state"], "aborted");
+    assert_eq!(
+        api.wait_end(&id, RUN_TIMEOUT).await.unwrap()["state"],
+        "aborted"
+    );
     wait_at_rest(&st, "STOP 1").await;
     st.shutdown().await;
 }
