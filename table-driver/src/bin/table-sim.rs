@@ -3,13 +3,18 @@
 //! Prints one line per device, `TABLE=<path>` and `IMU=<path>` (then, with
 //! `--print-truth`, `TRUTH=<json>`), and serves until killed. Settings come from
 //! `--config FILE` (TOML, see `table_driver::sim::SimConfig`), overridden by flags.
+//!
+//! `--dialect acutrol3000` makes the controller speak ACL (`--framing header|line`);
+//! `--tcp ADDR` serves the controller on TCP instead of a pty (`TABLE=tcp:HOST:PORT`).
+//! With the Acutrol3000 every interlock transition is printed as it happens:
+//! `INTERLOCK axis=<n> state=<open|closed|fault> t=<sim s>`.
 
 use std::io::Write;
 use std::path::PathBuf;
 
 use clap::Parser;
 use table_driver::imu::{GyroWords, ImuFormat};
-use table_driver::sim::pty::spawn_on_ptys;
+use table_driver::sim::pty::{TableLink, spawn_with};
 use table_driver::sim::{SimConfig, Speed};
 
 #[derive(Debug, Parser)]
@@ -81,6 +86,16 @@ struct Args {
     /// A perfect IMU: no bias, noise, scale, misalignment or quantisation.
     #[arg(long)]
     ideal_imu: bool,
+
+    /// The controller's command language: `station` or `acutrol3000`.
+    #[arg(long)]
+    dialect: Option<table_driver::sim::table_model::SimDialect>,
+    /// Acutrol3000 reply framing: `header` or `line`.
+    #[arg(long)]
+    framing: Option<table_driver::table::acl::Framing>,
+    /// Serve the controller on TCP at this address (e.g. `127.0.0.1:0`) instead of a pty.
+    #[arg(long, value_name = "ADDR")]
+    tcp: Option<String>,
 }
 
 fn parse_rho(s: &str) -> Result<(usize, [f64; 3]), String> {
@@ -141,6 +156,12 @@ fn build_config(args: &Args) -> Result<SimConfig, String> {
     if args.ideal_imu {
         cfg.imu = cfg.imu.ideal();
     }
+    if let Some(d) = args.dialect {
+        cfg.table.dialect = d;
+    }
+    if let Some(f) = args.framing {
+        cfg.table.acutrol.framing = f.to_string();
+    }
     for s in &args.rho0_mm {
         let (k, rho) = parse_rho(s)?;
         cfg.imu.accelerometers[k].rho0_mm = rho;
@@ -182,7 +203,17 @@ async fn main() {
             Err(e) => eprintln!("table-sim: cannot print config: {e}"),
         }
     }
-    let sim = match spawn_on_ptys(cfg, args.table_link.as_deref(), args.imu_link.as_deref()) {
+    let link = match &args.tcp {
+        None => TableLink::Pty(args.table_link.as_deref()),
+        Some(addr) => match std::net::TcpListener::bind(addr) {
+            Ok(l) => TableLink::Tcp(l),
+            Err(e) => {
+                eprintln!("table-sim: --tcp {addr}: {e}");
+                std::process::exit(1);
+            }
+        },
+    };
+    let sim = match spawn_with(cfg, link, args.imu_link.as_deref()) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("table-sim: {e}");
@@ -190,7 +221,14 @@ async fn main() {
         }
     };
     let mut out = std::io::stdout().lock();
-    let _ = writeln!(out, "TABLE={}", sim.table_path.display());
+    match sim.table_tcp {
+        Some(a) => {
+            let _ = writeln!(out, "TABLE=tcp:{a}");
+        }
+        None => {
+            let _ = writeln!(out, "TABLE={}", sim.table_path.display());
+        }
+    }
     let _ = writeln!(out, "IMU={}", sim.imu_path.display());
     if args.print_truth {
         match serde_json::to_string(&sim.truth) {
@@ -210,6 +248,30 @@ async fn main() {
         "table-sim serving"
     );
 
+    let monitor = sim.monitor.clone();
+    tokio::spawn(async move {
+        let mut shown = 0;
+        loop {
+            let log = monitor.interlock_log();
+            if log.len() > shown {
+                let mut out = std::io::stdout().lock();
+                for e in &log[shown..] {
+                    let state = serde_json::to_value(e.state)
+                        .ok()
+                        .and_then(|v| v.as_str().map(str::to_string))
+                        .unwrap_or_default();
+                    let _ = writeln!(
+                        out,
+                        "INTERLOCK axis={} state={state} t={:.3}",
+                        e.axis, e.t_s
+                    );
+                }
+                let _ = out.flush();
+                shown = log.len();
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+    });
     let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
         .expect("install SIGTERM handler");
     tokio::select! {

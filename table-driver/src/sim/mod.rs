@@ -34,6 +34,7 @@ use crate::imu::{FrameEncoder, GyroWords, ImuConfig, ImuFormat};
 use crate::table::Axis;
 use crate::table::codec::{Command, ControllerCodec, ErrorCode};
 
+pub mod acl;
 pub mod imu_model;
 pub mod kinematics;
 pub mod pty;
@@ -296,6 +297,8 @@ impl SimTruth {
 #[derive(Debug)]
 struct Shared {
     table: Mutex<TableModel>,
+    /// The Acutrol3000 front end (`[table] dialect = "acutrol3000"`), else `None`.
+    acl: Mutex<Option<acl::AclController>>,
     /// Index of the next IMU sample to generate.
     next_index: AtomicU64,
     stall_replies: AtomicBool,
@@ -320,6 +323,21 @@ impl Shared {
     fn table(&self) -> MutexGuard<'_, TableModel> {
         // A panic while holding the lock leaves a consistent-enough model for a simulator.
         self.table.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn acl(&self) -> MutexGuard<'_, Option<acl::AclController>> {
+        self.acl.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Runs `f` on the Acutrol3000 front end and the model (locked in that order);
+    /// `None` when the simulator speaks the station's protocol.
+    fn with_acl<R>(
+        &self,
+        f: impl FnOnce(&mut acl::AclController, &mut TableModel) -> R,
+    ) -> Option<R> {
+        let mut a = self.acl();
+        let c = a.as_mut()?;
+        Some(f(c, &mut self.table()))
     }
 
     fn move_trigger(&self) -> MutexGuard<'_, Option<MoveTrigger>> {
@@ -410,7 +428,29 @@ impl FaultHandle {
     /// # Panics
     /// If `code` is a rejection code (< 20).
     pub fn latch_fault(&self, code: ErrorCode) {
-        self.shared.table().latch_fault(code);
+        if self
+            .shared
+            .with_acl(|c, m| c.latch(m, Axis::Outer, acl_fault_for(code)))
+            .is_none()
+        {
+            self.shared.table().latch_fault(code);
+        }
+    }
+
+    /// Latches an Acutrol3000 fault on `axis` (the master interlock: every axis). For a
+    /// simulator speaking the station's protocol this is the matching `#` fault.
+    pub fn acl_fault(&self, axis: Axis, fault: acl::AclFault) {
+        if self
+            .shared
+            .with_acl(|c, m| c.latch(m, axis, fault))
+            .is_none()
+        {
+            self.shared.table().latch_fault(match fault {
+                acl::AclFault::RateTrip | acl::AclFault::TrackingTrip => ErrorCode::FollowingError,
+                acl::AclFault::InterlockString => ErrorCode::Limit,
+                acl::AclFault::MasterInterlock => ErrorCode::EStop,
+            });
+        }
     }
 
     /// Arms a one-shot trigger on the simulated controller's command count (not on any
@@ -452,7 +492,14 @@ impl FaultHandle {
 
     /// Opens (latches `#20`) or closes the interlock.
     pub fn set_interlock(&self, open: bool) {
-        self.shared.table().set_interlock(open);
+        let acl = self.shared.with_acl(|c, m| {
+            if open {
+                c.latch(m, Axis::Outer, acl::AclFault::MasterInterlock);
+            }
+        });
+        if acl.is_none() {
+            self.shared.table().set_interlock(open);
+        }
     }
 
     /// Corrupts this fraction (0–1) of IMU frames (one flipped bit: CRC/checksum fails).
@@ -505,6 +552,26 @@ impl SimMonitor {
     /// Runs `f` on the controller model (locked; keep it short).
     pub fn with_table<R>(&self, f: impl FnOnce(&TableModel) -> R) -> R {
         f(&self.shared.table())
+    }
+
+    /// The Acutrol3000's interlock transitions so far (empty for the station's
+    /// protocol).
+    pub fn interlock_log(&self) -> Vec<acl::InterlockEvent> {
+        self.shared
+            .with_acl(|c, _| c.interlock_log().to_vec())
+            .unwrap_or_default()
+    }
+
+    /// The Acutrol3000's interlocks now (`None` for the station's protocol).
+    pub fn interlocks(&self) -> Option<[crate::table::acl::Interlock; 3]> {
+        self.shared.with_acl(|c, _| c.interlocks())
+    }
+
+    /// The last ACL messages the simulated Acutrol3000 received, oldest first.
+    pub fn acl_messages(&self) -> Vec<String> {
+        self.shared
+            .with_acl(|c, _| c.messages())
+            .unwrap_or_default()
     }
 
     /// True gimbal state now.
@@ -581,8 +648,12 @@ impl Simulator {
         cfg.validate()?;
         let imu = ImuModel::new(&cfg.imu, cfg.seed);
         let truth = SimTruth::new(&cfg, &imu);
+        let mut model = TableModel::new(cfg.table.clone());
+        let acl = (cfg.table.dialect == table_model::SimDialect::Acutrol3000)
+            .then(|| acl::AclController::new(cfg.table.acutrol.clone(), &mut model));
         let shared = Arc::new(Shared {
-            table: Mutex::new(TableModel::new(cfg.table.clone())),
+            table: Mutex::new(model),
+            acl: Mutex::new(acl),
             next_index: AtomicU64::new(0),
             stall_replies: AtomicBool::new(false),
             stalled: Mutex::new(Vec::new()),
@@ -813,6 +884,10 @@ pub enum LinkEnd {
 impl TableServer {
     /// Serves one connection until it ends; the controller then stops every axis.
     pub async fn serve<T: AsyncRead + AsyncWrite + Unpin>(&self, io: T) -> LinkEnd {
+        let acl = self.shared.acl().as_ref().map(|c| c.config().clone());
+        if let Some(cfg) = acl {
+            return self.serve_acl(io, cfg).await;
+        }
         let mut epoch = self.shared.link_epoch.subscribe();
         epoch.mark_unchanged();
         let mut framed = Framed::new(io, ControllerCodec::new());
@@ -860,6 +935,124 @@ impl TableServer {
         };
         self.shared.table().link_lost();
         end
+    }
+}
+
+impl TableServer {
+    /// Serves one ACL connection (the simulated Acutrol3000) until it ends. The
+    /// controller has no host watchdog: the axes carry on as they were.
+    async fn serve_acl<T: AsyncRead + AsyncWrite + Unpin>(
+        &self,
+        io: T,
+        cfg: acl::AclSimConfig,
+    ) -> LinkEnd {
+        let mut epoch = self.shared.link_epoch.subscribe();
+        epoch.mark_unchanged();
+        let codec = crate::table::acl::ServerCodec::new(cfg.framing(), cfg.ack_payload());
+        let mut framed = Framed::new(io, codec);
+        let latency = Duration::from_secs_f64(cfg.reply_latency_ms / 1000.0);
+        loop {
+            tokio::select! {
+                _ = epoch.changed() => return LinkEnd::Dropped,
+                item = framed.next() => match item {
+                    None => return LinkEnd::Closed,
+                    Some(Err(e)) => return LinkEnd::Error(e.kind()),
+                    Some(Ok(msg)) => {
+                        if self.shared.stall_replies.load(Ordering::SeqCst) {
+                            if let Ok(mut v) = self.shared.stalled.lock() {
+                                v.push(format!("{msg:?}"));
+                            }
+                            continue;
+                        }
+                        let answer = match msg {
+                            Err(_) => self.shared.with_acl(|c, _| c.too_long()),
+                            Ok(msg) => {
+                                if let Some(fault) = self.moves_fire(&msg) {
+                                    match fault {
+                                        (_, MoveFault::DropLink) => {
+                                            tracing::info!("sim acutrol: move trigger fired, dropping the link");
+                                            return LinkEnd::Dropped;
+                                        }
+                                        (axis, MoveFault::Latch(code)) => {
+                                            tracing::info!("sim acutrol: move trigger fired");
+                                            self.shared.with_acl(|c, m| c.latch(m, axis, acl_fault_for(code)));
+                                        }
+                                    }
+                                }
+                                self.shared.with_acl(|c, m| c.handle(m, &msg))
+                            }
+                        };
+                        let Some(answer) = answer else { return LinkEnd::Closed };
+                        self.shared.commands.fetch_add(1, Ordering::Relaxed);
+                        let delay = Duration::from_micros(self.shared.reply_delay_us.load(Ordering::SeqCst)) + latency;
+                        if !delay.is_zero() {
+                            tokio::time::sleep(delay).await;
+                        }
+                        if let Err(e) = framed.send(answer).await {
+                            return LinkEnd::Error(e.kind());
+                        }
+                    }
+                },
+            }
+        }
+    }
+
+    /// Counts the position and rate demands of `msg` against the move trigger (each
+    /// `:DEM:POS n,p` / `:DEM:RATE n,r` is one move of axis n); the fault if it fires.
+    fn moves_fire(&self, msg: &str) -> Option<(Axis, MoveFault)> {
+        let (units, _) = crate::table::acl::parse_message(msg);
+        for u in units {
+            let axis = u
+                .args
+                .first()
+                .and_then(|a| a.parse::<u8>().ok())
+                .and_then(Axis::from_number);
+            let cmd = match (u.header().as_str(), u.query, axis) {
+                ("DEM:POS", false, Some(axis)) => Command::MoveAbs {
+                    axis,
+                    deg: 0.0,
+                    vel_dps: None,
+                },
+                ("DEM:RATE", false, Some(axis)) => Command::Rate {
+                    axis,
+                    dps: 0.0,
+                    acc_dps2: None,
+                },
+                _ => continue,
+            };
+            if let Some(f) = self.shared.fire_on(&cmd) {
+                return Some((axis?, f));
+            }
+        }
+        None
+    }
+}
+
+/// Serves table connections accepted on `listener`, one at a time, until the task is
+/// aborted (the Acutrol3000's TCP link; the station's protocol works the same way).
+pub async fn serve_tcp(server: TableServer, listener: tokio::net::TcpListener) {
+    loop {
+        match listener.accept().await {
+            Ok((stream, peer)) => {
+                let _ = stream.set_nodelay(true);
+                tracing::info!(%peer, "sim table: TCP connection");
+                let end = server.serve(stream).await;
+                tracing::info!(%peer, ?end, "sim table: TCP connection ended");
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "sim table: accept failed");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+        }
+    }
+}
+
+/// The Acutrol3000 fault standing for one of the station protocol's fault codes.
+fn acl_fault_for(code: ErrorCode) -> acl::AclFault {
+    match code {
+        ErrorCode::FollowingError => acl::AclFault::TrackingTrip,
+        ErrorCode::Limit => acl::AclFault::InterlockString,
+        _ => acl::AclFault::MasterInterlock,
     }
 }
 

@@ -115,8 +115,10 @@ impl Drop for Pty {
 /// simulator and closes the masters: a station on the slaves reads EIO.
 #[derive(Debug)]
 pub struct PtySim {
-    /// Slave path of the table controller line.
+    /// Slave path of the table controller line (with `--tcp`: empty).
     pub table_path: PathBuf,
+    /// The table controller's TCP address, when it listens on TCP instead of a pty.
+    pub table_tcp: Option<std::net::SocketAddr>,
     /// Slave path of the IMU line.
     pub imu_path: PathBuf,
     pub truth: super::SimTruth,
@@ -124,7 +126,7 @@ pub struct PtySim {
     pub monitor: super::SimMonitor,
     pub imu_config: crate::imu::ImuConfig,
     tasks: super::SimTasks,
-    _ptys: (Pty, Pty),
+    _ptys: (Option<Pty>, Pty),
 }
 
 impl PtySim {
@@ -147,8 +149,33 @@ pub fn spawn_on_ptys(
     table_link: Option<&Path>,
     imu_link: Option<&Path>,
 ) -> Result<PtySim, SpawnError> {
+    spawn_with(cfg, TableLink::Pty(table_link), imu_link)
+}
+
+/// Where the simulated controller listens.
+#[derive(Debug)]
+pub enum TableLink<'a> {
+    /// A new pty (optionally symlinked here).
+    Pty(Option<&'a Path>),
+    /// TCP connections on this listener, one at a time (the Acutrol3000's link).
+    Tcp(std::net::TcpListener),
+}
+
+/// [`spawn_on_ptys`] with the controller on a pty or on TCP; the IMU on a pty.
+pub fn spawn_with(
+    cfg: super::SimConfig,
+    table: TableLink<'_>,
+    imu_link: Option<&Path>,
+) -> Result<PtySim, SpawnError> {
     let sim = super::Simulator::new(cfg)?;
-    let mut table_pty = Pty::open(table_link)?;
+    let (mut table_pty, listener) = match table {
+        TableLink::Pty(link) => (Some(Pty::open(link)?), None),
+        TableLink::Tcp(l) => (None, Some(l)),
+    };
+    let table_tcp = match &listener {
+        Some(l) => Some(l.local_addr().map_err(SpawnError::Tcp)?),
+        None => None,
+    };
     let mut imu_pty = Pty::open(imu_link)?;
     let truth = sim.truth().clone();
     let faults = sim.faults();
@@ -156,18 +183,32 @@ pub fn spawn_on_ptys(
     let imu_config = sim.config().imu_config();
     let (imu_loop, server) = sim.into_parts();
     let imu_master = imu_pty.take_master();
-    let table_master = table_pty.take_master();
     let imu = tokio::spawn(async move {
         if let Err(e) = imu_loop.run(imu_master).await {
             tracing::warn!(error = %e, "sim IMU pty write failed; IMU stream stopped");
         }
     });
-    let table = tokio::spawn(async move {
-        let end = server.serve(table_master).await;
-        tracing::info!(?end, "sim table pty link ended");
-    });
+    let table = match (&mut table_pty, listener) {
+        (_, Some(l)) => {
+            l.set_nonblocking(true).map_err(SpawnError::Tcp)?;
+            let l = tokio::net::TcpListener::from_std(l).map_err(SpawnError::Tcp)?;
+            tokio::spawn(super::serve_tcp(server, l))
+        }
+        (Some(pty), None) => {
+            let table_master = pty.take_master();
+            tokio::spawn(async move {
+                let end = server.serve(table_master).await;
+                tracing::info!(?end, "sim table pty link ended");
+            })
+        }
+        (None, None) => unreachable!("a table link"),
+    };
     Ok(PtySim {
-        table_path: table_pty.path().to_path_buf(),
+        table_tcp,
+        table_path: table_pty
+            .as_ref()
+            .map(|p| p.path().to_path_buf())
+            .unwrap_or_default(),
         imu_path: imu_pty.path().to_path_buf(),
         truth,
         faults,
@@ -185,4 +226,6 @@ pub enum SpawnError {
     Config(#[from] super::SimConfigError),
     #[error(transparent)]
     Pty(#[from] PtyError),
+    #[error("table TCP listener: {0}")]
+    Tcp(std::io::Error),
 }

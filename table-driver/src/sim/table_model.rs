@@ -80,6 +80,33 @@ pub struct TableConfig {
     /// contract's `--table-geometry` format); none: axes 1, 2, 3 as the method's.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub wiring: Option<Wiring>,
+    /// The command language the controller speaks: `"station"` (`table-protocol.md`)
+    /// or `"acutrol3000"` (ACL, `sim::acl`).
+    pub dialect: SimDialect,
+    /// The Acutrol3000's settings (`[table.acutrol]`), used with that dialect.
+    pub acutrol: super::acl::AclSimConfig,
+}
+
+/// The simulated controller's command language.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SimDialect {
+    #[default]
+    Station,
+    Acutrol3000,
+}
+
+impl std::str::FromStr for SimDialect {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "station" => Ok(SimDialect::Station),
+            "acutrol3000" => Ok(SimDialect::Acutrol3000),
+            other => Err(format!(
+                "dialect {other:?} is not \"station\" or \"acutrol3000\""
+            )),
+        }
+    }
 }
 
 impl Default for TableConfig {
@@ -100,6 +127,8 @@ impl Default for TableConfig {
             abort_decel_dps2: 1000.0,
             max_substep_s: 1e-3,
             wiring: None,
+            dialect: SimDialect::Station,
+            acutrol: Default::default(),
         }
     }
 }
@@ -173,6 +202,9 @@ impl TableConfig {
             && let Err(e) = w.validate()
         {
             return err("wiring", e.to_string());
+        }
+        if let Err((field, problem)) = self.acutrol.validate() {
+            return err(field, problem);
         }
         if self.identity.split(',').count() != 4
             || self.identity.len() > 100
@@ -726,6 +758,79 @@ impl TableModel {
                 Reply::ok()
             }
         }
+    }
+
+    /// Servo on (`on`) or off for one axis (the Acutrol3000's interlocks): either way the
+    /// axis first brakes to rest at the abort deceleration.
+    pub fn set_servo(&mut self, axis: Axis, on: bool) {
+        let abort = self.cfg.abort_decel_dps2;
+        let a = &mut self.axes[axis.index()];
+        a.enabled = on;
+        a.homing = false;
+        a.motion = Motion::Brake { acc: abort };
+        a.settled_since = None;
+    }
+
+    /// Whether an axis is servoed.
+    pub fn servoed(&self, axis: Axis) -> bool {
+        self.axes[axis.index()].enabled
+    }
+
+    /// Position profile to `deg` (the continuous axis the short way round) at `vel`
+    /// and `acc` (the Acutrol3000's POSition mode).
+    pub fn drive_position(&mut self, axis: Axis, deg: f64, vel: f64, acc: f64) {
+        let i = axis.index();
+        let continuous = self.is_continuous(i);
+        let a = &mut self.axes[i];
+        let target = if continuous {
+            a.pos + wrap_180(deg - a.pos)
+        } else {
+            deg
+        };
+        a.mode = Mode::Pos;
+        a.homing = false;
+        a.motion = Motion::Move { target, vel, acc };
+        if (a.pos - target).abs() >= IN_POSITION_DEG {
+            a.settled_since = None;
+        }
+    }
+
+    /// Rate profile to `dps` at `acc` (the Acutrol3000's RATE and OFF modes).
+    pub fn drive_rate(&mut self, axis: Axis, dps: f64, acc: f64) {
+        let a = &mut self.axes[axis.index()];
+        a.mode = Mode::Rate;
+        a.homing = false;
+        a.motion = Motion::Rate { cmd: dps, acc };
+        if (a.vel - dps).abs() >= AT_RATE_DPS {
+            a.settled_since = None;
+        }
+    }
+
+    /// The profile of an axis is complete: at its position target, at its rate, or
+    /// (braking) at rest.
+    pub fn profile_complete(&self, axis: Axis) -> bool {
+        let a = &self.axes[axis.index()];
+        match a.motion {
+            Motion::Move { target, .. } => (a.pos - target).abs() < 1e-9 && a.vel == 0.0,
+            Motion::Rate { cmd, .. } => a.vel == cmd,
+            Motion::Brake { .. } => a.vel == 0.0,
+        }
+    }
+
+    /// The controller's acceleration of an axis (the last sub-step's), deg/s².
+    pub fn reported_accel_dps2(&self, axis: Axis) -> f64 {
+        self.axes[axis.index()].acc
+    }
+
+    /// The controller's angle of an axis in (−180, 180], deg (the Acutrol3000's
+    /// reading, every axis).
+    pub fn reading_180_deg(&self, axis: Axis) -> f64 {
+        wrap_180(self.axes[axis.index()].pos)
+    }
+
+    /// Whether controller axis `axis` is the continuous one.
+    pub fn continuous(&self, axis: Axis) -> bool {
+        self.is_continuous(axis.index())
     }
 
     /// Convenience for tests and tools: parse and answer one text line.

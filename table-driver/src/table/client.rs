@@ -38,7 +38,9 @@ use tokio::task::JoinHandle;
 use tokio::time::Instant;
 use tokio_util::codec::Framed;
 
+use super::acl;
 use super::codec::{Axis, AxisSel, ClientCodec, Command, ErrorCode, MAX_LINE, Mode, Reply, Status};
+use super::dialect::{AclLink, Dialect, WireCodec, WireItem, WireOut};
 
 /// What a table operation can fail with.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -142,6 +144,13 @@ pub struct TableSnapshot {
     pub last_fault: Option<(u16, String)>,
     /// Number of the current connection (1 for the first; counts reconnections).
     pub link: u64,
+    /// Which command language the controller speaks.
+    pub dialect: Dialect,
+    /// Acutrol3000: each axis's interlock as last read (`None` until read, and always
+    /// for the station's own protocol).
+    pub interlocks: [Option<acl::Interlock>; 3],
+    /// Acutrol3000: each axis's factory ceilings (`:LIM:ABS?`), read at connect.
+    pub limits: [Option<acl::AxisLimits>; 3],
 }
 
 impl Default for TableSnapshot {
@@ -153,6 +162,9 @@ impl Default for TableSnapshot {
             last_error: None,
             last_fault: None,
             link: 1,
+            dialect: Dialect::Station,
+            interlocks: [None; 3],
+            limits: [None; 3],
         }
     }
 }
@@ -171,6 +183,7 @@ pub struct TableHandle {
     cfg: Arc<ClientConfig>,
     snapshot: Arc<watch::Sender<TableSnapshot>>,
     pin: Option<u64>,
+    dialect: Dialect,
 }
 
 impl fmt::Debug for TableHandle {
@@ -195,17 +208,21 @@ pub fn spawn_with<T>(io: T, cfg: ClientConfig) -> (TableHandle, JoinHandle<()>)
 where
     T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
+    spawn_dialect(io, cfg, Dialect::Station)
+}
+
+/// Starts the client task on `io`, speaking `dialect` to the controller.
+pub fn spawn_dialect<T>(io: T, cfg: ClientConfig, dialect: Dialect) -> (TableHandle, JoinHandle<()>)
+where
+    T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
+{
     let (tx, rx) = mpsc::channel(cfg.queue.max(1));
-    let snap_tx = Arc::new(watch::Sender::new(TableSnapshot::default()));
+    let snap_tx = Arc::new(watch::Sender::new(TableSnapshot {
+        dialect,
+        ..TableSnapshot::default()
+    }));
     let cfg = Arc::new(cfg);
-    let task = ClientTask {
-        framed: Framed::new(io, ClientCodec::new()),
-        cfg: cfg.clone(),
-        snapshot: snap_tx.clone(),
-        desynced: false,
-        link: 1,
-        gone: None,
-    };
+    let task = ClientTask::new(io, cfg.clone(), snap_tx.clone(), 1, dialect);
     let join = tokio::spawn(task.run(rx));
     (
         TableHandle {
@@ -213,6 +230,7 @@ where
             cfg,
             snapshot: snap_tx,
             pin: None,
+            dialect,
         },
         join,
     )
@@ -227,28 +245,65 @@ impl<T: AsyncRead + AsyncWrite + Unpin + Send + 'static> LineIo for T {}
 /// opening or identifying fails or the line drops, tries again after `retry`. The task
 /// ends when every handle is dropped.
 pub fn spawn_reconnecting<F>(
-    open: F,
+    mut open: F,
     cfg: ClientConfig,
     retry: Duration,
 ) -> (TableHandle, JoinHandle<()>)
 where
     F: FnMut() -> Result<Box<dyn LineIo>, String> + Send + 'static,
 {
+    spawn_reconnecting_async(
+        move || {
+            let r = open();
+            Box::pin(async move { r })
+        },
+        cfg,
+        retry,
+        Dialect::Station,
+    )
+}
+
+/// What [`spawn_reconnecting_async`] opens a line with (a TCP connect is async).
+pub type OpenFuture =
+    std::pin::Pin<Box<dyn std::future::Future<Output = Result<Box<dyn LineIo>, String>> + Send>>;
+
+/// [`spawn_reconnecting`] with an async opener and a dialect: for `tcp:HOST:PORT`
+/// (a controller that goes away is tried again like a serial device) and for the
+/// Acutrol3000 (which is identified and set up on every new connection, its
+/// interlocks opened).
+pub fn spawn_reconnecting_async<F>(
+    open: F,
+    cfg: ClientConfig,
+    retry: Duration,
+    dialect: Dialect,
+) -> (TableHandle, JoinHandle<()>)
+where
+    F: FnMut() -> OpenFuture + Send + 'static,
+{
     let (tx, rx) = mpsc::channel(cfg.queue.max(1));
     let snap_tx = Arc::new(watch::Sender::new(TableSnapshot {
         connected: false,
         link: 0,
         last_error: Some("not opened yet".into()),
+        dialect,
         ..TableSnapshot::default()
     }));
     let cfg = Arc::new(cfg);
-    let join = tokio::spawn(supervise(open, cfg.clone(), snap_tx.clone(), rx, retry));
+    let join = tokio::spawn(supervise(
+        open,
+        cfg.clone(),
+        snap_tx.clone(),
+        rx,
+        retry,
+        dialect,
+    ));
     (
         TableHandle {
             tx,
             cfg,
             snapshot: snap_tx,
             pin: None,
+            dialect,
         },
         join,
     )
@@ -260,24 +315,18 @@ async fn supervise<F>(
     snapshot: Arc<watch::Sender<TableSnapshot>>,
     mut rx: mpsc::Receiver<Request>,
     retry: Duration,
+    dialect: Dialect,
 ) where
-    F: FnMut() -> Result<Box<dyn LineIo>, String> + Send + 'static,
+    F: FnMut() -> OpenFuture + Send + 'static,
 {
     let mut link = 0u64;
     let mut last_logged: Option<String> = None;
     loop {
-        let why = match open() {
+        let why = match open().await {
             Err(reason) => reason,
             Ok(io) => {
                 link += 1;
-                let mut task = ClientTask {
-                    framed: Framed::new(io, ClientCodec::new()),
-                    cfg: cfg.clone(),
-                    snapshot: snapshot.clone(),
-                    desynced: false,
-                    link,
-                    gone: None,
-                };
+                let mut task = ClientTask::new(io, cfg.clone(), snapshot.clone(), link, dialect);
                 match task.exchange(Command::Identify).await {
                     Ok(Reply::Ok(data)) => {
                         let identity = Identity::parse(&data).ok();
@@ -329,16 +378,18 @@ enum Served {
 /// The line is dead.
 struct Gone;
 
-struct ClientTask<T> {
-    framed: Framed<T, ClientCodec>,
-    cfg: Arc<ClientConfig>,
-    snapshot: Arc<watch::Sender<TableSnapshot>>,
+pub(super) struct ClientTask<T> {
+    pub(super) framed: Framed<T, WireCodec>,
+    pub(super) cfg: Arc<ClientConfig>,
+    pub(super) snapshot: Arc<watch::Sender<TableSnapshot>>,
     /// A reply timed out: a late one may still arrive and must not answer the next.
     desynced: bool,
     /// Number of this connection ([`TableSnapshot::link`]).
     link: u64,
     /// Why the line went away, once it has.
     gone: Option<String>,
+    /// The Acutrol3000 link's state (`None`: the station's own protocol).
+    pub(super) acl: Option<AclLink>,
 }
 
 /// Quiet time that ends the discarding of late replies after a reply timeout (at most
@@ -349,6 +400,31 @@ impl<T> ClientTask<T>
 where
     T: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
+    fn new(
+        io: T,
+        cfg: Arc<ClientConfig>,
+        snapshot: Arc<watch::Sender<TableSnapshot>>,
+        link: u64,
+        dialect: Dialect,
+    ) -> Self {
+        let (codec, acl) = match dialect {
+            Dialect::Station => (WireCodec::Station(ClientCodec::new()), None),
+            Dialect::Acutrol3000 { framing } => (
+                WireCodec::Acl(acl::ClientCodec::new(framing)),
+                Some(AclLink::new(framing)),
+            ),
+        };
+        Self {
+            framed: Framed::new(io, codec),
+            cfg,
+            snapshot,
+            desynced: false,
+            link,
+            gone: None,
+            acl,
+        }
+    }
+
     async fn run(mut self, mut rx: mpsc::Receiver<Request>) {
         let why = match self.serve(&mut rx).await {
             Served::HandlesGone => return,
@@ -384,7 +460,8 @@ where
                         self.observe(&req.cmd, reply);
                     }
                     let _ = req.reply.send(result);
-                    if gone || (failed && self.drain_errors().await.is_err()) {
+                    // (ACL drains the controller's queue itself, inside the exchange.)
+                    if gone || (failed && self.acl.is_none() && self.drain_errors().await.is_err()) {
                         break;
                     }
                 }
@@ -411,8 +488,33 @@ where
         )
     }
 
-    /// Sends one command and reads its reply.
+    /// Sends one command and reads its reply (in the dialect of the line).
     async fn exchange(&mut self, cmd: Command) -> Result<Reply, TableError> {
+        if self.acl.is_some() {
+            return self.acl_exchange(cmd).await;
+        }
+        match self
+            .transact(WireOut::Station(cmd), &cmd.to_string())
+            .await?
+        {
+            WireItem::Station(Ok(reply)) => {
+                tracing::trace!(%cmd, %reply, "table");
+                Ok(reply)
+            }
+            WireItem::Station(Err(e)) => Err(TableError::Protocol(format!("reply to {cmd}: {e}"))),
+            WireItem::Acl(other) => Err(TableError::Protocol(format!(
+                "reply to {cmd}: {other:?} is not of the station's protocol"
+            ))),
+        }
+    }
+
+    /// Sends one message and reads one reply item, with the reply timeout, the resync
+    /// after a timed-out reply and the discarding of stale input.
+    pub(super) async fn transact(
+        &mut self,
+        out: WireOut,
+        what: &str,
+    ) -> Result<WireItem, TableError> {
         let t = self.cfg.reply_timeout;
         if self.desynced {
             // Discard late replies until the line has been quiet for a moment.
@@ -442,40 +544,36 @@ where
             self.desynced = false;
         }
         self.drain_stale()?;
-        match tokio::time::timeout(t, self.framed.send(cmd)).await {
+        match tokio::time::timeout(t, self.framed.send(out)).await {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
-                tracing::warn!(error = %e, %cmd, "table line write error: disconnected");
+                tracing::warn!(error = %e, cmd = what, "table line write error: disconnected");
                 self.gone = Some(format!("link lost: write error: {e}"));
                 return Err(TableError::Disconnected);
             }
             Err(_) => {
                 return Err(TableError::Timeout {
-                    what: format!("sending {cmd}"),
+                    what: format!("sending {what}"),
                     after: t,
                 });
             }
         }
         match tokio::time::timeout(t, self.framed.next()).await {
-            Ok(Some(Ok(Ok(reply)))) => {
-                tracing::trace!(%cmd, %reply, "table");
-                Ok(reply)
-            }
-            Ok(Some(Ok(Err(e)))) => Err(TableError::Protocol(format!("reply to {cmd}: {e}"))),
+            Ok(Some(Ok(item))) => Ok(item),
             Ok(Some(Err(e))) => {
-                tracing::warn!(error = %e, %cmd, "table line read error: disconnected");
+                tracing::warn!(error = %e, cmd = what, "table line read error: disconnected");
                 self.gone = Some(format!("link lost: read error: {e}"));
                 Err(TableError::Disconnected)
             }
             Ok(None) => {
-                tracing::warn!(%cmd, "table line closed (EOF): disconnected");
+                tracing::warn!(cmd = what, "table line closed (EOF): disconnected");
                 Err(TableError::Disconnected)
             }
             Err(_) => {
-                tracing::warn!(%cmd, ?t, "table: no reply");
+                tracing::warn!(cmd = what, ?t, "table: no reply");
                 self.desynced = true;
                 Err(TableError::Timeout {
-                    what: format!("reply to {cmd}"),
+                    what: format!("reply to {what}"),
                     after: t,
                 })
             }
@@ -613,6 +711,22 @@ impl TableHandle {
     /// The last state the client saw (cheap; no traffic).
     pub fn snapshot(&self) -> TableSnapshot {
         self.snapshot.borrow().clone()
+    }
+
+    /// The command language of the controller.
+    pub fn dialect(&self) -> Dialect {
+        self.dialect
+    }
+
+    /// The station no longer needs the table servoed (a run ended, the station stops):
+    /// on the Acutrol3000 every interlock is opened (`:MODE:OFF ALL;:INT:OPEN ALL`,
+    /// i.e. `DISABLE ALL`); the station's own protocol keeps its axes as they are.
+    pub async fn release(&self) -> Result<(), TableError> {
+        if self.dialect.is_acutrol() {
+            self.disable(AxisSel::All).await
+        } else {
+            Ok(())
+        }
     }
 
     /// A `watch` of the snapshot, changed on every answer read.
