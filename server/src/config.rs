@@ -162,6 +162,12 @@ pub struct Config {
         allow_hyphen_values = true
     )]
     pub park_deg: crate::table_api::ParkDeg,
+
+    /// The table controller's command language: `station` (table-protocol.md) or
+    /// `acutrol3000` (Acutronic's ACL; `--table tcp:HOST:PORT` or `serial:PATH`, with
+    /// `?framing=header|line`).
+    #[arg(long, env = "STATION_TABLE_DIALECT", default_value = "station")]
+    pub table_dialect: table_driver::table::Dialect,
 }
 
 fn positive_f64(s: &str) -> Result<f64, String> {

@@ -106,8 +106,12 @@ impl Devices {
         }
         let mut background = Vec::new();
         let (table, table_task, imu_open, sim_side): (_, _, ImuOpener, _) = if table_sim {
-            let (t, i, side) = spawn_sim(config, sim, imu_config)?;
-            let (table, task) = table_driver::table::spawn(t);
+            let (t, i, side, dialect) = spawn_sim(config, sim, imu_config)?;
+            let (table, task) = table_driver::table::spawn_dialect(
+                t,
+                table_driver::table::ClientConfig::default(),
+                dialect,
+            );
             let identity = tokio::time::timeout(Duration::from_secs(5), table.identify())
                 .await
                 .map_err(|_| anyhow::anyhow!("built-in simulator: no answer to *IDN? within 5 s"))?
@@ -120,14 +124,16 @@ impl Devices {
             });
             (table, task, open as ImuOpener, Some(side))
         } else {
-            let (path, baud) = serial_path("--table", &config.table, config.table_baud)?;
-            let (table, task) = table_driver::table::spawn_reconnecting(
+            let spec = config.table.clone();
+            let baud = config.table_baud;
+            let (table, task) = table_driver::table::spawn_reconnecting_async(
                 move || {
-                    open_serial(&path, baud)
-                        .map(|io| Box::new(io) as Box<dyn table_driver::table::LineIo>)
+                    let spec = spec.clone();
+                    Box::pin(async move { open_table(&spec, baud).await })
                 },
                 table_driver::table::ClientConfig::default(),
                 RETRY,
+                table_dialect(config),
             );
             let (path, baud) = serial_path("--imu", &config.imu, config.imu_baud)?;
             let open = Box::new(move || open_serial(&path, baud).map(|io| Box::new(io) as BoxIo));
@@ -255,17 +261,26 @@ impl Devices {
         Ok(())
     }
 
-    /// STOP ALL (ABORT if that fails), for shutdown.
+    /// STOP ALL (ABORT if that fails), then (Acutrol3000) every interlock opened, for
+    /// shutdown.
     pub async fn table_stop_all(&self) -> anyhow::Result<()> {
-        match tokio::time::timeout(Duration::from_secs(3), self.table.stop(AxisSel::All)).await {
-            Ok(Ok(())) => Ok(()),
-            _ => {
-                tokio::time::timeout(Duration::from_secs(3), self.table.abort())
+        let stopped =
+            match tokio::time::timeout(Duration::from_secs(3), self.table.stop(AxisSel::All)).await
+            {
+                Ok(Ok(())) => Ok(()),
+                _ => tokio::time::timeout(Duration::from_secs(3), self.table.abort())
                     .await
-                    .context("ABORT: no reply")??;
-                Ok(())
-            }
-        }
+                    .context("ABORT: no reply")
+                    .and_then(|r| r.map_err(Into::into)),
+            };
+        self.release_table().await;
+        stopped
+    }
+
+    /// The station no longer needs the table servoed: on the Acutrol3000 every
+    /// interlock is opened (`TableHandle::release`); logged when that fails.
+    pub async fn release_table(&self) {
+        release(&self.table).await;
     }
 
     /// The table's `*IDN?` answer, as text (`None` before one).
@@ -342,8 +357,57 @@ type ImuOpener = Box<dyn FnMut() -> Result<BoxIo, String> + Send>;
 
 fn serial_path(flag: &str, spec: &DeviceSpec, default_baud: u32) -> anyhow::Result<(String, u32)> {
     match spec {
-        DeviceSpec::Serial { path, baud } => Ok((path.clone(), baud.unwrap_or(default_baud))),
+        DeviceSpec::Serial { path, baud, .. } => Ok((path.clone(), baud.unwrap_or(default_baud))),
         DeviceSpec::Sim => bail!("{flag} sim: not a serial device"),
+        DeviceSpec::Tcp { .. } => bail!("{flag} {spec}: tcp: is for the table controller only"),
+    }
+}
+
+/// `--table-dialect` with the framing `--table` gives (`?framing=`, header by default).
+pub fn table_dialect(config: &Config) -> table_driver::table::Dialect {
+    use table_driver::table::Dialect;
+    match config.table_dialect {
+        Dialect::Acutrol3000 { .. } => Dialect::Acutrol3000 {
+            framing: config.table.framing().unwrap_or_default(),
+        },
+        d => d,
+    }
+}
+
+/// Opens the table's line: a serial device or a TCP stream.
+async fn open_table(
+    spec: &DeviceSpec,
+    default_baud: u32,
+) -> Result<Box<dyn table_driver::table::LineIo>, String> {
+    match spec {
+        DeviceSpec::Serial { path, baud, .. } => open_serial(path, baud.unwrap_or(default_baud))
+            .map(|io| Box::new(io) as Box<dyn table_driver::table::LineIo>),
+        DeviceSpec::Tcp { host, port, .. } => {
+            table_driver::transport::open_tcp(host, *port, Duration::from_secs(2))
+                .await
+                .map(|io| Box::new(io) as Box<dyn table_driver::table::LineIo>)
+        }
+        DeviceSpec::Sim => Err("sim: not a line".into()),
+    }
+}
+
+/// Opens every interlock of an Acutrol3000 (nothing on the station's protocol), within
+/// 5 s; a failure is logged (the controller has no watchdog: say so loudly).
+pub async fn release(table: &TableHandle) {
+    if !table.dialect().is_acutrol() {
+        return;
+    }
+    match tokio::time::timeout(Duration::from_secs(5), table.release()).await {
+        Ok(Ok(())) => tracing::info!("table: interlocks opened (:MODE:OFF ALL;:INT:OPEN ALL)"),
+        Ok(Err(table_driver::table::TableError::Disconnected)) => tracing::warn!(
+            "table disconnected: its interlocks are opened when it is connected again"
+        ),
+        Ok(Err(e)) => {
+            tracing::error!(error = %e, "table: opening the interlocks failed; an axis may still be servoed")
+        }
+        Err(_) => tracing::error!(
+            "table: no answer to opening the interlocks within 5 s; an axis may still be servoed"
+        ),
     }
 }
 
@@ -428,7 +492,7 @@ fn spawn_sim(
     config: &Config,
     sim: Option<table_driver::sim::SimConfig>,
     imu_config: ImuConfig,
-) -> anyhow::Result<(BoxIo, BoxIo, SimSide)> {
+) -> anyhow::Result<(BoxIo, BoxIo, SimSide, table_driver::table::Dialect)> {
     let mut cfg = match (sim, &config.sim_config) {
         (Some(c), _) => c,
         (None, Some(path)) => {
@@ -450,6 +514,18 @@ fn spawn_sim(
     cfg.rate_hz = imu_config.rate_hz;
     cfg.gyro = imu_config.gyro;
     cfg.speed = config.sim_speed;
+    // The built-in controller speaks `--table-dialect`, or the dialect its own
+    // description names (`[table] dialect = "acutrol3000"`); the client follows it.
+    use table_driver::sim::table_model::SimDialect;
+    if config.table_dialect.is_acutrol() {
+        cfg.table.dialect = SimDialect::Acutrol3000;
+    }
+    let dialect = match cfg.table.dialect {
+        SimDialect::Acutrol3000 => table_driver::table::Dialect::Acutrol3000 {
+            framing: cfg.table.acutrol.framing(),
+        },
+        SimDialect::Station => table_driver::table::Dialect::Station,
+    };
     let h = table_driver::sim::spawn_in_process(cfg)
         .map_err(|e| anyhow::anyhow!("built-in simulator: {e}"))?;
     Ok((
@@ -461,6 +537,7 @@ fn spawn_sim(
             monitor: h.monitor,
             tasks: h.tasks,
         },
+        dialect,
     ))
 }
 

@@ -41,6 +41,17 @@ pub struct TableView {
     /// Controller angles of axes 1, 2, 3 where a completed run and
     /// `POST /api/table/park` leave the table (`--park-deg`).
     pub park_deg: [f64; 3],
+    /// The controller's command language (`--table-dialect`): `station` or
+    /// `acutrol3000`.
+    #[schema(value_type = String, example = "station")]
+    pub dialect: &'static str,
+    /// Acutrol3000 only: the interlock of axes 1, 2, 3 (`:INT? n`; null until read).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub interlocks: Option<Vec<Option<table_driver::table::acl::Interlock>>>,
+    /// Acutrol3000 only: the controller's factory ceilings of axes 1, 2, 3
+    /// (`:LIM:ABS? n`, read at connect; null until read).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub limits: Option<Vec<Option<table_driver::table::acl::AxisLimits>>>,
 }
 
 /// One controller axis as last read (null until the controller answered).
@@ -142,6 +153,12 @@ impl StationView {
                     .map(|(n, a)| AxisView::new(n, a))
                     .collect(),
                 park_deg,
+                dialect: table.dialect.name(),
+                interlocks: table
+                    .dialect
+                    .is_acutrol()
+                    .then(|| table.interlocks.to_vec()),
+                limits: table.dialect.is_acutrol().then(|| table.limits.to_vec()),
             },
             imu: ImuView {
                 spec: imu_spec,

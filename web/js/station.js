@@ -54,6 +54,9 @@ function renderTable(t, geometry) {
         flag(a.moving, "moving"),
         a.fault ? flag(true, "FAULT", true) : null,
         a.mode ? el("span", { class: "muted" }, ` ${a.mode}`) : null,
+        Array.isArray(t.interlocks) && t.interlocks[a.axis - 1]
+          ? el("span", { class: t.interlocks[a.axis - 1] === "fault" ? "bad" : "muted", dataset: { testid: `axis-${a.axis}-interlock` } }, ` interlock ${t.interlocks[a.axis - 1]}`)
+          : null,
       ),
     ),
   );
@@ -68,6 +71,26 @@ function renderTable(t, geometry) {
       el("dd", { id: "table-identity" }, t.identity || "—"),
       el("dt", {}, "Port"),
       el("dd", {}, t.spec || "—"),
+      t.dialect ? [el("dt", {}, "Dialect"), el("dd", { id: "table-dialect" }, t.dialect)] : null,
+      Array.isArray(t.limits)
+        ? [
+            el("dt", { title: "the controller's factory ceilings (:LIM:ABS?), read at connect; commands beyond them are refused" }, "Limits"),
+            el(
+              "dd",
+              { id: "table-limits" },
+              t.limits.map((l, i) =>
+                el(
+                  "div",
+                  { class: "small" },
+                  l
+                    ? `axis ${l.axis}: ≤ ${fmt(l.rate_dps, 0)} °/s, ≤ ${fmt(l.accel_dps2, 0)} °/s²` +
+                        (isNum(l.low_deg) && isNum(l.high_deg) ? `, ${fmt(l.low_deg, 1)}° … ${fmt(l.high_deg, 1)}°` : ", continuous")
+                    : `axis ${i + 1}: —`,
+                ),
+              ),
+            ),
+          ]
+        : null,
       t.error ? [el("dt", {}, "Last error"), el("dd", { class: "bad" }, t.error)] : null,
     ),
     t.connected === false ? el("p", { class: "warn small" }, "Axis values below are the last known, from before the link was lost.") : null,

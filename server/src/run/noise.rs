@@ -78,6 +78,13 @@ impl NoiseRun {
             let stop = tokio::time::timeout(Duration::from_secs(5), self.table.stop(AxisSel::All));
             let _ = self.src.drain_while(stop).await;
         }
+        if self.table.dialect().is_acutrol() {
+            let t = self.table.clone();
+            let _ = self
+                .src
+                .drain_while(async move { crate::devices::release(&t).await })
+                .await;
+        }
         self.rec.end(state, error.clone()).await;
         self.progress.ended(state, error, self.rec.logged());
     }

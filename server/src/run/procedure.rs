@@ -116,6 +116,9 @@ impl Procedure {
             self.rec.event("stop", format!("{state}{words}")).await;
             self.safe_stop().await;
         }
+        // However the run ended, the table need not stay servoed (Acutrol3000: every
+        // interlock opened; logged as an event).
+        self.release_table().await;
         // Samples first, then the final state, then tell the watchers.
         self.rec.end(state, error.clone()).await;
         tracing::info!(run = self.id, samples = self.rec.logged(), "run {state}");
@@ -316,6 +319,25 @@ impl Procedure {
             t.stop_and_wait(axis, timeout),
         )
         .await
+    }
+
+    /// Opens the Acutrol3000's interlocks (the station's protocol: nothing), samples
+    /// still consumed meanwhile.
+    async fn release_table(&mut self) {
+        if !self.table.dialect().is_acutrol() {
+            return;
+        }
+        let t = self.table.clone();
+        let _ = self
+            .src
+            .drain_while(async move { crate::devices::release(&t).await })
+            .await;
+        self.rec
+            .event(
+                "table",
+                "interlocks opened (:MODE:OFF ALL;:INT:OPEN ALL)".to_string(),
+            )
+            .await;
     }
 
     /// Controlled stop of every axis after a failure; ABORT if that fails.
