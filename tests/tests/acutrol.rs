@@ -192,6 +192,7 @@ fn acl_config() -> SimConfig {
     let mut cfg = SimConfig::default();
     cfg.table.dialect = SimDialect::Acutrol3000;
     cfg.table.tilt_limit_deg = 120.0;
+    cfg.table.max_rate_dps[0] = 250.0;
     cfg
 }
 
@@ -236,7 +237,36 @@ async fn manual_moves_and_the_controllers_limit() {
         .unwrap();
     assert_eq!(status, 422, "{v}");
     assert!(
-        v["error"].as_str().unwrap().contains("rate limit 500"),
+        v["error"].as_str().unwrap().contains("rate limit 250"),
+        "{v}"
+    );
+    // A plan beyond the controller's travel or rate is refused before it starts.
+    let plan =
+        json!({"positions": [{"gamma_deg": 0, "beta_deg": 0}, {"gamma_deg": 90, "beta_deg": 150}]});
+    let (status, v) = api
+        .post("/api/runs", Some(&json!({"plan": plan})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert_eq!(v["field"], "plan.positions[1].beta_deg", "{v}");
+    assert!(
+        v["error"]
+            .as_str()
+            .unwrap()
+            .contains("high position limit 120° (:LIM:ABS? 2)"),
+        "{v}"
+    );
+    let (status, v) = api
+        .post("/api/runs", Some(&json!({"plan": {"rate_dps": 280.0}})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert_eq!(v["field"], "plan.rate_dps", "{v}");
+    assert!(
+        v["error"]
+            .as_str()
+            .unwrap()
+            .contains("controller's rate limit 250"),
         "{v}"
     );
     // Park and home work as on the station's protocol.

@@ -192,6 +192,11 @@ impl RunManager {
         let warmup_s = req.warmup_s.unwrap_or(state.config.warmup_s);
         request::check_warmup(warmup_s)?;
         request::check_label(req.label.as_deref())?;
+        request::check_controller_limits(
+            &plan,
+            &super::geometry(state),
+            &state.devices.table.snapshot().limits,
+        )?;
         let allow_unobservable = req.allow_unobservable.unwrap_or(false);
         let blind = super::validate(state, &plan, &imu, allow_unobservable)?;
         request::check_duration(&plan, warmup_s)?;

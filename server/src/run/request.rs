@@ -5,6 +5,7 @@
 use calib_solver::geometry::TableGeometry;
 use calib_solver::observability::BlindSpot;
 use calib_solver::{ImuLayout, Plan};
+use table_driver::table::acl::AxisLimits;
 
 use super::{RunError, RunKind, StepKind, StepState};
 use crate::storage::StepRow;
@@ -97,6 +98,57 @@ pub fn check_max_rate(plan: &Plan, max: f64) -> Result<(), RunError> {
             format!(
                 "plan.rate_dps {} °/s is above the table's limit of {max} °/s (--max-rate-dps)",
                 plan.rate_dps
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// The controller's own ceilings (Acutrol3000 `:LIM:ABS? n`, `None` per axis when the
+/// controller gives none): every position's β and γ on their controller axes within a
+/// limited axis's travel, and the plan's rate within the spun axis's rate ceiling;
+/// `422` naming the limit rather than letting the controller clamp the command.
+pub fn check_controller_limits(
+    plan: &Plan,
+    geometry: &TableGeometry,
+    limits: &[Option<AxisLimits>; 3],
+) -> Result<(), RunError> {
+    let wrap = |d: f64| {
+        let w = (d + 180.0).rem_euclid(360.0) - 180.0;
+        if w == -180.0 { 180.0 } else { w }
+    };
+    for (k, p) in plan.positions.iter().enumerate() {
+        let c = geometry.controller_deg(0.0, p.beta_deg, p.gamma_deg);
+        for (m, what) in [(geometry.middle, "beta_deg"), (geometry.inner, "gamma_deg")] {
+            let i = usize::from(m.controller_axis.clamp(1, 3) - 1);
+            let Some(l) = limits[i] else { continue };
+            let (Some(lo), Some(hi)) = (l.low_deg, l.high_deg) else {
+                continue;
+            };
+            let deg = wrap(c[i]);
+            if !(lo..=hi).contains(&deg) {
+                let (side, lim) = if deg > hi { ("high", hi) } else { ("low", lo) };
+                return Err(RunError::invalid(
+                    format!("plan.positions[{k}].{what}"),
+                    format!(
+                        "plan.positions[{k}].{what} puts controller axis {} at {deg}°, beyond \
+                         the controller's {side} position limit {lim}° (:LIM:ABS? {})",
+                        l.axis, l.axis
+                    ),
+                ));
+            }
+        }
+    }
+    let outer = usize::from(geometry.outer.controller_axis.clamp(1, 3) - 1);
+    if let Some(l) = limits[outer]
+        && plan.rate_dps > l.rate_dps
+    {
+        return Err(RunError::invalid(
+            "plan.rate_dps",
+            format!(
+                "plan.rate_dps {} °/s is above the controller's rate limit {} °/s on axis {} \
+                 (:LIM:ABS? {})",
+                plan.rate_dps, l.rate_dps, l.axis, l.axis
             ),
         ));
     }
@@ -277,6 +329,54 @@ mod tests {
             assert_eq!(s.azimuth_deg.is_none(), rotation);
             assert_eq!(s.state, StepState::Pending);
         }
+    }
+
+    #[test]
+    fn controller_limits_refuse_a_plan_beyond_them_naming_the_limit() {
+        let lim = |axis, travel: Option<f64>| {
+            Some(AxisLimits {
+                axis,
+                rate_dps: 100.0,
+                accel_dps2: 200.0,
+                jerk_dps3: 5000.0,
+                low_deg: travel.map(|t| -t),
+                high_deg: travel,
+                vtrip_dps: None,
+            })
+        };
+        let limits = [lim(1, None), lim(2, Some(80.0)), lim(3, Some(170.0))];
+        let g = TableGeometry::default();
+        let mut plan = Plan {
+            rate_dps: 90.0,
+            ..Plan::default()
+        };
+        let worst = plan
+            .positions
+            .iter()
+            .map(|p| p.beta_deg.abs())
+            .fold(0.0, f64::max);
+        if worst > 80.0 {
+            let e = check_controller_limits(&plan, &g, &limits).unwrap_err();
+            assert!(e.to_string().contains("(:LIM:ABS? 2)"), "{e}");
+        }
+        plan.positions.retain(|p| p.beta_deg.abs() <= 80.0);
+        check_controller_limits(&plan, &g, &limits).unwrap();
+        check_controller_limits(&plan, &g, &[None; 3]).unwrap();
+        plan.positions[0].beta_deg = -81.0;
+        let e = check_controller_limits(&plan, &g, &limits).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("beyond the controller's low position limit -80° (:LIM:ABS? 2)"),
+            "{e}"
+        );
+        plan.positions[0].beta_deg = 0.0;
+        plan.rate_dps = 120.0;
+        let e = check_controller_limits(&plan, &g, &limits).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("controller's rate limit 100 °/s on axis 1"),
+            "{e}"
+        );
     }
 
     #[test]
