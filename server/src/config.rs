@@ -169,6 +169,11 @@ pub struct Config {
     /// value shows in the process list.
     #[arg(long, env = "STATION_READ_TOKEN")]
     pub read_token: Option<String>,
+    /// The table controller's command language: `station` (table-protocol.md) or
+    /// `acutrol3000` (Acutronic's ACL; `--table tcp:HOST:PORT` or `serial:PATH`, with
+    /// `?framing=header|line`).
+    #[arg(long, env = "STATION_TABLE_DIALECT", default_value = "station")]
+    pub table_dialect: table_driver::table::Dialect,
 }
 
 fn positive_f64(s: &str) -> Result<f64, String> {

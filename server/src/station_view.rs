@@ -45,6 +45,17 @@ pub struct TableView {
     /// its own (at start-up, or when the link came back) and stopped it; null if never.
     #[schema(required = true)]
     pub found_moving: Option<crate::table_rest::FoundMoving>,
+    /// The controller's command language (`--table-dialect`): `station` or
+    /// `acutrol3000`.
+    #[schema(value_type = String, example = "station")]
+    pub dialect: &'static str,
+    /// Acutrol3000 only: the interlock of axes 1, 2, 3 (`:INT? n`; null until read).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub interlocks: Option<Vec<Option<table_driver::table::acl::Interlock>>>,
+    /// Acutrol3000 only: the controller's factory ceilings of axes 1, 2, 3
+    /// (`:LIM:ABS? n`, read at connect; null until read).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub limits: Option<Vec<Option<table_driver::table::acl::AxisLimits>>>,
 }
 
 /// One controller axis as last read (null until the controller answered).
@@ -176,6 +187,12 @@ impl StationView {
                     .collect(),
                 park_deg,
                 found_moving: None,
+                dialect: table.dialect.name(),
+                interlocks: table
+                    .dialect
+                    .is_acutrol()
+                    .then(|| table.interlocks.to_vec()),
+                limits: table.dialect.is_acutrol().then(|| table.limits.to_vec()),
             },
             imu: ImuView {
                 spec: imu_spec,

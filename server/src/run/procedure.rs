@@ -122,10 +122,16 @@ impl Procedure {
             let ((), stopped) =
                 tokio::join!(persisted, stop_table(self.table.clone(), src, self.id));
             self.rec.event("table", stopped).await;
+            // Stopped, the table need not stay servoed either (Acutrol3000: every
+            // interlock opened; logged as an event).
+            self.release_table().await;
             let _ = tokio::time::timeout(Duration::from_secs(5), self.rec.writer().flush()).await;
             tracing::info!(run = self.id, samples = self.rec.logged(), "run {state}");
             return;
         }
+        // However the run ended, the table need not stay servoed (Acutrol3000: every
+        // interlock opened; logged as an event).
+        self.release_table().await;
         // Samples first, then the final state, then tell the watchers.
         self.rec.end(state, error.clone()).await;
         tracing::info!(run = self.id, samples = self.rec.logged(), "run {state}");
@@ -326,6 +332,25 @@ impl Procedure {
             t.stop_and_wait(axis, timeout),
         )
         .await
+    }
+
+    /// Opens the Acutrol3000's interlocks (the station's protocol: nothing), samples
+    /// still consumed meanwhile.
+    async fn release_table(&mut self) {
+        if !self.table.dialect().is_acutrol() {
+            return;
+        }
+        let t = self.table.clone();
+        let _ = self
+            .src
+            .drain_while(async move { crate::devices::release(&t).await })
+            .await;
+        self.rec
+            .event(
+                "table",
+                "interlocks opened (:MODE:OFF ALL;:INT:OPEN ALL)".to_string(),
+            )
+            .await;
     }
 
     // ---- windows ----
