@@ -278,10 +278,10 @@ async fn the_sse_end_event_carries_finished_at() {
         text.push_str(&String::from_utf8_lossy(&chunk));
         if let Some(i) = text.find("event: end\n") {
             let rest = &text[i..];
-            if let Some(data) = rest.lines().find_map(|l| l.strip_prefix("data: ")) {
-                if rest.contains("\n\n") {
-                    break serde_json::from_str::<Value>(data).unwrap();
-                }
+            if let Some(data) = rest.lines().find_map(|l| l.strip_prefix("data: "))
+                && rest.contains("\n\n")
+            {
+                break serde_json::from_str::<Value>(data).unwrap();
             }
         }
     };
