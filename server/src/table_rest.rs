@@ -129,7 +129,19 @@ pub async fn bring_to_rest(
     let started = tokio::time::Instant::now();
     let checked = loop {
         let check = async {
-            let moving = moving_axes(&table).await?;
+            // A reply the line still held from before (a protocol error) or a slow
+            // controller: read again, a few times.
+            let mut moving = moving_axes(&table).await;
+            for _ in 0..4 {
+                if matches!(
+                    moving,
+                    Err(TableError::Protocol(_) | TableError::Timeout { .. })
+                ) {
+                    tokio::time::sleep(Duration::from_millis(300)).await;
+                    moving = moving_axes(&table).await;
+                }
+            }
+            let moving = moving?;
             if moving.is_empty() {
                 return Ok(None);
             }

@@ -274,11 +274,19 @@ async fn supervise<F>(
                     framed: Framed::new(io, ClientCodec::new()),
                     cfg: cfg.clone(),
                     snapshot: snapshot.clone(),
-                    desynced: false,
+                    // A line just opened may still carry replies meant for an earlier
+                    // client (one killed mid-command): wait for quiet, discarding them,
+                    // before the first command, so no reply answers the wrong one.
+                    desynced: true,
                     link,
                     gone: None,
                 };
                 match task.exchange(Command::Identify).await {
+                    Ok(Reply::Ok(data)) if Identity::parse(&data).is_err() => {
+                        // A stale reply taken for the identity: the replies are not
+                        // ours yet; try again.
+                        format!("the controller answered {data:?} to *IDN?")
+                    }
                     Ok(Reply::Ok(data)) => {
                         let identity = Identity::parse(&data).ok();
                         tracing::info!(idn = %data, link, "table controller connected");
