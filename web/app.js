@@ -4,6 +4,7 @@
 
 import { onTokenNeeded } from "./js/api.js";
 import { $ } from "./js/dom.js";
+import { openDialog } from "./js/modal.js";
 import "./js/errors.js";
 import { refreshHistory, startHistory } from "./js/history.js";
 import { initDesign } from "./js/design.js";
@@ -83,11 +84,13 @@ onTokenNeeded(
     new Promise((resolve) => {
       const dlg = $("#token-dialog");
       const input = $("#token-input");
-      input.value = "";
-      dlg.returnValue = "";
+      // A second request needing the token while the dialog is open waits for the same answer.
+      if (!dlg.open) {
+        input.value = "";
+        dlg.returnValue = "";
+      }
       dlg.addEventListener("close", () => resolve(dlg.returnValue === "ok" ? input.value.trim() : ""), { once: true });
-      dlg.showModal();
-      input.focus();
+      openDialog(dlg, "#token-input");
     }),
 );
 $("#token-cancel").addEventListener("click", () => $("#token-dialog").close("cancel"));

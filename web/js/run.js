@@ -5,6 +5,7 @@
 import { ApiError, get, post } from "./api.js";
 import { $, ACTIVE, digitsFor, duration, el, fill, fmt, isNum, stateBadge, when } from "./dom.js";
 import { showError } from "./errors.js";
+import { openDialog } from "./modal.js";
 import { COLORS, draw } from "./plot.js";
 import { countersList } from "./station.js";
 import { handoverResultSection, renderHandoverRun } from "./handover.js";
@@ -700,6 +701,17 @@ export async function showRun(id) {
   $("#run-error").hidden = true;
   $("#run-id").textContent = id;
   $("#run-label-text").textContent = "";
+  // Nothing of the run shown before stays beside this one (its dates, badge, unit, links).
+  $("#run-times").textContent = "";
+  fill($("#run-state"));
+  $("#run-state").dataset.state = "";
+  fill($("#run-meta"));
+  $("#run-meta").hidden = true;
+  for (const sel of ["#abort-run", "#resume-run", "#download-certificate", "#download-calibration"]) $(sel).hidden = true;
+  $("#download-samples").hidden = false;
+  $("#live").hidden = false;
+  $("#live-grid").hidden = false;
+  $("#eta").textContent = "time remaining unknown";
   $("#progress").value = 0;
   $("#progress-pct").textContent = "";
   $("#progress-text").textContent = "Loading…";
@@ -710,11 +722,17 @@ export async function showRun(id) {
     run = await get(`/api/runs/${encodeURIComponent(id)}`);
   } catch (e) {
     if (c !== current) return;
-    const msg = e instanceof ApiError && e.status === 404 ? `There is no run ${id} on this station.` : `Run ${id} could not be loaded: ${e.message}`;
+    const missing = e instanceof ApiError && e.status === 404;
+    const msg = missing ? `There is no run ${id} on this station.` : `Run ${id} could not be loaded: ${e.message}`;
     $("#progress-text").textContent = msg;
     $("#run-error").textContent = msg;
     $("#run-error").hidden = false;
     fill($("#steps"));
+    if (missing) {
+      // No progress, samples, steps or plot for a run that does not exist.
+      $("#live").hidden = true;
+      $("#live-grid").hidden = true;
+    }
     if (!(e instanceof ApiError && e.status === 404)) showError(e, `Opening run ${id}`);
     return;
   }
@@ -731,7 +749,7 @@ async function abortRun() {
   if (!c) return;
   const dlg = $("#abort-dialog");
   dlg.returnValue = "";
-  dlg.showModal();
+  openDialog(dlg, "#abort-cancel");
   dlg.addEventListener(
     "close",
     async () => {

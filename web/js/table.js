@@ -8,11 +8,13 @@
 import { post } from "./api.js";
 import { $, el, fill, fmt, isNum } from "./dom.js";
 import { showError } from "./errors.js";
+import { closeDialogs, openDialog } from "./modal.js";
 import { onStation, refreshStation, station } from "./station.js";
 
 const ROLE = { outer: "outer (α, spun)", middle: "middle (β)", inner: "inner (γ, platter)" };
 let built = false;
 let spinDialog = null;
+let geometryShown = "";
 
 function status(text) {
   const s = $("#table-status");
@@ -32,9 +34,14 @@ async function send(path, body, what) {
   }
 }
 
-/** STOP: every axis, controlled; aborts the active run. Never asks. */
+/**
+ * STOP: every axis, controlled; aborts the active run. Never asks: an open Spin or
+ * Abort confirmation is closed as cancelled (the token dialog stays: STOP may need it).
+ */
 export function stopAll() {
-  return send("/api/table/stop", {}, "Stop every axis");
+  const sent = send("/api/table/stop", {}, "Stop every axis");
+  closeDialogs((d) => d.id === "token-dialog");
+  return sent;
 }
 
 function numberIn(id) {
@@ -56,8 +63,7 @@ function confirmSpin(axis, dps) {
     $("#spin-what").textContent = `Spin controller axis ${axis} at ${fmt(dps, 2)} °/s?`;
     spinDialog.returnValue = "";
     spinDialog.addEventListener("close", () => resolve(spinDialog.returnValue === "spin"), { once: true });
-    spinDialog.showModal();
-    $("#spin-cancel").focus();
+    openDialog(spinDialog, "#spin-cancel");
   });
 }
 
@@ -133,7 +139,7 @@ function build() {
       { class: "hint" },
       "Angles are controller angles. ",
       el("strong", {}, "Esc"),
-      " anywhere on this page (outside a dialog), or the red STOP button at the top, stops every axis (and aborts a run).",
+      " anywhere on this page (a dialog open too), or the red STOP button at the top, stops every axis (and aborts a run).",
     ),
     el("p", { id: "table-disabled", class: "note", role: "status", hidden: true }),
     el("div", { id: "table-axes" }, [1, 2, 3].map(axisBlock)),
@@ -192,7 +198,10 @@ function render(s) {
   }
   const park = t.park_deg;
   if (Array.isArray(park)) $("#table-park").textContent = `Park (${park.map((v) => `${fmt(v, 1)}°`).join(", ")})`;
-  if (g) {
+  // The wiring changes only with a restart: drawn once, not at every live update.
+  const gKey = g ? JSON.stringify(g) : "";
+  if (g && gKey !== geometryShown) {
+    geometryShown = gKey;
     fill(
       $("#table-geometry"),
       ["outer", "middle", "inner"].flatMap((r) => {
@@ -210,12 +219,18 @@ export function initTable() {
   build();
   const stop = $("#table-stop-all");
   if (stop) stop.addEventListener("click", () => stopAll());
-  document.addEventListener("keydown", (ev) => {
-    if (ev.key !== "Escape" || ev.repeat) return;
-    // Inside a dialog Esc means "cancel this dialog" (keep the run, do not spin).
-    if (document.querySelector("dialog[open]")) return;
-    stopAll();
-  });
+  // Esc anywhere, a dialog open or not, stops the table (and aborts a run) and closes
+  // every dialog: seen in the capture phase, before any field or dialog handles it.
+  document.addEventListener(
+    "keydown",
+    (ev) => {
+      if (ev.key !== "Escape" || ev.repeat) return;
+      ev.preventDefault();
+      send("/api/table/stop", {}, "Stop every axis (Esc)");
+      closeDialogs();
+    },
+    { capture: true },
+  );
   onStation(render);
   render(station());
 }
