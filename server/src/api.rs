@@ -96,6 +96,11 @@ pub struct RunSummary {
     #[serde(flatten)]
     pub handover: crate::handover::RunMetadata,
     pub kind: RunKind,
+    /// A completed run's verdict against its acceptance criterion (`pass`, `fail`,
+    /// `inconclusive`, as its result's `acceptance.verdict`); null without a criterion
+    /// or a result.
+    #[schema(required = true)]
+    pub verdict: Option<calib_solver::acceptance::Verdict>,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -190,6 +195,31 @@ pub async fn station(State(state): State<AppState>) -> Json<crate::station_view:
     Json(crate::station_view::StationView::read(&state).await)
 }
 
+/// Period of the `station` events of `GET /api/station/events` (10 Hz, as a vendor's
+/// table GUI shows its axes).
+pub const STATION_EVERY: Duration = Duration::from_millis(100);
+
+#[utoipa::path(get, path = "/api/station/events",
+    responses((status = 200, description = "SSE: a `station` event (data: the `StationView` schema, as `GET /api/station`) every 100 ms, the table's axes read afresh; the stream ends when the station shuts down", content_type = "text/event-stream")))]
+pub async fn station_events(
+    State(state): State<AppState>,
+) -> Sse<impl Stream<Item = Result<Event, Infallible>>> {
+    let shutdown = state.shutdown.clone();
+    let mut tick = tokio::time::interval(STATION_EVERY);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let stream = futures::stream::unfold((state, tick), |(state, mut tick)| async move {
+        tick.tick().await;
+        let view = crate::station_view::StationView::read(&state).await;
+        let event = Event::default()
+            .event("station")
+            .json_data(view)
+            .unwrap_or_default();
+        Some((Ok(event), (state, tick)))
+    })
+    .take_until(async move { shutdown.cancelled().await });
+    Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10)))
+}
+
 #[utoipa::path(get, path = "/api/runs", params(crate::handover::routes::ListQuery),
     responses((status = 200, description = "runs, newest first", body = [RunSummary])))]
 pub async fn list_runs(
@@ -206,14 +236,23 @@ pub async fn list_runs(
             continue;
         };
         let live = state.runs.progress(r.id).await;
+        let run_state = live.map_or(r.state, |p| p.state);
+        let verdict = match (&handover.acceptance, run_state) {
+            (Some(_), RunState::Completed) => storage::result_json(&state.pool, r.id)
+                .await?
+                .and_then(|json| serde_json::from_str::<serde_json::Value>(&json).ok())
+                .and_then(|result| crate::handover::verdict(&result, &handover)),
+            _ => None,
+        };
         out.push(RunSummary {
             id: r.id.to_string(),
             label: r.label,
-            state: live.map_or(r.state, |p| p.state),
+            state: run_state,
             created_at: r.created_at,
             finished_at: r.finished_at,
             handover,
             kind: kinds.get(&r.id).copied().unwrap_or(RunKind::LeverArm),
+            verdict,
         });
     }
     Ok(Json(out))

@@ -75,8 +75,9 @@ const NOT_YET: &str = "not opened yet";
 /// How often an absent, unopenable or dropped serial device is tried again.
 pub const RETRY: Duration = Duration::from_secs(1);
 
-/// The station view's table refresh period.
-const VIEW_REFRESH: Duration = Duration::from_millis(250);
+/// The station view's table refresh period: a little under the 100 ms of the station
+/// event stream (`GET /api/station/events`), so each of its events reads the axes afresh.
+const VIEW_REFRESH: Duration = Duration::from_millis(90);
 
 impl Devices {
     /// Opens both devices (or the built-in simulator), identifies the table and starts

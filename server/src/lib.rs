@@ -65,6 +65,7 @@ pub fn app(state: AppState) -> Router {
     let body_limit = state.config.body_limit;
     let api = Router::new()
         .route("/api/station", get(api::station))
+        .route("/api/station/events", get(api::station_events))
         .route("/api/runs", get(api::list_runs).post(api::create_run))
         .route("/api/runs/{id}", get(api::get_run))
         .route("/api/runs/{id}/steps", get(api::get_steps))

@@ -32,6 +32,7 @@ use crate::station_view::StationView;
     paths(
         api::healthz,
         api::station,
+        api::station_events,
         api::list_runs,
         api::create_run,
         api::get_run,

@@ -284,6 +284,39 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     assert_eq!(s, 200);
     let (s, _) = checked(d, &st, "get", "/api/station", "/api/station", None).await;
     assert_eq!(s, 200);
+    // The station's live stream: each `station` event's data is a StationView.
+    let resp = st
+        .api()
+        .http
+        .get(format!("{}/api/station/events", st.base))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status().as_u16(), 200);
+    d.seen
+        .push(("get".into(), "/api/station/events".into(), 200));
+    let mut events = resp.bytes_stream().eventsource();
+    let read = async {
+        for _ in 0..3 {
+            let ev = events
+                .next()
+                .await
+                .expect("a station event")
+                .expect("a well-formed SSE event");
+            assert_eq!(ev.event, "station", "{}", ev.data);
+            let v: Value = serde_json::from_str(&ev.data).expect("SSE data is JSON");
+            let errors = d.component_errors("StationView", &v);
+            assert!(
+                errors.is_empty(),
+                "SSE `station` does not match StationView:\n{}\ndata: {v}",
+                errors.join("\n")
+            );
+        }
+    };
+    tokio::time::timeout(std::time::Duration::from_secs(30), read)
+        .await
+        .expect("three station events within 30 s");
+    drop(events);
     let (s, _) = checked(d, &st, "get", "/api/runs", "/api/runs", None).await;
     assert_eq!(s, 200);
 

@@ -1,13 +1,21 @@
 // Station panel: table identity/connection and axes, IMU format/rate and counters,
-// polled from GET /api/station; a banner when a device is disconnected.
+// live from the station's event stream (GET /api/station/events: a `station` event, the
+// GET /api/station body, every 100 ms), polled once a second while the stream is down; a
+// banner when a device is disconnected, and one in the header while any axis moves.
 
 import { get } from "./api.js";
 import { $, el, fill, fmt, isNum } from "./dom.js";
 
 const POLL_MS = 1000;
+/** Least time between two full redraws of the panel (the axis values update at every event). */
+const REDRAW_MS = 1000;
 let last = null;
 let unreachable = false;
 let timer = 0;
+let stream = null;
+let streamLive = false;
+let lastDraw = 0;
+let drawnKey = "";
 const listeners = [];
 
 /** Latest /api/station body (or null). */
@@ -44,7 +52,7 @@ function renderTable(t, geometry) {
       { dataset: { axis: a.axis } },
       el("th", { scope: "row", title: ["", "outer axis, angle α", "middle axis, angle β", "inner axis (platter), angle γ"][roleIndex(geometry, a.axis)] || "" }, `${a.axis} `, el("span", { class: "muted" }, ["", "α", "β", "γ"][roleIndex(geometry, a.axis)] || "")),
       el("td", { class: "num", dataset: { testid: `axis-${a.axis}-angle` } }, isNum(a.angle_deg) ? `${fmt(a.angle_deg, 3)}°` : "—"),
-      el("td", { class: "num" }, isNum(a.rate_dps) ? `${fmt(a.rate_dps, 2)} °/s` : "—"),
+      el("td", { class: "num", dataset: { testid: `axis-${a.axis}-rate` } }, isNum(a.rate_dps) ? `${fmt(a.rate_dps, 2)} °/s` : "—"),
       el(
         "td",
         { class: "flags" },
@@ -133,7 +141,68 @@ function renderImu(m) {
   );
 }
 
+/** What a full redraw shows beyond the axes' angles and rates (those update in place). */
+function structureKey(s) {
+  const t = s.table || {};
+  const m = s.imu || {};
+  return JSON.stringify([
+    s.simulated,
+    s.active_run,
+    t.connected,
+    t.error,
+    t.identity,
+    (t.axes || []).map((a) => [a.axis, a.mode, a.enabled, a.in_position, a.at_rate, a.moving, a.fault]),
+    m.connected,
+    m.error,
+    m.format,
+    m.rate_hz,
+  ]);
+}
+
+/** The axes' angles and rates in the panel's table, without redrawing it. */
+function updateAxes(s) {
+  for (const a of (s.table && s.table.axes) || []) {
+    const angle = document.querySelector(`#station-body [data-testid=axis-${a.axis}-angle]`);
+    const rate = document.querySelector(`#station-body [data-testid=axis-${a.axis}-rate]`);
+    if (angle) angle.textContent = isNum(a.angle_deg) ? `${fmt(a.angle_deg, 3)}°` : "—";
+    if (rate) rate.textContent = isNum(a.rate_dps) ? `${fmt(a.rate_dps, 2)} °/s` : "—";
+  }
+}
+
+/** Rates below this, °/s, count as at rest (the controller's at-rate tolerance). */
+const REST_DPS = 0.001;
+
+/** "SPINNING axis 1 at 180.0 °/s", "MOVING axis 2": every axis not at rest. */
+export function motionText(s) {
+  const t = (s && s.table) || {};
+  const parts = [];
+  for (const a of t.axes || []) {
+    const turning = isNum(a.rate_dps) && Math.abs(a.rate_dps) >= REST_DPS;
+    if (a.mode === "RATE" && turning) parts.push(`SPINNING axis ${a.axis} at ${fmt(a.rate_dps, 1)} °/s`);
+    else if (turning || a.moving) parts.push(`MOVING axis ${a.axis}`);
+  }
+  if (!parts.length) return "";
+  return `${t.connected === false ? "Last known: " : ""}${parts.join(" · ")}`;
+}
+
+function motionBanner(s) {
+  const b = $("#motion-banner");
+  if (!b) return;
+  const text = motionText(s);
+  if (b.textContent !== text) b.textContent = text;
+  b.hidden = !text;
+}
+
 function render(s) {
+  motionBanner(s);
+  const key = structureKey(s);
+  const now = Date.now();
+  if (key === drawnKey && now - lastDraw < REDRAW_MS) {
+    updateAxes(s);
+    return;
+  }
+  drawnKey = key;
+  lastDraw = now;
   const body = $("#station-body");
   const t = s.table || {};
   const m = s.imu || {};
@@ -164,33 +233,78 @@ function banner(problems) {
   b.hidden = false;
 }
 
+/** A station body, from the stream or a poll: shown, and handed to the listeners. */
+function accept(s) {
+  last = s;
+  if (unreachable) unreachable = false;
+  render(s);
+  for (const fn of listeners) fn(s);
+}
+
+function unreachableNow(message) {
+  if (!unreachable) {
+    // Logged once per outage; the banner stays while it lasts.
+    console.error(`Station status: ${message}`);
+    unreachable = true;
+  }
+  drawnKey = "";
+  banner([`Cannot get the station's status: ${message}. Retrying every second.`]);
+  $("#station-summary").textContent = "Station unreachable";
+}
+
 async function poll() {
+  clearTimeout(timer);
   try {
-    const s = await get("/api/station");
-    last = s;
-    if (unreachable) unreachable = false;
-    render(s);
-    for (const fn of listeners) fn(s);
+    accept(await get("/api/station"));
   } catch (e) {
-    if (!unreachable) {
-      // Logged once per outage; the banner stays while it lasts.
-      console.error(`Station status: ${e.message}`);
-      unreachable = true;
-    }
-    banner([`Cannot get the station's status: ${e.message}. Retrying every second.`]);
-    $("#station-summary").textContent = "Station unreachable";
+    unreachableNow(e.message);
   } finally {
+    // While the stream is live it carries the updates; polls are then one-off refreshes.
     clearTimeout(timer);
-    timer = setTimeout(poll, document.hidden ? POLL_MS * 5 : POLL_MS);
+    if (!streamLive) timer = setTimeout(poll, document.hidden ? POLL_MS * 5 : POLL_MS);
   }
 }
 
-/** Polls now (after a run starts or ends) instead of waiting for the next tick. */
+function openStream() {
+  if (typeof EventSource === "undefined") return;
+  const es = new EventSource("/api/station/events");
+  stream = es;
+  es.addEventListener("open", () => {
+    if (stream !== es) return;
+    streamLive = true;
+    clearTimeout(timer);
+  });
+  es.addEventListener("station", (ev) => {
+    if (stream !== es) return;
+    let s;
+    try {
+      s = JSON.parse(ev.data);
+    } catch (e) {
+      console.error(`The station sent an unreadable station event: ${e.message}`);
+      return;
+    }
+    streamLive = true;
+    accept(s);
+  });
+  es.addEventListener("error", () => {
+    if (stream !== es) return;
+    // The browser reconnects by itself (the station restarting, the network); until
+    // then, or if it gave up, the panel is polled.
+    streamLive = false;
+    if (es.readyState === EventSource.CLOSED) {
+      stream = null;
+      setTimeout(openStream, 5000);
+    }
+    poll();
+  });
+}
+
+/** Refreshes now (after a command, a run start or end) instead of waiting for the next update. */
 export function refreshStation() {
-  clearTimeout(timer);
   poll();
 }
 
 export function startStation() {
   poll();
+  openStream();
 }
