@@ -54,6 +54,71 @@ fn noise_from_result(result: &serde_json::Value) -> Option<(f64, f64)> {
     Some((white?, walk?))
 }
 
+/// Largest relative standard uncertainty of a bias walk K a noise run may have for the
+/// design to rely on it without a warning.
+pub const WALK_REL_U_MAX: f64 = 0.5;
+
+/// How many times the white/walk crossover τ a noise run must last to resolve the walk
+/// (the overlapping Allan deviation is well estimated only up to τ of about a tenth of
+/// the record).
+pub const WALK_DURATION_FACTOR: f64 = 10.0;
+
+/// Why noise run `run`'s figures (its stored result) cannot be trusted to resolve the
+/// bias random walk, one sentence per accelerometer concerned: K not estimated, K's
+/// relative standard uncertainty above [`WALK_REL_U_MAX`], or a run shorter than
+/// [`WALK_DURATION_FACTOR`] × the crossover τ = √3·N/K where white noise N and walk K
+/// contribute alike (ADEV N/√τ = K·√(τ/3)).
+pub fn walk_warnings(run: i64, result: &serde_json::Value) -> Vec<String> {
+    let duration = result["duration_s"].as_f64();
+    let mut out = Vec::new();
+    for a in result["accelerometers"].as_array().into_iter().flatten() {
+        let i = a["index"].as_u64().unwrap_or(0);
+        let n = a["white_ug_rthz"].as_f64();
+        let (Some(k), Some(n)) = (a["bias_walk_ug_rts"].as_f64().filter(|k| *k > 0.0), n) else {
+            out.push(format!(
+                "noise run {run} did not resolve accelerometer {i}'s bias random walk (no K \
+                 estimated): the design's drift term is a guess; record a longer noise run \
+                 (an hour or more)"
+            ));
+            continue;
+        };
+        let crossover_s = 3f64.sqrt() * n / k;
+        let needed_s = WALK_DURATION_FACTOR * crossover_s;
+        let mut why = Vec::new();
+        // K's uncertainty falls about as 1/√duration.
+        let mut advised_s = needed_s;
+        if let Some(u) = a["bias_walk_ug_rts_u"].as_f64()
+            && u / k > WALK_REL_U_MAX
+        {
+            if let Some(d) = duration {
+                advised_s = advised_s.max(d * (u / k / WALK_REL_U_MAX).powi(2));
+            }
+            why.push(format!(
+                "K = {k:.3} ± {u:.3} µg/√s is uncertain by {:.0} % (more than {:.0} %)",
+                100.0 * u / k,
+                100.0 * WALK_REL_U_MAX
+            ));
+        }
+        if let Some(d) = duration
+            && d < needed_s
+        {
+            why.push(format!(
+                "its {d:.0} s are shorter than {WALK_DURATION_FACTOR:.0} × the τ ≈ {crossover_s:.0} s \
+                 where the walk overtakes the white noise ({n:.1} µg/√Hz)"
+            ));
+        }
+        if !why.is_empty() {
+            out.push(format!(
+                "noise run {run} is too short to resolve accelerometer {i}'s bias random walk: \
+                 {}; the design's drift term rests on it — record a noise run of at least {:.0} s",
+                why.join(", and "),
+                (advised_s / 100.0).ceil() * 100.0
+            ));
+        }
+    }
+    out
+}
+
 /// The noise model of a request: `noise`, else `serial`'s latest noise run, else the flags.
 pub async fn resolve_noise(
     state: &AppState,
@@ -220,6 +285,10 @@ pub struct DesignResponse {
     /// Candidate plans predicted, and the time the design took.
     pub candidates: usize,
     pub design_ms: f64,
+    /// What to doubt in this design, in words: a unit's noise run too short to resolve
+    /// the bias random walk (its K uncertain by more than 50 %, or the run shorter than
+    /// 10 × the white/walk crossover τ). Empty when nothing is.
+    pub warnings: Vec<String>,
 }
 
 #[utoipa::path(post, path = "/api/plan/design", request_body = DesignRequest,
@@ -260,6 +329,17 @@ pub async fn design(
         e => ApiError::invalid("time_budget_s", e.to_string()),
     })?;
     let design_ms = started.elapsed().as_secs_f64() * 1e3;
+    let warnings = match (&used.run, req.serial.as_deref()) {
+        (Some(_), Some(serial)) => {
+            match run_meta::latest_noise_run(&state.pool, serial.trim()).await? {
+                Some((id, json, _)) => serde_json::from_str(&json)
+                    .map(|v| walk_warnings(id, &v))
+                    .unwrap_or_default(),
+                None => Vec::new(),
+            }
+        }
+        _ => Vec::new(),
+    };
     // The plan is checked exactly as POST /api/runs will check it.
     crate::run::validate(&state, &designed.plan, &imu, false)?;
     let prediction = crate::solve::predict_with_noise(
@@ -283,6 +363,7 @@ pub async fn design(
         max_rate_dps: state.config.max_rate_dps,
         candidates: designed.candidates,
         design_ms,
+        warnings,
     }))
 }
 
@@ -343,4 +424,40 @@ pub async fn unit_noise(
         finished_at,
         result: serde_json::from_str(&json).map_err(anyhow::Error::from)?,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::walk_warnings;
+    use serde_json::json;
+
+    fn run(duration_s: f64, n: f64, k: Option<f64>, k_u: Option<f64>) -> serde_json::Value {
+        json!({"kind": "noise", "duration_s": duration_s, "accelerometers": [
+            {"index": 1, "white_ug_rthz": n, "bias_walk_ug_rts": k, "bias_walk_ug_rts_u": k_u}
+        ]})
+    }
+
+    #[test]
+    fn the_issues_600_s_run_warns_and_an_hour_resolving_the_walk_does_not() {
+        // K = 1.5 ± 1.2 µg/√s from 600 s: 80 % relative uncertainty.
+        let w = walk_warnings(4, &run(600.0, 35.0, Some(1.5), Some(1.2)));
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(
+            w[0].contains("noise run 4") && w[0].contains("80 %"),
+            "{w:?}"
+        );
+        assert!(w[0].contains("accelerometer 1"), "{w:?}");
+        // An hour, K = 2 ± 0.3 (15 %), crossover √3·35/2 ≈ 30 s: resolved.
+        assert!(walk_warnings(5, &run(3600.0, 35.0, Some(2.0), Some(0.3))).is_empty());
+    }
+
+    #[test]
+    fn a_run_shorter_than_ten_crossovers_or_without_k_warns() {
+        // 60 s against a crossover of ≈ 30 s (10 × = 303 s), K itself looking precise.
+        let w = walk_warnings(2, &run(60.0, 35.0, Some(2.0), Some(0.2)));
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("60 s") && w[0].contains("τ ≈ 30 s"), "{w:?}");
+        let w = walk_warnings(3, &run(3600.0, 35.0, None, None));
+        assert!(w.len() == 1 && w[0].contains("no K"), "{w:?}");
+    }
 }

@@ -185,6 +185,64 @@ async fn predict_and_design_take_the_noise_model_from_the_request() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_design_from_a_noise_run_too_short_for_the_walk_warns_and_names_its_model() {
+    let st = InProcess::start_with(&[], mems_sim()).await.unwrap();
+    let api = st.api();
+    let serial = "SN-SHORT";
+    // 60 s against a crossover τ of √3·35/2 ≈ 30 s: far too short to resolve K.
+    let id = api
+        .start_run(&json!({"kind": "noise", "duration_s": 60, "unit": {"serial": serial}}))
+        .await
+        .unwrap();
+    let end = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    assert_eq!(end["state"], "completed", "{end}");
+    let (s, d) = api
+        .post(
+            "/api/plan/design",
+            Some(&json!({"time_budget_s": 300, "serial": serial})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(s, 200, "{d}");
+    assert_eq!(d["noise"]["source"], "noise_run", "{d}");
+    assert_eq!(d["noise"]["run"], id.as_str(), "{d}");
+    let warnings = d["warnings"].as_array().unwrap();
+    assert!(!warnings.is_empty(), "no warning for a 60 s noise run: {d}");
+    assert!(
+        warnings.iter().all(|w| w.as_str().is_some_and(
+            |w| w.contains(&format!("noise run {id}")) && w.contains("bias random walk")
+        )),
+        "{warnings:?}"
+    );
+    // The prediction of the designed plan for the same unit uses the same model.
+    let (s, p) = api
+        .post(
+            "/api/plan/predict",
+            Some(&json!({"plan": d["plan"], "serial": serial})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(s, 200, "{p}");
+    assert_eq!(
+        p["noise"], d["noise"],
+        "prediction and design name one model"
+    );
+    assert_eq!(worst_u(&p), worst_u(&d["predicted"]));
+    // A model given with the request resolves nothing from a run: no warning.
+    let (s, d) = api
+        .post(
+            "/api/plan/design",
+            Some(&json!({"time_budget_s": 300, "noise": {"white_ug_rthz": 35, "bias_walk_ug_rts": 2}})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(s, 200, "{d}");
+    assert_eq!(d["noise"]["source"], "request");
+    assert_eq!(d["warnings"], json!([]), "{d}");
+    st.shutdown().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn noise_run_then_design_then_the_designed_run_lands_within_u() {
     let st = InProcess::start_with(&[], mems_sim()).await.unwrap();
     let api = st.api();

@@ -16,6 +16,37 @@ let looked = null;
 
 const serial = () => $("#design-serial").value.trim();
 
+const NOISE_TTL_MS = 5000;
+const noiseRuns = new Map(); // serial → { at, run: Promise<string|null> }
+
+/**
+ * The id of unit `s`'s latest completed noise run, or null (GET /api/runs?serial=, which
+ * answers 200 whatever the unit; cached a few seconds). The prediction and the design
+ * both use that run's noise model when there is one (POST …{"serial": s}).
+ */
+export function noiseRunOf(s) {
+  if (!s) return Promise.resolve(null);
+  const hit = noiseRuns.get(s);
+  if (hit && Date.now() - hit.at < NOISE_TTL_MS) return hit.run;
+  const run = get(`/api/runs?serial=${encodeURIComponent(s)}`)
+    .then((runs) => {
+      const n = (Array.isArray(runs) ? runs : []).find((r) => r.kind === "noise" && r.state === "completed");
+      return n ? String(n.id) : null;
+    })
+    .catch(() => null);
+  noiseRuns.set(s, { at: Date.now(), run });
+  return run;
+}
+
+/** Which noise model a prediction or design used (`noise` of its answer), in words. */
+export function noiseSourceText(n) {
+  if (!n) return "";
+  const figures = `white noise ${fmt(n.white_ug_rthz, 1)} µg/√Hz, bias random walk ${fmt(n.bias_walk_ug_rts, 3)} µg/√s`;
+  if (n.source === "noise_run") return `Noise model: the unit's noise run ${n.run} (${figures}).`;
+  if (n.source === "request") return `Noise model: as given with the request (${figures}).`;
+  return `Noise model: the station's defaults (--noise-* flags: ${figures}); give the unit's serial with a noise run to use its own.`;
+}
+
 function status(text, cls = "muted") {
   const p = $("#design-status");
   p.textContent = text;
@@ -129,8 +160,13 @@ function renderDesign(d) {
       el("tr", {}, el("th", { scope: "row" }, "Positions"), el("td", { class: "num" }, `${p.positions.length}${p.positions.length > 5 ? ` (the five default positions, ${p.positions.length / 5} cycles)` : ""}`), el("td", { class: "num" }, "5")),
     ),
   );
+  const warnings = Array.isArray(d.warnings) ? d.warnings : [];
   fill(
     $("#design-result"),
+    el("p", { id: "design-noise-used", class: "small", dataset: { testid: "design-noise-used", source: d.noise?.source || "", run: d.noise?.run || "" } }, noiseSourceText(d.noise)),
+    warnings.length
+      ? el("ul", { id: "design-warnings", class: "note", role: "alert", dataset: { testid: "design-warnings" } }, warnings.map((w) => el("li", {}, `${w}.`)))
+      : null,
     table,
     el("p", { id: "design-why", "data-testid": "design-why" }, `Why: ${d.limiting.explanation}.`),
     el("button", { type: "button", id: "design-use", class: "primary", onclick: () => usePlan(designed.plan) }, "Use this plan"),

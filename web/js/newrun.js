@@ -7,7 +7,7 @@ import { $, $$, debounce, digitsFor, duration, el, fill, fmt, isNum } from "./do
 import { showError } from "./errors.js";
 import { station } from "./station.js";
 import { readHandover, resetHandover } from "./handover.js";
-import { designSerial } from "./design.js";
+import { designSerial, noiseRunOf, noiseSourceText } from "./design.js";
 
 // calib-solver's Plan::default() and Plan::source_single_axis() (calibration-method.md).
 const DEFAULT_TIMING = { azimuths: 8, static_dwell_s: 60, settle_s: 5, rate_dps: 90, revolutions: 64 };
@@ -288,7 +288,11 @@ function renderPrediction(p) {
       ),
     ),
   );
-  fill($("#prediction-table"), table);
+  fill(
+    $("#prediction-table"),
+    el("p", { id: "prediction-noise", class: "small", dataset: { testid: "prediction-noise", source: p.noise?.source || "", run: p.noise?.run || "" } }, noiseSourceText(p.noise)),
+    table,
+  );
   const ends = new Date(Date.now() + (p.duration_s || 0) * 1000);
   fill(
     $("#predicted-duration"),
@@ -331,7 +335,11 @@ async function predictNow() {
   $("#prediction-status").textContent = "Computing…";
   $("#prediction-status").className = "muted";
   try {
-    const body = { plan: req.plan, imu: req.imu, ...(req.allow_unobservable ? { allow_unobservable: true } : {}) };
+    // The run is solved with its unit's latest noise run when it has one: predict with it too.
+    const unitSerial = (req.unit && req.unit.serial) || "";
+    const noiseRun = await noiseRunOf(unitSerial);
+    if (seq !== predictSeq) return;
+    const body = { plan: req.plan, imu: req.imu, ...(req.allow_unobservable ? { allow_unobservable: true } : {}), ...(noiseRun ? { serial: unitSerial } : {}) };
     const p = await post("/api/plan/predict", body, { signal: predictAbort.signal });
     if (seq !== predictSeq) return;
     renderPrediction(p);
@@ -407,7 +415,8 @@ export function initNewRun(started) {
   form.addEventListener("submit", start);
   form.addEventListener("input", (ev) => {
     if (ev.target.matches(".pos-gamma, .pos-beta")) $("#plan-preset").value = "custom";
-    if (ev.target.id !== "run-label" && !ev.target.closest("#handover-fieldset")) predictSoon();
+    // The unit's serial chooses the noise model (its latest noise run); the rest of the handover does not.
+    if (ev.target.id === "unit-serial" || (ev.target.id !== "run-label" && !ev.target.closest("#handover-fieldset"))) predictSoon();
   });
   $("#plan-preset").addEventListener("change", (ev) => {
     if (ev.target.value !== "custom") applyPreset(ev.target.value);
