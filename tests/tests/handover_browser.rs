@@ -2,8 +2,10 @@
 //! DevTools protocol, `browser_cdp`): the unit / operator / acceptance fields of the New
 //! run form (a criterion with the wrong number of rows refused next to it), the run's
 //! unit line, the verdict and goodness-of-fit words, the certificate and calibration
-//! file links, the print stylesheet (print media shows the result, not the UI), and one
-//! unit's page with its runs side by side, mean ± std equal to the API's.
+//! file links, the print stylesheet (print media shows the result, not the UI), one
+//! unit's page with its runs side by side, mean ± std equal to the API's, each run's
+//! verdict and a trend plot; History's serial / kind / operator / verdict columns and
+//! filter; a link to a missing run showing nothing of the run shown before.
 //!
 //! Any JavaScript exception, console error or failed request fails the test, except
 //! the 422 it provokes on purpose. Screenshots go to `tests/artifacts/`.
@@ -247,7 +249,103 @@ fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) ->
             ["x", "y", "z"][j]
         );
     }
+    // Each run's verdict under its column, the trend plot drawn, the (absent) noise runs.
+    let unit = b.eval(
+        r#"(() => {
+      const v = Object.fromEntries([...document.querySelectorAll('[data-testid=unit-verdict]')].map(e => [e.dataset.run, e.textContent]));
+      const c = document.querySelector('#unit-trend');
+      let inked = 0;
+      if (c) { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; for (let i = 3; i < d.length; i += 4) if (d[i]) inked++; }
+      return { verdicts: v, trend: !!c, inked, noise: (document.querySelector('#unit-noise') || {}).textContent || '' };
+    })()"#,
+    )?;
+    ensure!(
+        unit["verdicts"][&id] == "PASS" && unit["verdicts"][&first] == "no criterion",
+        "the unit page's verdicts: {unit}"
+    );
+    ensure!(
+        unit["trend"] == true && unit["inked"].as_u64().unwrap_or(0) > 1000,
+        "the trend plot is drawn: {unit}"
+    );
+    ensure!(
+        unit["noise"]
+            .as_str()
+            .is_some_and(|t| t.contains("No noise run")),
+        "{unit}"
+    );
     b.screenshot(&artifact("handover-unit.png"))?;
+
+    // History: serial, kind, operator and verdict columns; the filter box.
+    b.eval("location.hash = '#/history'")?;
+    let row = b.wait_for(
+        "the history table",
+        &format!(
+            "(() => {{ const r = document.querySelector('#history-table tr[data-run=\"{id}\"]'); return r && [...r.cells].map(c => c.textContent); }})()"
+        ),
+        Duration::from_secs(20),
+    )?;
+    let cells: Vec<&str> = row
+        .as_array()
+        .map(|a| a.iter().filter_map(Value::as_str).collect())
+        .unwrap_or_default();
+    ensure!(
+        cells.get(2) == Some(&serial)
+            && cells.get(3) == Some(&"lever arm")
+            && cells.get(4) == Some(&operator)
+            && cells.get(8) == Some(&"PASS"),
+        "history row {cells:?}"
+    );
+    b.type_into("#history-filter", "noise")?;
+    b.wait_for(
+        "no run matching “noise”",
+        "!!document.querySelector('#history-none')",
+        Duration::from_secs(20),
+    )?;
+    b.type_into("#history-filter", serial)?;
+    b.wait_for(
+        "the unit's two runs",
+        "document.querySelectorAll('#history-table tbody tr').length === 2",
+        Duration::from_secs(20),
+    )?;
+
+    // A link to a run that does not exist, followed from this completed run's page:
+    // nothing of the run before stays beside "There is no run", its log says so.
+    b.eval(&format!("location.hash = '#/runs/{id}'"))?;
+    b.wait_for(
+        "the run page again",
+        "document.querySelector('#run-state').dataset.state === 'completed' && document.querySelector('#run-log li[data-kind]')",
+        Duration::from_secs(20),
+    )?;
+    b.eval("location.hash = '#/runs/999'")?;
+    let stale = b.wait_for(
+        "the missing run's page",
+        r#"(() => { const log = document.querySelector('#run-log').textContent; return document.querySelector('#run-error').textContent.includes('There is no run 999') && log.includes('no run 999') && {
+        times: document.querySelector('#run-times').textContent, state: document.querySelector('#run-state').textContent,
+        meta_hidden: document.querySelector('#run-meta').hidden, result_hidden: document.querySelector('#result').hidden, log }; })()"#,
+        Duration::from_secs(20),
+    )?;
+    ensure!(
+        stale["times"] == ""
+            && stale["state"] == ""
+            && stale["meta_hidden"] == true
+            && stale["result_hidden"] == true,
+        "the previous run's dates, badge or result stay beside the missing one: {stale}"
+    );
+    ensure!(
+        !stale["log"]
+            .as_str()
+            .unwrap_or_default()
+            .contains("Loading"),
+        "{stale}"
+    );
+    // The two 404s of the missing run (its body, its log) are the answers expected.
+    b.wait_for_error(
+        "the missing run's 404",
+        |e| e.text.contains("404"),
+        Duration::from_secs(10),
+    )?;
+    b.pump(Duration::from_millis(300))?;
+    b.forget_errors(|e| e.text.contains("404") && e.text.contains("/api/runs/999"));
     fail_on_page_errors(b, "at the end")?;
     Ok(())
 }

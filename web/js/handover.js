@@ -1,11 +1,14 @@
 // What a run hands over, on the page: the unit / operator / acceptance fields of the
 // New run form, the run's metadata line with the certificate and calibration-file
 // links, the verdict and goodness-of-fit words under the result, and one unit's view
-// (#/units/{serial}: GET /api/units/{serial}/repeatability, its runs side by side).
+// (#/units/{serial}: GET /api/units/{serial}/repeatability, its runs side by side with
+// their verdicts, a trend plot of each ρ component ± U across the runs, and the unit's
+// runs from GET /api/runs?serial=, noise runs among them).
 
 import { get } from "./api.js";
-import { $, el, fill, fmt, isNum, when } from "./dom.js";
+import { $, el, fill, fmt, isNum, stateBadge, when } from "./dom.js";
 import { showError } from "./errors.js";
+import { COLORS, draw } from "./plot.js";
 
 const COMP = ["x", "y", "z"];
 
@@ -141,28 +144,89 @@ export function handoverResultSection(result) {
 // One unit
 
 /** Shows #/units/{serial}: the unit's completed runs side by side, mean ± std. */
+let unitSeq = 0;
+
+function verdictOf(v) {
+  return v ? verdictBadge(v) : el("span", { class: "muted" }, "no criterion");
+}
+
+/** The unit's noise runs (every state), newest first, from its run list. */
+function noiseSection(list) {
+  const noise = list.filter((r) => r.kind === "noise");
+  return el(
+    "section",
+    { id: "unit-noise", "aria-labelledby": "unit-noise-h" },
+    el("h3", { id: "unit-noise-h" }, "Noise runs"),
+    noise.length
+      ? el(
+          "ul",
+          { id: "unit-noise-list", class: "history-list" },
+          noise.map((r) =>
+            el("li", { dataset: { run: r.id, state: r.state } }, el("a", { href: `#/runs/${encodeURIComponent(r.id)}` }, `run ${r.id}`), " ", stateBadge(r.state), el("span", { class: "muted small" }, ` ${when(r.finished_at || r.created_at)}${r.label ? ` · ${r.label}` : ""}`)),
+          ),
+        )
+      : el("p", { class: "muted", id: "unit-noise-none" }, "No noise run of this unit: its plans and uncertainties use the station's default noise model."),
+  );
+}
+
+/** ρ ± U of each component across the runs (oldest first), one panel per component. */
+function trendPlot(runs, accIndexes) {
+  const canvas = el("canvas", { id: "unit-trend", width: 720, height: 480, role: "img", "aria-label": "Trend of each lever-arm component ρ with its expanded uncertainty U across the unit's runs" });
+  const xs = runs.map((_, i) => i + 1);
+  const redraw = () =>
+    draw(canvas, {
+      xLabel: runs.length <= 8 ? `run (oldest first): ${runs.map((r, i) => `${i + 1} = #${r.id}`).join(", ")}` : "run, oldest first (the table above names them)",
+      xRange: [0.5, runs.length + 0.5],
+      xTicks: xs,
+      panels: COMP.map((c, j) => ({
+        yLabel: `ρ${c}, mm`,
+        series: accIndexes.map((index, k) => ({
+          label: `accelerometer ${index}`,
+          color: COLORS[k % COLORS.length],
+          marker: true,
+          line: true,
+          points: runs
+            .map((r, i) => {
+              const a = (r.accelerometers || []).find((x) => x.index === index);
+              const v = a?.rho_mm?.[j];
+              const u = a?.expanded_mm?.[j];
+              return isNum(v) ? { x: i + 1, y: v, err: isNum(u) ? u : undefined } : null;
+            })
+            .filter(Boolean),
+        })),
+      })),
+    });
+  return { canvas, redraw };
+}
+
 export async function showUnit(serial) {
+  const my = ++unitSeq;
   $("#unit-serial-text").textContent = serial;
   const body = $("#unit-body");
   fill(body, el("p", { class: "muted" }, "Loading the unit's runs…"));
   let rep;
+  let list = [];
   try {
-    rep = await get(`/api/units/${encodeURIComponent(serial)}/repeatability`);
+    [rep, list] = await Promise.all([get(`/api/units/${encodeURIComponent(serial)}/repeatability`), get(`/api/runs?serial=${encodeURIComponent(serial)}`)]);
   } catch (e) {
+    if (my !== unitSeq) return;
     fill(body, el("p", { class: "bad" }, e.status === 404 ? `No run names the unit ${serial}.` : `The unit's history could not be loaded: ${e.message}`));
     if (e.status !== 404) showError(e, `Loading unit ${serial}`);
     return;
   }
+  if (my !== unitSeq) return;
+  list = Array.isArray(list) ? list : [];
+  const verdicts = new Map(list.map((r) => [String(r.id), r.verdict]));
   const runs = rep.per_run || [];
   if (!runs.length) {
-    fill(body, el("p", { class: "muted" }, `The unit ${serial} has no completed calibration run yet.`));
+    fill(body, el("p", { class: "muted" }, `The unit ${serial} has no completed calibration run yet.`), noiseSection(list));
     return;
   }
   const head = el(
     "tr",
     {},
     el("th", { scope: "col" }, "ρ, mm"),
-    ...runs.map((r) => el("th", { scope: "col" }, el("a", { href: `#/runs/${encodeURIComponent(r.id)}` }, `run ${r.id}`), el("br"), el("span", { class: "muted" }, r.finished_at ? when(r.finished_at) : ""))),
+    ...runs.map((r) => el("th", { scope: "col", dataset: { run: r.id } }, el("a", { href: `#/runs/${encodeURIComponent(r.id)}` }, `run ${r.id}`), el("br"), el("span", { class: "muted" }, r.finished_at ? when(r.finished_at) : ""), el("br"), el("span", { class: "unit-verdict", dataset: { testid: "unit-verdict", run: r.id } }, verdictOf(verdicts.get(String(r.id)))))),
     el("th", { scope: "col" }, "mean ± std"),
     el("th", { scope: "col" }, "n"),
   );
@@ -189,9 +253,16 @@ export async function showUnit(serial) {
       );
     });
   }
+  const trend = trendPlot(runs, (rep.accelerometers || []).map((a) => a.index));
   fill(
     body,
-    el("p", { class: "hint" }, `${runs.length} completed lever-arm run${runs.length === 1 ? "" : "s"}: each cell is ρ ± U of that run; the last columns are the mean over the runs ± the sample standard deviation across them (shown from two runs).`),
+    el("p", { class: "hint" }, `${runs.length} completed lever-arm run${runs.length === 1 ? "" : "s"}: each cell is ρ ± U of that run, under it the run's verdict; the last columns are the mean over the runs ± the sample standard deviation across them (shown from two runs).`),
     el("table", { class: "grid-table", id: "unit-table" }, el("thead", {}, head), el("tbody", {}, ...rows)),
+    el("h3", {}, "Trend across runs"),
+    el("p", { class: "hint" }, "Each point is one run's ρ component, its bar ± U (expanded, k ≈ 2); a unit that holds its calibration stays within the bars."),
+    trend.canvas,
+    noiseSection(list),
   );
+  // Canvases need layout before they know their width.
+  requestAnimationFrame(trend.redraw);
 }

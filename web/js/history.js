@@ -1,5 +1,7 @@
-// History: every run (GET /api/runs, newest first) with label, date and state; each
-// opens the run's page. A short list in the sidebar, the full table in its own view.
+// History: every run (GET /api/runs, newest first) with label, unit serial, kind,
+// operator, dates, state and verdict; each opens the run's page (the serial its unit's).
+// A short list in the sidebar, the full table in its own view with a filter box
+// (serial, kind, label, operator: every word must match).
 
 import { get } from "./api.js";
 import { $, el, fill, stateBadge, when } from "./dom.js";
@@ -13,35 +15,73 @@ function link(r) {
   return el("a", { href: `#/runs/${encodeURIComponent(r.id)}`, class: "run-link" }, r.label ? r.label : `Run ${r.id}`);
 }
 
+const KIND = { lever_arm: "lever arm", noise: "noise" };
+
+function verdictCell(v) {
+  return v ? el("span", { class: `verdict verdict-${v}`, dataset: { verdict: v } }, String(v).toUpperCase()) : el("span", { class: "muted" }, "—");
+}
+
+/** Whether run `r` matches every word of the filter text. */
+function matches(r, words) {
+  if (!words.length) return true;
+  const hay = [r.id, r.label, r.unit && r.unit.serial, r.unit && r.unit.model, r.kind, KIND[r.kind], r.operator, r.state, r.verdict].filter(Boolean).join(" ").toLowerCase();
+  return words.every((w) => hay.includes(w));
+}
+
 function table(list, id) {
   return el(
     "table",
     { class: "history-table", id, "data-testid": id },
-    el("thead", {}, el("tr", {}, ["Run", "Label", "Created", "Finished", "State"].map((h) => el("th", { scope: "col" }, h)))),
+    el("thead", {}, el("tr", {}, ["Run", "Label", "Serial", "Kind", "Operator", "Created", "Finished", "State", "Verdict"].map((h) => el("th", { scope: "col" }, h)))),
     el(
       "tbody",
       {},
-      list.map((r) =>
-        el(
+      list.map((r) => {
+        const serial = r.unit && r.unit.serial;
+        return el(
           "tr",
-          { dataset: { run: r.id, state: r.state } },
+          { dataset: { run: r.id, state: r.state, kind: r.kind || "", serial: serial || "", verdict: r.verdict || "" } },
           el("td", { class: "num" }, el("a", { href: `#/runs/${encodeURIComponent(r.id)}` }, `#${r.id}`)),
           el("td", {}, r.label || el("span", { class: "muted" }, "(no label)")),
+          el("td", { class: "serial" }, serial ? el("a", { href: `#/units/${encodeURIComponent(serial)}` }, serial) : el("span", { class: "muted" }, "—")),
+          el("td", { class: "kind" }, KIND[r.kind] || r.kind || "—"),
+          el("td", { class: "operator" }, r.operator || el("span", { class: "muted" }, "—")),
           el("td", {}, when(r.created_at)),
           el("td", {}, when(r.finished_at)),
           el("td", {}, stateBadge(r.state)),
-        ),
-      ),
+          el("td", { class: "verdict-cell" }, verdictCell(r.verdict)),
+        );
+      }),
     ),
+  );
+}
+
+function filterWords() {
+  const box = $("#history-filter");
+  return box ? box.value.trim().toLowerCase().split(/\s+/).filter(Boolean) : [];
+}
+
+function renderFull() {
+  const full = $("#history-full");
+  if (!runs.length) {
+    fill(full, el("p", { class: "muted" }, "No runs yet."));
+    return;
+  }
+  const words = filterWords();
+  const shown = runs.filter((r) => matches(r, words));
+  fill(
+    full,
+    el("p", { class: "muted small", id: "history-count", role: "status" }, words.length ? `${shown.length} of ${runs.length} runs match.` : `${runs.length} runs.`),
+    shown.length ? table(shown, "history-table") : el("p", { class: "muted", id: "history-none" }, "No run matches the filter."),
   );
 }
 
 function render() {
   if (!runs) return;
   const side = $("#history-body");
+  renderFull();
   if (!runs.length) {
     fill(side, el("p", { class: "muted" }, "No runs yet. Start one from the form."));
-    fill($("#history-full"), el("p", { class: "muted" }, "No runs yet."));
     return;
   }
   fill(
@@ -62,7 +102,6 @@ function render() {
     ),
     el("p", {}, el("a", { href: "#/history" }, `All runs (${runs.length})`)),
   );
-  fill($("#history-full"), table(runs, "history-table"));
 }
 
 export async function refreshHistory() {
@@ -79,6 +118,8 @@ export async function refreshHistory() {
 }
 
 export function startHistory() {
+  const box = $("#history-filter");
+  if (box) box.addEventListener("input", () => runs && renderFull());
   refreshHistory();
   setInterval(() => {
     if (!document.hidden) refreshHistory();

@@ -2,7 +2,7 @@
 // during the run — start, positions, CLR of a latched fault, STOP ALL, re-measured
 // positions on resume, parking, the end — newest last. Polled while a run is shown.
 
-import { get } from "./api.js";
+import { ApiError, get } from "./api.js";
 import { $, el, fill, when } from "./dom.js";
 
 const POLL_MS = 2000;
@@ -35,8 +35,13 @@ async function poll() {
           : el("li", { class: "muted" }, "No events yet."),
       );
     }
-  } catch {
-    // The run view shows the run's own errors; the log simply stays as it was.
+  } catch (e) {
+    // The run view shows the run's own errors; the log says why it has none.
+    if (id === shown && lastCount < 0) {
+      const missing = e instanceof ApiError && e.status === 404;
+      fill($("#run-log"), el("li", { class: missing ? "muted" : "bad" }, missing ? `There is no run ${id}: no event log.` : `The event log could not be loaded: ${e.message}. Retrying.`));
+      if (missing) return;
+    }
   }
   timer = setTimeout(poll, document.hidden ? POLL_MS * 5 : POLL_MS);
 }

@@ -135,6 +135,16 @@ pub fn augment_result(result: &mut Value, meta: &RunMetadata) {
     }
 }
 
+/// The run's overall verdict against its acceptance criterion (as its result's
+/// `acceptance.verdict`): `None` without a criterion, or when the result does not have
+/// one ρ per nominal.
+pub fn verdict(result: &Value, meta: &RunMetadata) -> Option<acceptance::Verdict> {
+    let criterion = meta.acceptance.as_ref()?;
+    let measured = measured(result);
+    (measured.len() == criterion.nominal_rho_mm.len())
+        .then(|| acceptance::evaluate(criterion, &measured).verdict)
+}
+
 /// ρ, U and k per accelerometer as the result states them.
 pub fn measured(result: &Value) -> Vec<Measured> {
     let f3 = |v: &Value| -> [f64; 3] { [0, 1, 2].map(|c| v[c].as_f64().unwrap_or(f64::NAN)) };
