@@ -2,7 +2,8 @@
 //! protocol, `browser_cdp`), on a station whose simulated IMU drifts like the issue's
 //! tactical MEMS: the technician enters a serial that has no noise run, records one from
 //! the page, sees its Allan plot and figures, designs for a budget, sees the designed
-//! worst U beside the default plan's and why, and one click puts the plan in the form.
+//! worst U beside the default plan's and why, and one click puts the plan in the form,
+//! whose prediction then uses (and names) the same noise model, the unit's noise run.
 
 #[path = "browser_cdp/mod.rs"]
 #[allow(dead_code)]
@@ -149,6 +150,32 @@ fn drive(b: &mut Chromium, station: &InProcess) -> Result<()> {
     ensure!(
         rate.as_f64().is_some_and(|r| r <= 200.0),
         "rate {rate} within --max-rate-dps"
+    );
+    // The prediction beside the design uses the same model (the unit's noise run), and
+    // both name it; the design's worst U is the prediction's.
+    let models = b.wait_for(
+        "the prediction with the unit's noise model",
+        "(() => { const p = document.querySelector('#prediction-noise'); const d = document.querySelector('#design-noise-used');            return p && d && p.dataset.source === 'noise_run' && [p.dataset.run, d.dataset.source, d.dataset.run, p.textContent]; })()",
+        WAIT,
+    )?;
+    ensure!(
+        models[0] == models[2] && models[1] == "noise_run",
+        "prediction and design name one noise model: {models}"
+    );
+    ensure!(
+        models[3]
+            .as_str()
+            .is_some_and(|t| t.contains(&format!("noise run {}", models[0].as_str().unwrap_or("?")))),
+        "{models}"
+    );
+    let predicted = b.eval(
+        "Math.max(...[...document.querySelectorAll('#prediction-values td[data-expanded]')].map(td => Number(td.dataset.expanded)))",
+    )?;
+    ensure!(
+        predicted
+            .as_f64()
+            .is_some_and(|p| (p - designed).abs() <= 0.05 * designed + 1e-3),
+        "the prediction's worst U {predicted} vs the design's {designed} mm"
     );
     b.screenshot(&artifact("browser-design.png"))?;
     // The look-ups made while the unit had no noise run answer 404 on purpose.

@@ -16,12 +16,12 @@ let looked = null;
 
 const serial = () => $("#design-serial").value.trim();
 
-const NOISE_TTL_MS = 5000;
+const NOISE_TTL_MS = 1000;
 const noiseRuns = new Map(); // serial → { at, run: Promise<string|null> }
 
 /**
  * The id of unit `s`'s latest completed noise run, or null (GET /api/runs?serial=, which
- * answers 200 whatever the unit; cached a few seconds). The prediction and the design
+ * answers 200 whatever the unit; cached a second, and until the view changes). The prediction and the design
  * both use that run's noise model when there is one (POST …{"serial": s}).
  */
 export function noiseRunOf(s) {
@@ -186,6 +186,8 @@ export function initDesign(apply, started) {
   $("#noise-start").addEventListener("click", recordNoise);
   // Back on New run (after a noise run, say): the unit's latest noise run afresh.
   window.addEventListener("hashchange", () => {
+    // A noise run may have ended meanwhile: look the units' noise runs up afresh.
+    noiseRuns.clear();
     if (!location.hash || location.hash === "#/new") lookUp();
   });
   lookUp();
