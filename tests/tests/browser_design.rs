@@ -163,9 +163,9 @@ fn drive(b: &mut Chromium, station: &InProcess) -> Result<()> {
         "prediction and design name one noise model: {models}"
     );
     ensure!(
-        models[3]
-            .as_str()
-            .is_some_and(|t| t.contains(&format!("noise run {}", models[0].as_str().unwrap_or("?")))),
+        models[3].as_str().is_some_and(
+            |t| t.contains(&format!("noise run {}", models[0].as_str().unwrap_or("?")))
+        ),
         "{models}"
     );
     let predicted = b.eval(
