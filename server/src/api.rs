@@ -83,6 +83,24 @@ pub struct RunView {
     #[serde(flatten)]
     pub handover: crate::handover::RunMetadata,
     pub kind: RunKind,
+    /// The document issued for the run (certificate, or a noise run's noise report):
+    /// number, SHA-256 of its PDF, issue date, amendments. Null before it is first
+    /// fetched (`GET /api/runs/{id}/certificate.pdf` issues it).
+    #[schema(required = true)]
+    pub certificate: Option<crate::ledger::CertificateView>,
+    /// Why no certificate can be issued for this run (the fields it lacks); null when
+    /// one can be or has been.
+    #[schema(required = true)]
+    pub certificate_unavailable: Option<String>,
+    /// Set once the run is retired (hidden from listings, kept whole).
+    #[schema(required = true)]
+    pub retired: Option<crate::ledger::Retired>,
+    /// Ambient temperature during the run, °C, as given with it.
+    #[schema(required = true)]
+    pub ambient_c: Option<f64>,
+    /// Who approves the run's certificate, as given with it.
+    #[schema(required = true)]
+    pub approver: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -197,6 +215,8 @@ pub async fn list_runs(
     axum::extract::Query(q): axum::extract::Query<crate::handover::routes::ListQuery>,
 ) -> Result<Json<Vec<RunSummary>>, ApiError> {
     let rows = storage::runs(&state.pool).await?;
+    // Retired runs are kept, never listed (GET /api/runs/{id} still shows them).
+    let retired = crate::ledger::store::retired_ids(&state.pool).await?;
     let mut meta = crate::handover::store::metadata_all(&state.pool, q.serial.as_deref()).await?;
     let kinds = crate::run_meta::kinds(&state.pool).await?;
     let mut out = Vec::with_capacity(rows.len());
@@ -205,6 +225,9 @@ pub async fn list_runs(
         let Some(handover) = meta.remove(&r.id) else {
             continue;
         };
+        if retired.contains(&r.id) {
+            continue;
+        }
         let live = state.runs.progress(r.id).await;
         out.push(RunSummary {
             id: r.id.to_string(),
@@ -256,6 +279,9 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
     let live = state.runs.progress(id).await;
+    let handover = crate::handover::store::metadata(&state.pool, id).await?;
+    let kind = crate::run_meta::kind(&state.pool, id).await?;
+    let ledger = crate::ledger::run_ledger(state, id, kind, &handover).await?;
     // While the run is active its writes are still in flight: count what is on disk
     // only once it has ended.
     let samples_logged = if live.as_ref().is_some_and(|p| !p.state.is_terminal()) {
@@ -318,8 +344,13 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
             .allow_unobservable
             .unwrap_or(false),
         samples_logged,
-        handover: crate::handover::store::metadata(&state.pool, id).await?,
-        kind: crate::run_meta::kind(&state.pool, id).await?,
+        certificate: ledger.certificate,
+        certificate_unavailable: ledger.certificate_unavailable,
+        retired: ledger.retired,
+        ambient_c: ledger.ambient_c,
+        approver: ledger.approver,
+        handover,
+        kind,
     })
 }
 

@@ -162,6 +162,31 @@ pub struct Config {
         allow_hyphen_values = true
     )]
     pub park_deg: crate::table_api::ParkDeg,
+
+    /// This station's name in the lab: certificates are numbered
+    /// `<station id>-<sequence>` (letters, digits, `.`, `_`, `-`); default: the host name.
+    #[arg(long, env = "STATION_ID", value_parser = station_name)]
+    pub station_id: Option<String>,
+
+    /// The laboratory printed on every certificate (TOML: `[lab] name, address`;
+    /// `[table] certificate, due`: the table's own calibration; `[method] name, revision`).
+    #[arg(long, env = "STATION_LAB_CONFIG", value_name = "FILE")]
+    pub lab_config: Option<crate::ledger::lab::LabFile>,
+}
+
+/// A station id: 1 to 64 letters, digits, `.`, `_` or `-`.
+fn station_name(s: &str) -> Result<String, String> {
+    let ok = !s.is_empty()
+        && s.len() <= 64
+        && s.bytes()
+            .all(|b| b.is_ascii_alphanumeric() || matches!(b, b'.' | b'_' | b'-'));
+    if ok {
+        Ok(s.to_string())
+    } else {
+        Err(format!(
+            "a station id is 1 to 64 letters, digits, '.', '_' or '-', not {s:?}"
+        ))
+    }
 }
 
 fn positive_f64(s: &str) -> Result<f64, String> {
@@ -179,6 +204,33 @@ fn non_negative_f64(s: &str) -> Result<f64, String> {
 }
 
 impl Config {
+    /// `--station-id`, else the host name (cleaned to a station id), else `station`.
+    pub fn station_id(&self) -> String {
+        if let Some(id) = &self.station_id {
+            return id.clone();
+        }
+        let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+            .or_else(|_| std::fs::read_to_string("/etc/hostname"))
+            .unwrap_or_default();
+        let clean: String = host
+            .trim()
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-') {
+                    c
+                } else {
+                    '-'
+                }
+            })
+            .take(64)
+            .collect();
+        if clean.is_empty() {
+            "station".into()
+        } else {
+            clean
+        }
+    }
+
     /// The Type B inputs of the uncertainty budget.
     pub fn type_b(&self) -> TypeBInputs {
         TypeBInputs {
@@ -257,7 +309,11 @@ mod tests {
             let env = a
                 .get_env()
                 .unwrap_or_else(|| panic!("--{id} has no env var"));
-            let expected = format!("STATION_{}", id.to_uppercase());
+            // The contract names `--station-id`'s variable `STATION_ID`.
+            let expected = match id {
+                "station_id" => "STATION_ID".to_string(),
+                _ => format!("STATION_{}", id.to_uppercase()),
+            };
             assert_eq!(env.to_str(), Some(expected.as_str()), "--{id}");
         }
     }

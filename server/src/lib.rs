@@ -13,6 +13,8 @@
 //! - [`table_geometry`]: `--table-geometry`, the table's wiring.
 //! - [`handover`], [`certificate`]: run metadata, verdict, calibration file, unit
 //!   history, deleting; the certificate PDF.
+//! - [`ledger`]: the lab's record: issued certificates and amendments, retiring runs,
+//!   the audit log, `--lab-config`.
 
 pub mod api;
 pub mod certificate;
@@ -23,6 +25,7 @@ pub mod error;
 pub mod guard;
 pub mod handover;
 pub mod http;
+pub mod ledger;
 pub mod openapi;
 pub mod planning;
 pub mod run;
@@ -88,6 +91,7 @@ pub fn app(state: AppState) -> Router {
         .route("/api/units/{serial}/noise", get(planning::unit_noise))
         .route("/api/openapi.json", get(openapi::openapi_json))
         .merge(handover::routes::routes())
+        .merge(ledger::routes::routes())
         .route_layer(axum::middleware::from_fn_with_state(
             state.clone(),
             api::require_token,
@@ -102,6 +106,11 @@ pub fn app(state: AppState) -> Router {
         .layer(guard::GuardLayer::new(guard::GuardConfig::from_config(
             &state.config,
         )))
+        // Outermost: the guard's and the token check's refusals are audited too.
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            ledger::audit::layer,
+        ))
         .with_state(state)
 }
 

@@ -50,6 +50,10 @@ use crate::station_view::StationView;
         crate::handover::routes::drop_samples,
         crate::planning::design,
         crate::planning::unit_noise,
+        crate::ledger::routes::create_amendment,
+        crate::ledger::routes::amendment_pdf,
+        crate::ledger::routes::retire,
+        crate::ledger::routes::audit,
     ),
     components(schemas(
         api::CreateRun,
@@ -105,6 +109,12 @@ use crate::station_view::StationView;
         calib_solver::design::Shares,
         calib_solver::design::DefaultComparison,
         crate::handover::routes::RepeatabilityRunAccelerometer,
+        crate::ledger::CertificateView,
+        crate::ledger::AmendmentView,
+        crate::ledger::Retired,
+        crate::ledger::store::AuditEntry,
+        crate::ledger::routes::RetireRequest,
+        crate::ledger::routes::AmendmentRequest,
     ))
 )]
 pub struct ApiDoc;

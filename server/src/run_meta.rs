@@ -46,6 +46,7 @@ pub async fn latest_noise_run(
         "SELECT runs.id, results.result_json, runs.finished_at FROM runs \
          JOIN results ON results.run_id = runs.id \
          WHERE runs.kind = 'noise' AND runs.state = 'completed' AND runs.unit_serial = ? \
+         AND runs.retired_at IS NULL \
          ORDER BY runs.id DESC LIMIT 1",
     )
     .bind(serial)

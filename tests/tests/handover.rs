@@ -513,7 +513,12 @@ fn artifacts() -> std::path::PathBuf {
 async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_database() {
     let st = InProcess::start_with(&[], ideal_imu_sim()).await.unwrap();
     let api = st.api();
-    let (id, result) = completed_run(&api, json!({"plan": quick_plan(), "warmup_s": 0.5})).await;
+    let (id, result) = completed_run(
+        &api,
+        json!({"plan": quick_plan(), "warmup_s": 0.5,
+               "unit": {"model": "M", "serial": "S"}, "operator": "O"}),
+    )
+    .await;
     let run = api.run(&id).await.unwrap();
     let logged = run["samples_logged"].as_i64().unwrap();
     assert!(logged > 50_000, "{logged}");
@@ -630,13 +635,15 @@ async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_datab
     let (status, _, pdf) = get_bytes(&api, &format!("/api/runs/{id}/certificate.pdf")).await;
     assert_eq!(status, 200);
     assert!(pdf.starts_with(b"%PDF-"));
-    let (_, log) = api.get(&format!("/api/runs/{id}/log")).await.unwrap();
+    // Dropping them is an audit entry (tests/tests/record.rs), not a line of the log.
+    let (_, audit) = api.get("/api/audit").await.unwrap();
     assert!(
-        log.as_array()
+        audit
+            .as_array()
             .unwrap()
             .iter()
-            .any(|e| e["kind"] == "samples_dropped"),
-        "{log}"
+            .any(|e| e["path"] == format!("/api/runs/{id}/samples") && e["status"] == 204),
+        "{audit}"
     );
     st.shutdown().await;
 }

@@ -617,6 +617,50 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
         assert!(!body.is_empty(), "{path}");
         d.check_other("get", path, s, &ctype);
     }
+    // The record: the certificate just issued shows in the run; an amendment, its PDF,
+    // a refused one (no reason); the audit log.
+    let (s, v) = checked(d, &st, "get", run, &url, None).await;
+    assert_eq!(s, 200);
+    assert!(v["certificate"]["sha256"].is_string(), "{v}");
+    let amendments = "/api/runs/{id}/amendments";
+    let (s, v) = checked(
+        d,
+        &st,
+        "post",
+        amendments,
+        &format!("{url}/amendments"),
+        Some(json!({"reason": "checked by the OpenAPI test", "approver": "A. Checker"})),
+    )
+    .await;
+    assert_eq!(s, 201, "{v}");
+    let (s, ctype, body) = raw(&st, "get", v["pdf"].as_str().unwrap(), None, None, &[]).await;
+    assert_eq!(s, 200, "{body}");
+    d.check_other(
+        "get",
+        "/api/runs/{id}/amendments/{n}/certificate.pdf",
+        s,
+        &ctype,
+    );
+    let (s, _) = checked(
+        d,
+        &st,
+        "post",
+        amendments,
+        &format!("{url}/amendments"),
+        Some(json!({"reason": ""})),
+    )
+    .await;
+    assert_eq!(s, 422);
+    let (s, v) = checked(d, &st, "get", "/api/audit", "/api/audit", None).await;
+    assert_eq!(s, 200);
+    assert!(!v.as_array().unwrap().is_empty(), "{v}");
+    let (s, v) = checked(d, &st, "get", run, &url, None).await;
+    assert_eq!(s, 200);
+    assert_eq!(
+        v["certificate"]["amendments"].as_array().unwrap().len(),
+        1,
+        "{v}"
+    );
     let abort = "/api/runs/{id}/abort";
     let (s, _) = checked(d, &st, "post", abort, &format!("{url}/abort"), None).await;
     assert_eq!(s, 409, "a completed run cannot be aborted");
@@ -690,6 +734,30 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     }
     let (s, _) = checked(d, &st, "get", run, &url2, None).await;
     assert_eq!(s, 404, "the deleted run is gone");
+    // A run with an issued certificate is not deleted but retired.
+    let (s, _) = checked(d, &st, "delete", run, &url, None).await;
+    assert_eq!(s, 409, "a certified run is kept");
+    let retire = "/api/runs/{id}/retire";
+    let (s, v) = checked(
+        d,
+        &st,
+        "post",
+        retire,
+        &format!("{url}/retire"),
+        Some(json!({"reason": "retired by the OpenAPI test"})),
+    )
+    .await;
+    assert_eq!(s, 200, "{v}");
+    let (s, _) = checked(
+        d,
+        &st,
+        "post",
+        retire,
+        &format!("{url}/retire"),
+        Some(json!({})),
+    )
+    .await;
+    assert_eq!(s, 422);
 
     // The table outside a run: every manual command, and a refused body.
     for (path, body) in [
@@ -812,6 +880,18 @@ async fn unauthorized_answers_match_the_document() {
             None,
         ),
         ("delete", "/api/runs/{id}", "/api/runs/1".into(), None),
+        (
+            "post",
+            "/api/runs/{id}/retire",
+            "/api/runs/1/retire".into(),
+            Some("{\"reason\": \"r\"}".into()),
+        ),
+        (
+            "post",
+            "/api/runs/{id}/amendments",
+            "/api/runs/1/amendments".into(),
+            Some("{\"reason\": \"r\"}".into()),
+        ),
         (
             "delete",
             "/api/runs/{id}/samples",

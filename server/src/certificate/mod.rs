@@ -29,7 +29,9 @@
 //! (`server/assets/fonts/`, licence beside them), embedded with `include_bytes!`.
 
 mod layout;
+pub mod noise_report;
 pub mod plot;
+pub mod record;
 
 use serde_json::Value;
 
@@ -72,6 +74,17 @@ pub struct CertificateInput {
     /// Notes from the run's log worth stating (raw samples dropped, resumes).
     pub notes: Vec<String>,
     pub software: String,
+    /// The document's own issue: number, date; an amendment's index, the number it
+    /// replaces and why (None: a draft, never handed out).
+    pub issue: Option<crate::ledger::Issue>,
+    /// `--lab-config`.
+    pub lab: Option<crate::ledger::lab::LabConfig>,
+    pub ambient_c: Option<f64>,
+    pub approver: Option<String>,
+    /// A simulator produced the data: SIMULATED on every page.
+    pub simulated: bool,
+    /// A lever-arm run (its noise model is stated); a noise run's report has none.
+    pub kind_is_lever_arm: bool,
 }
 
 impl CertificateInput {
@@ -80,14 +93,19 @@ impl CertificateInput {
         let notes = events
             .iter()
             .filter(|e| {
-                matches!(
-                    e.kind.as_str(),
-                    "samples_dropped" | "resume" | "unobservable"
-                )
+                // Dropping raw samples later is the audit log's, not the certificate's.
+                matches!(e.kind.as_str(), "resume" | "unobservable")
             })
             .map(|e| format!("{} — {}", e.at, e.message))
             .collect();
+        let station = StationRecord::parse(&row.station_json);
         CertificateInput {
+            simulated: record::is_simulated(&station),
+            issue: None,
+            lab: None,
+            ambient_c: None,
+            approver: None,
+            kind_is_lever_arm: true,
             id: row.id,
             label: row.label.clone(),
             created_at: row.created_at.clone(),
@@ -95,7 +113,7 @@ impl CertificateInput {
             finished_at: row.finished_at.clone(),
             plan: parse(&row.plan_json),
             imu: parse(&row.imu_json),
-            station: StationRecord::parse(&row.station_json),
+            station,
             warmup_s: row.warmup_s,
             meta: meta.clone(),
             result: result.clone(),
@@ -120,7 +138,7 @@ fn num(v: &Value, decimals: usize) -> String {
         .unwrap_or_else(|| "—".into())
 }
 
-fn or_dash(s: Option<&str>) -> String {
+pub(crate) fn or_dash(s: Option<&str>) -> String {
     s.filter(|s| !s.is_empty()).unwrap_or("—").to_string()
 }
 
@@ -138,12 +156,39 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     signature_section(&mut d, c);
     exact_values_section(&mut d, c);
 
+    let decorate = decorator("Calibration certificate", c);
+    let mut metadata = krilla::metadata::Metadata::new()
+        .title(format!("Calibration certificate, run {}", c.id))
+        .creator(c.software.clone())
+        .language("en".into());
+    if let Some(op) = &c.meta.operator {
+        metadata = metadata.authors(vec![op.clone()]);
+    }
+    layout::render(&d.pages, decorate, metadata)
+}
+
+/// The header and footer of every page of a document titled `title`: its number,
+/// the run, the software, "page n of m", and SIMULATED when a simulator made the data.
+pub(crate) fn decorator(
+    title: &'static str,
+    c: &CertificateInput,
+) -> impl Fn(usize, usize) -> Vec<Op> + use<> {
     let id = c.id;
     let software = c.software.clone();
-    let decorate = move |page: usize, pages: usize| -> Vec<Op> {
-        let head = format!("Calibration certificate · run {id}");
+    let number = c.issue.as_ref().map(|i| i.number.clone());
+    let simulated = c.simulated;
+    move |page: usize, pages: usize| -> Vec<Op> {
+        let head = match &number {
+            Some(n) => format!("{title} {n} · run {id}"),
+            None => format!("{title} (draft) · run {id}"),
+        };
         let foot = format!("page {page} of {pages}");
-        vec![
+        let mut ops = if simulated {
+            record::simulated_ops()
+        } else {
+            Vec::new()
+        };
+        ops.extend([
             Op::Text {
                 x: MARGIN_X,
                 y: 40.0,
@@ -175,20 +220,17 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
                 color: BLACK,
                 text: foot,
             },
-        ]
-    };
-    let mut metadata = krilla::metadata::Metadata::new()
-        .title(format!("Calibration certificate, run {}", c.id))
-        .creator(c.software.clone())
-        .language("en".into());
-    if let Some(op) = &c.meta.operator {
-        metadata = metadata.authors(vec![op.clone()]);
+        ]);
+        ops
     }
-    layout::render(&d.pages, decorate, metadata)
 }
 
 fn title(d: &mut Doc, c: &CertificateInput) {
-    d.text_at(MARGIN_X, d.y, 17.0, true, BLACK, "Calibration certificate");
+    let heading = match c.issue.as_ref().and_then(|i| i.amendment.as_ref()) {
+        Some((n, replaces, _)) => format!("Calibration certificate — amendment {n} of {replaces}"),
+        None => "Calibration certificate".to_string(),
+    };
+    d.text_at(MARGIN_X, d.y, 17.0, true, BLACK, &heading);
     d.y += 20.0;
     d.text_at(
         MARGIN_X,
@@ -207,12 +249,13 @@ fn title(d: &mut Doc, c: &CertificateInput) {
         false,
         GREY,
         &format!(
-            "Run {} · unit serial {serial} · issued {}",
+            "Run {} · unit serial {serial} · finished {}",
             c.id,
             or_dash(c.finished_at.as_deref())
         ),
     );
-    d.y += 10.0;
+    d.y += 18.0;
+    record::issue_block(d, c);
 }
 
 fn identification(d: &mut Doc, c: &CertificateInput) {
@@ -250,6 +293,7 @@ fn identification(d: &mut Doc, c: &CertificateInput) {
         ),
     );
     d.field("Software", &c.software);
+    record::traceability_fields(d, c);
 }
 
 fn plan_section(d: &mut Doc, c: &CertificateInput) {
@@ -733,6 +777,7 @@ fn signature_section(d: &mut Doc, c: &CertificateInput) {
     );
     d.gap(18.0);
     let operator = or_dash(c.meta.operator.as_deref());
+    let approver = c.approver.clone().unwrap_or_default();
     let cols = [0.0, CONTENT_W / 2.0 + 10.0];
     let line = |d: &mut Doc, x: f32, y: f32| {
         d.push(Op::Path {
@@ -754,7 +799,7 @@ fn signature_section(d: &mut Doc, c: &CertificateInput) {
         ],
         true,
     );
-    d.row(&cols, &[operator, String::new()], false);
+    d.row(&cols, &[operator, approver], false);
     d.gap(22.0);
     let y = d.y;
     line(d, cols[0], y);

@@ -44,7 +44,7 @@ pub struct RunMetadata {
     pub acceptance: Option<Criterion>,
 }
 
-fn clean_text(field: &str, v: &Option<String>) -> Result<Option<String>, ApiError> {
+pub(crate) fn clean_text(field: &str, v: &Option<String>) -> Result<Option<String>, ApiError> {
     let Some(s) = v else { return Ok(None) };
     let s = s.trim();
     if s.is_empty() {

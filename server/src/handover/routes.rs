@@ -129,12 +129,19 @@ pub fn calibration_file(row: &RunRow, meta: &RunMetadata, result: &Value) -> Cal
 
 #[utoipa::path(get, path = "/api/runs/{id}/calibration.json", params(("id" = String, Path)),
     responses((status = 200, description = "the file an INS loads (docs/calibration-file.md)", body = CalibrationFile),
-        (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
+        (status = 404, body = ErrorBody), (status = 409, description = "not completed, or a noise run (it has no calibration file)", body = ErrorBody)))]
 pub async fn calibration_json(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let (row, meta, result) = completed(&state, &id).await?;
+    if crate::run_meta::kind(&state.pool, row.id).await? == crate::run::RunKind::Noise {
+        return Err(ApiError::Conflict(
+            "a noise run has no calibration file: it measures the IMU's noise, not its lever \
+             arms (its noise report is certificate.pdf, its figures the result JSON)"
+                .into(),
+        ));
+    }
     let file = calibration_file(&row, &meta, &result);
     let body = serde_json::to_string_pretty(&file).map_err(anyhow::Error::from)?;
     Ok((
@@ -154,19 +161,28 @@ pub async fn calibration_json(
 // certificate.pdf
 
 #[utoipa::path(get, path = "/api/runs/{id}/certificate.pdf", params(("id" = String, Path)),
-    responses((status = 200, description = "the calibration certificate", content_type = "application/pdf"),
-        (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
+    responses((status = 200, description = "the calibration certificate (a noise run: its noise report), issued the first time it is fetched and the same bytes ever after", content_type = "application/pdf"),
+        (status = 404, body = ErrorBody), (status = 409, description = "not completed, or no certificate can be issued (the reason named: unit serial, model or operator missing)", body = ErrorBody)))]
 pub async fn certificate_pdf(
     State(state): State<AppState>,
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let (row, meta, result) = completed(&state, &id).await?;
-    let events = storage::events(&state.pool, row.id).await?;
-    let input = crate::certificate::CertificateInput::new(&row, &meta, &result, &events);
-    let pdf = tokio::task::spawn_blocking(move || crate::certificate::render(&input))
-        .await
-        .map_err(anyhow::Error::from)?
-        .map_err(ApiError::Internal)?;
+    let kind = crate::run_meta::kind(&state.pool, row.id).await?;
+    if crate::ledger::store::pdf(&state.pool, row.id, 0)
+        .await?
+        .is_none()
+        && let Some(why) = crate::ledger::unavailable(kind, &meta)
+    {
+        return Err(ApiError::Conflict(why));
+    }
+    let input = document_input(&state, &row, &meta, &result, kind).await?;
+    let doc_kind = doc_kind(kind);
+    let approver = input.approver.clone();
+    let pdf = crate::ledger::issue_or_get(&state, &row, doc_kind, approver, move |issue| {
+        draw(input, issue)
+    })
+    .await?;
     Ok((
         [
             (header::CONTENT_TYPE, "application/pdf".to_string()),
@@ -178,6 +194,67 @@ pub async fn certificate_pdf(
         pdf,
     )
         .into_response())
+}
+
+fn doc_kind(kind: crate::run::RunKind) -> &'static str {
+    match kind {
+        crate::run::RunKind::Noise => "noise_report",
+        crate::run::RunKind::LeverArm => "certificate",
+    }
+}
+
+/// What a run's document states, from the run as it is now.
+async fn document_input(
+    state: &AppState,
+    row: &RunRow,
+    meta: &RunMetadata,
+    result: &Value,
+    kind: crate::run::RunKind,
+) -> Result<crate::certificate::CertificateInput, ApiError> {
+    let events = storage::events(&state.pool, row.id).await?;
+    let fields = crate::ledger::store::run_fields(&state.pool, row.id).await?;
+    let mut input = crate::certificate::CertificateInput::new(row, meta, result, &events);
+    input.lab = state.config.lab_config.as_ref().map(|l| l.config.clone());
+    input.ambient_c = fields.ambient_c;
+    input.approver = fields.approver;
+    input.kind_is_lever_arm = kind == crate::run::RunKind::LeverArm;
+    Ok(input)
+}
+
+fn draw(
+    mut input: crate::certificate::CertificateInput,
+    issue: crate::ledger::Issue,
+) -> anyhow::Result<Vec<u8>> {
+    if issue.approver.is_some() {
+        input.approver = issue.approver.clone();
+    }
+    input.issue = Some(issue);
+    if input.kind_is_lever_arm {
+        crate::certificate::render(&input)
+    } else {
+        crate::certificate::noise_report::render(&input)
+    }
+}
+
+/// Issues the next amendment of run `id`'s document: drawn from the run as it is now,
+/// stating the document it replaces and `reason`. Returns the amendment's index.
+pub async fn amend(
+    state: &AppState,
+    id: &str,
+    reason: &str,
+    approver: Option<String>,
+) -> Result<i64, ApiError> {
+    let (row, meta, result) = completed(state, id).await?;
+    let kind = crate::run_meta::kind(&state.pool, row.id).await?;
+    if let Some(why) = crate::ledger::unavailable(kind, &meta) {
+        return Err(ApiError::Conflict(why));
+    }
+    let input = document_input(state, &row, &meta, &result, kind).await?;
+    let approver = approver.or_else(|| input.approver.clone());
+    crate::ledger::amend(state, &row, reason, approver, move |issue| {
+        draw(input, issue)
+    })
+    .await
 }
 
 // ---------------------------------------------------------------------------------
@@ -318,7 +395,7 @@ async fn reclaim(state: &AppState, id: i64) {
     security(("bearer" = [])),
     responses((status = 204, description = "run, steps, events, result and samples deleted"),
         (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
-        (status = 409, description = "the run is active", body = ErrorBody)))]
+        (status = 409, description = "the run is active, has an issued certificate, or is a noise run a certificate cites (named)", body = ErrorBody)))]
 pub async fn delete_run(
     State(state): State<AppState>,
     Path(id): Path<String>,
@@ -326,6 +403,27 @@ pub async fn delete_run(
     let id = parse_id(&id)?;
     if storage::run(&state.pool, id).await?.is_none() {
         return Err(ApiError::NotFound(format!("run \"{id}\"")));
+    }
+    // The record: an issued certificate, or a noise run one cites, is kept (retire it).
+    if let Some(first) = crate::ledger::store::issued(&state.pool, id).await?.first() {
+        return Err(ApiError::Conflict(format!(
+            "run {id} has an issued {} {}: an issued document is kept for ever; retire the \
+             run instead (POST /api/runs/{id}/retire with a reason)",
+            first.kind.replace('_', " "),
+            first.number
+        )));
+    }
+    let citing = crate::ledger::store::citing(&state.pool, id).await?;
+    if !citing.is_empty() {
+        let list = citing
+            .iter()
+            .map(|(n, run)| format!("certificate {n} (run {run})"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        return Err(ApiError::Conflict(format!(
+            "noise run {id} is cited by {list}: its noise model is part of that record; \
+             retire the run instead (POST /api/runs/{id}/retire with a reason)"
+        )));
     }
     // "Not active" and the run row's deletion under the run slot: a resume cannot
     // start the run in between. Its samples go afterwards (no run shows them any more).
@@ -355,7 +453,7 @@ pub async fn delete_run(
 pub async fn drop_samples(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<StatusCode, ApiError> {
+) -> Result<Response, ApiError> {
     let num = parse_id(&id)?;
     let row = storage::run(&state.pool, num)
         .await?
@@ -368,16 +466,21 @@ pub async fn drop_samples(
         )));
     }
     let n = store::delete_samples(&state.pool, num).await?;
-    storage::insert_event(
-        &state.pool,
-        num,
-        "samples_dropped",
-        &format!("{n} raw samples deleted on request; the result and its certificate are kept"),
-    )
-    .await?;
     reclaim(&state, num).await;
     tracing::info!(run = num, samples = n, "raw samples dropped");
-    Ok(StatusCode::NO_CONTENT)
+    // An audit event, outside the run's log (which an issued certificate never reads
+    // again, and a later one must not state as part of the measurement).
+    let mut response = StatusCode::NO_CONTENT.into_response();
+    response
+        .extensions_mut()
+        .insert(crate::ledger::audit::AuditNote {
+            run: Some(num),
+            reason: None,
+            detail: Some(format!(
+                "{n} raw samples deleted; the result and any issued certificate are kept"
+            )),
+        });
+    Ok(response)
 }
 
 #[cfg(test)]

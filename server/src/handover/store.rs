@@ -123,6 +123,7 @@ pub async fn unit_results(pool: &SqlitePool, serial: &str) -> Result<Vec<UnitRes
         "SELECT r.id, r.label, r.finished_at, res.result_json FROM runs r \
          JOIN results res ON res.run_id = r.id \
          WHERE r.unit_serial = ? AND r.state = 'completed' AND r.kind = 'lever_arm' \
+         AND r.retired_at IS NULL \
          ORDER BY r.id",
     )
     .bind(serial)

@@ -202,6 +202,8 @@ impl RunManager {
             req.acceptance.as_ref(),
             imu.accelerometers.len(),
         )?;
+        let (ambient_c, approver) =
+            request::record_fields(req.certificate, req.ambient_c, &req.approver, &handover)?;
         let mut slot = self.claim(busy_words).await?;
         let noise = crate::planning::noise_for_unit(state, handover.serial()).await?;
         let station = StationRecord {
@@ -225,6 +227,8 @@ impl RunManager {
         )
         .await?;
         crate::handover::store::set_metadata(&state.pool, id, &handover).await?;
+        crate::ledger::store::set_run_fields(&state.pool, id, ambient_c, approver.as_deref())
+            .await?;
         if !blind.is_empty() {
             // Accepted by the operator's opt-in: the result reports these unobservable.
             let message = format!(
@@ -280,6 +284,8 @@ impl RunManager {
         )?;
         imu.validate()
             .map_err(|e| RunError::invalid(e.field.clone(), e.to_string()))?;
+        let (ambient_c, approver) =
+            request::record_fields(req.certificate, req.ambient_c, &req.approver, &handover)?;
         self.admit(state).await?;
         let mut slot = self.claim(busy_words).await?;
         let steps = request::noise_steps();
@@ -289,12 +295,18 @@ impl RunManager {
             req.label.clone(),
             &plan,
             &imu,
-            &station_basics(state),
+            &StationRecord {
+                // The table's *IDN? answer, for the noise report (SIMULATED on table-sim).
+                table_identity: state.devices.table_identity(),
+                ..station_basics(state)
+            },
             warmup_s,
             &steps,
         )
         .await?;
         crate::handover::store::set_metadata(&state.pool, id, &handover).await?;
+        crate::ledger::store::set_run_fields(&state.pool, id, ambient_c, approver.as_deref())
+            .await?;
         crate::run_meta::store(&state.pool, id, RunKind::Noise).await?;
         let spec = noise::Spec {
             duration_s,

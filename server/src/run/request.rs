@@ -257,6 +257,47 @@ pub struct CreateRun {
     pub kind: Option<String>,
     /// Noise runs: seconds of the sample clock to record (default 3600, ≤ 86400).
     pub duration_s: Option<f64>,
+    /// The run is to have a calibration certificate: `unit.serial`, `unit.model` and
+    /// `operator` are then required (422 naming the one missing).
+    pub certificate: Option<bool>,
+    /// Ambient temperature during the run, °C (−50 to 100), stated on the certificate.
+    pub ambient_c: Option<f64>,
+    /// Who checks and approves the certificate (stated on it).
+    pub approver: Option<String>,
+}
+
+/// The record's fields of a run request: `certificate` (the fields it requires),
+/// `ambient_c`, `approver`. Returns the ambient temperature and approver to store.
+pub fn record_fields(
+    certificate: Option<bool>,
+    ambient_c: Option<f64>,
+    approver: &Option<String>,
+    meta: &crate::handover::RunMetadata,
+) -> Result<(Option<f64>, Option<String>), RunError> {
+    if certificate == Some(true)
+        && let Some(field) = crate::ledger::missing_fields(meta).first()
+    {
+        return Err(RunError::invalid(
+            *field,
+            format!(
+                "{field} is required for a run with \"certificate\": true (a certificate \
+                 states the unit's serial and model and the operator)"
+            ),
+        ));
+    }
+    if let Some(t) = ambient_c
+        && !(t.is_finite() && (-50.0..=100.0).contains(&t))
+    {
+        return Err(RunError::invalid(
+            "ambient_c",
+            "ambient_c must be a temperature in °C between -50 and 100",
+        ));
+    }
+    let approver = crate::handover::clean_text("approver", approver).map_err(|e| match e {
+        crate::error::ApiError::Invalid { field, message } => RunError::Invalid { field, message },
+        other => RunError::invalid("approver", other.to_string()),
+    })?;
+    Ok((ambient_c, approver))
 }
 
 #[cfg(test)]
