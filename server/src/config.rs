@@ -172,6 +172,12 @@ pub struct Config {
     /// `[table] certificate, due`: the table's own calibration; `[method] name, revision`).
     #[arg(long, env = "STATION_LAB_CONFIG", value_name = "FILE")]
     pub lab_config: Option<crate::ledger::lab::LabFile>,
+
+    /// Where the certificate looks for fonts covering CJK, Hangul and Thai (Debian's
+    /// `fonts-noto-cjk`, `fonts-thai-tlwg`); without them such names print as boxes and
+    /// the certificate says so.
+    #[arg(long, env = "STATION_FONT_DIR", value_name = "DIR", default_value = crate::certificate::DEFAULT_FONT_DIR)]
+    pub font_dir: std::path::PathBuf,
 }
 
 /// A station id: 1 to 64 letters, digits, `.`, `_` or `-`.

@@ -123,8 +123,18 @@ fn lab_config(dir: &std::path::Path) -> String {
 async fn a_certificate_is_issued_once_amended_by_number_and_kept_when_retired() {
     let dir = tempfile::tempdir().unwrap();
     let lab = lab_config(dir.path());
+    // No fallback fonts here: a CJK label still gives a certificate, which says so.
+    let no_fonts = dir.path().join("no-fonts");
+    std::fs::create_dir_all(&no_fonts).unwrap();
     let st = InProcess::start_with(
-        &["--station-id", "LAB-A", "--lab-config", &lab],
+        &[
+            "--station-id",
+            "LAB-A",
+            "--lab-config",
+            &lab,
+            "--font-dir",
+            no_fonts.to_str().unwrap(),
+        ],
         ideal_imu_sim(),
     )
     .await
@@ -132,6 +142,7 @@ async fn a_certificate_is_issued_once_amended_by_number_and_kept_when_retired() 
     let api = st.api();
     let id = api
         .start_run(&json!({
+            "label": "試験 7",
             "plan": quick_plan(),
             "certificate": true,
             "unit": {"model": "KVH 1750", "serial": "SN-7"},
@@ -209,6 +220,7 @@ async fn a_certificate_is_issued_once_amended_by_number_and_kept_when_retired() 
         "A. Approver",
         "J. Doe",
         "controller axis 1",
+        "no font on this station covers the characters",
     ] {
         assert!(all.contains(needle), "certificate lacks {needle:?}:\n{all}");
     }
@@ -461,7 +473,9 @@ async fn a_noise_run_hands_over_a_noise_report_and_a_cited_one_is_kept() {
         "completed"
     );
     let lever = api
-        .start_run(&json!({"plan": quick_plan(), "unit": unit, "operator": "O"}))
+        .start_run(
+            &json!({"plan": quick_plan(), "unit": unit, "operator": "李华 · 김민준 · สมชาย"}),
+        )
         .await
         .unwrap();
     assert_eq!(
@@ -473,6 +487,31 @@ async fn a_noise_run_hands_over_a_noise_report_and_a_cited_one_is_kept() {
     assert_eq!(status, 200);
     let text = pages(&cert).join("\n");
     assert!(text.contains(&format!("noise run {noise2}")), "{text}");
+    // CJK, Hangul and Thai names print as real glyphs from the fonts found (Debian's
+    // fonts-noto-cjk and fonts-thai-tlwg, installed by .ci/run), embedded.
+    for name in ["李华", "김민준", "สมชาย"] {
+        assert!(
+            text.contains(name),
+            "{name} not in the certificate's text:\n{text}"
+        );
+    }
+    assert!(!text.contains("no font on this station covers"), "{text}");
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("c.pdf");
+    std::fs::write(&f, &cert).unwrap();
+    let fonts = tool("pdffonts", &[f.to_str().unwrap()]);
+    for family in ["NotoSansCJK", "Garuda", "DejaVuSans"] {
+        let row = fonts
+            .lines()
+            .find(|l| l.contains(family))
+            .unwrap_or_else(|| panic!("no {family} font in the PDF:\n{fonts}"));
+        let cols: Vec<&str> = row.split_whitespace().collect();
+        assert_eq!(
+            cols[cols.len() - 5],
+            "yes",
+            "{family} not embedded:\n{fonts}"
+        );
+    }
     assert_eq!(
         api.run(&lever).await.unwrap()["certificate"]["number"],
         "N1-2"

@@ -25,6 +25,178 @@ pub const CONTENT_W: f32 = PAGE_W - 2.0 * MARGIN_X;
 const REGULAR: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 const BOLD: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans-Bold.ttf");
 
+/// Fonts that cover the scripts DejaVu Sans lacks (CJK, Hangul, Thai), looked for under
+/// the font directory (`--font-dir`, default `/usr/share/fonts`) by their Debian file
+/// names (`fonts-noto-cjk`, `fonts-thai-tlwg`), regular and bold; `(file, face index)`.
+const FALLBACKS: &[(&str, &str, u32)] = &[
+    ("NotoSansCJK-Regular.ttc", "NotoSansCJK-Bold.ttc", 0),
+    ("Garuda.ttf", "Garuda-Bold.ttf", 0),
+    ("Garuda.otf", "Garuda-Bold.otf", 0),
+    ("NotoSansThai-Regular.ttf", "NotoSansThai-Bold.ttf", 0),
+];
+
+/// One font at hand: krilla's handle for drawing, the bytes for coverage and widths.
+#[derive(Clone)]
+struct FaceData {
+    font: Font,
+    data: Arc<Vec<u8>>,
+    index: u32,
+}
+
+impl FaceData {
+    fn load(data: Arc<Vec<u8>>, index: u32) -> Option<FaceData> {
+        let font = Font::new(krilla::Data::from(data.clone()), index)?;
+        rustybuzz::Face::from_slice(&data, index)?;
+        Some(FaceData { font, data, index })
+    }
+
+    fn covers(&self, c: char) -> bool {
+        rustybuzz::ttf_parser::Face::parse(&self.data, self.index)
+            .ok()
+            .and_then(|f| f.glyph_index(c))
+            .is_some()
+    }
+
+    /// The shaped advance of `text` at `size`, points.
+    fn width(&self, text: &str, size: f32) -> f32 {
+        let Some(face) = rustybuzz::Face::from_slice(&self.data, self.index) else {
+            return text_width(text, size);
+        };
+        let mut buffer = rustybuzz::UnicodeBuffer::new();
+        buffer.push_str(text);
+        buffer.guess_segment_properties();
+        let out = rustybuzz::shape(&face, &[], buffer);
+        let adv: i32 = out.glyph_positions().iter().map(|p| p.x_advance).sum();
+        adv as f32 * size / face.units_per_em() as f32
+    }
+}
+
+/// The certificate's fonts: DejaVu Sans first, then each fallback found, per weight.
+pub struct Fonts {
+    regular: Vec<FaceData>,
+    bold: Vec<FaceData>,
+    /// The fallback files found (for the log).
+    pub found: Vec<String>,
+}
+
+fn find_file(dir: &std::path::Path, name: &str, depth: usize) -> Option<std::path::PathBuf> {
+    let entries = std::fs::read_dir(dir).ok()?;
+    let mut subdirs = Vec::new();
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            subdirs.push(p);
+        } else if p.file_name().is_some_and(|n| n == name) {
+            return Some(p);
+        }
+    }
+    if depth == 0 {
+        return None;
+    }
+    subdirs.sort();
+    subdirs.iter().find_map(|d| find_file(d, name, depth - 1))
+}
+
+impl Fonts {
+    /// DejaVu Sans (embedded in the binary) and the fallbacks under `font_dir`.
+    pub fn load(font_dir: &std::path::Path) -> anyhow::Result<Fonts> {
+        let own = |b: &'static [u8]| Arc::new(b.to_vec());
+        let regular = FaceData::load(own(REGULAR), 0)
+            .ok_or_else(|| anyhow::anyhow!("the embedded regular font does not parse"))?;
+        let bold = FaceData::load(own(BOLD), 0)
+            .ok_or_else(|| anyhow::anyhow!("the embedded bold font does not parse"))?;
+        let mut fonts = Fonts {
+            regular: vec![regular],
+            bold: vec![bold],
+            found: Vec::new(),
+        };
+        for (reg, bld, index) in FALLBACKS {
+            let Some(path) = find_file(font_dir, reg, 4) else {
+                continue;
+            };
+            let Some(r) = std::fs::read(&path)
+                .ok()
+                .and_then(|d| FaceData::load(Arc::new(d), *index))
+            else {
+                tracing::warn!(font = %path.display(), "a fallback font does not parse; skipped");
+                continue;
+            };
+            let b = find_file(font_dir, bld, 4)
+                .and_then(|p| std::fs::read(p).ok())
+                .and_then(|d| FaceData::load(Arc::new(d), *index))
+                .unwrap_or_else(|| r.clone());
+            fonts.found.push(path.display().to_string());
+            fonts.regular.push(r);
+            fonts.bold.push(b);
+        }
+        Ok(fonts)
+    }
+
+    fn list(&self, bold: bool) -> &[FaceData] {
+        if bold { &self.bold } else { &self.regular }
+    }
+
+    /// The characters of `pages`' text no font covers (sorted, once each).
+    pub fn uncovered(&self, pages: &[Vec<Op>]) -> Vec<char> {
+        let mut missing = std::collections::BTreeSet::new();
+        let mut seen = std::collections::HashSet::new();
+        for op in pages.iter().flatten() {
+            if let Op::Text { text, .. } = op {
+                for c in text.chars() {
+                    if c.is_whitespace() || c.is_control() || !seen.insert(c) {
+                        continue;
+                    }
+                    if !self.regular.iter().any(|f| f.covers(c)) {
+                        missing.insert(c);
+                    }
+                }
+            }
+        }
+        missing.into_iter().collect()
+    }
+
+    /// `text` cut into runs, each with the first font that covers its characters
+    /// (spaces and combining marks stay with the run they are in; a character no
+    /// font covers goes with the first font, which draws it as a box).
+    fn runs<'t>(&self, text: &'t str, bold: bool) -> Vec<(&'t str, &FaceData)> {
+        let fonts = self.list(bold);
+        let mut out: Vec<(&str, &FaceData)> = Vec::new();
+        let mut start = 0;
+        let mut current: Option<usize> = None;
+        for (i, c) in text.char_indices() {
+            let sticky = c.is_whitespace() || is_mark(c);
+            let pick = if sticky && current.is_some() {
+                current
+            } else {
+                Some(fonts.iter().position(|f| f.covers(c)).unwrap_or(0))
+            };
+            if pick != current {
+                if let Some(k) = current
+                    && i > start
+                {
+                    out.push((&text[start..i], &fonts[k]));
+                }
+                start = i;
+                current = pick;
+            }
+        }
+        if let Some(k) = current
+            && start < text.len()
+        {
+            out.push((&text[start..], &fonts[k]));
+        }
+        out
+    }
+}
+
+/// Combining marks that must stay with their base character's font (Thai vowels and
+/// tone marks, the general combining diacritics).
+fn is_mark(c: char) -> bool {
+    matches!(c as u32,
+        0x0300..=0x036F | 0x0E31 | 0x0E34..=0x0E3A | 0x0E47..=0x0E4E | 0x1AB0..=0x1AFF
+        | 0x20D0..=0x20FF | 0xFE20..=0xFE2F | 0x3099..=0x309A)
+}
+
 /// Rough advance of a DejaVu Sans character, in em (digits are 0.636 em): used only to
 /// wrap long text and to right-align short labels, never to place table cells.
 const EM_PER_CHAR: f32 = 0.6;
@@ -215,20 +387,14 @@ fn paint(c: Color) -> krilla::paint::Paint {
     rgb::Color::new(c.0, c.1, c.2).into()
 }
 
-/// Draws the pages; `decorate(page, pages)` adds the header/footer ops of each page.
+/// Draws the pages with `fonts` (per-glyph fallback); `decorate(page, pages)` adds the
+/// header/footer ops of each page.
 pub fn render(
     pages: &[Vec<Op>],
     decorate: impl Fn(usize, usize) -> Vec<Op>,
     metadata: krilla::metadata::Metadata,
+    fonts: &Fonts,
 ) -> anyhow::Result<Vec<u8>> {
-    let data = |b: &'static [u8]| -> krilla::Data {
-        let arc: Arc<dyn AsRef<[u8]> + Send + Sync> = Arc::new(b);
-        arc.into()
-    };
-    let regular = Font::new(data(REGULAR), 0)
-        .ok_or_else(|| anyhow::anyhow!("the embedded regular font does not parse"))?;
-    let bold = Font::new(data(BOLD), 0)
-        .ok_or_else(|| anyhow::anyhow!("the embedded bold font does not parse"))?;
     let mut document = krilla::Document::new();
     document.set_metadata(metadata);
     let total = pages.len();
@@ -254,15 +420,18 @@ pub fn render(
                         opacity: NormalizedF32::ONE,
                         rule: Default::default(),
                     }));
-                    let font = if *b { bold.clone() } else { regular.clone() };
-                    surface.draw_text(
-                        Point::from_xy(*x, *y),
-                        font,
-                        *size,
-                        text,
-                        false,
-                        TextDirection::Auto,
-                    );
+                    let mut at = *x;
+                    for (run, face) in fonts.runs(text, *b) {
+                        surface.draw_text(
+                            Point::from_xy(at, *y),
+                            face.font.clone(),
+                            *size,
+                            run,
+                            false,
+                            TextDirection::Auto,
+                        );
+                        at += face.width(run, *size);
+                    }
                 }
                 Op::Path {
                     points,

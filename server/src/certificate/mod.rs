@@ -26,7 +26,12 @@
 //!   unmaintained.
 //!
 //! Fonts: DejaVu Sans regular and bold from Debian's `fonts-dejavu-core`
-//! (`server/assets/fonts/`, licence beside them), embedded with `include_bytes!`.
+//! (`server/assets/fonts/`, licence beside them), embedded with `include_bytes!`; then,
+//! per glyph, the CJK/Hangul and Thai fonts found under `--font-dir` (default
+//! `/usr/share/fonts`: Debian's `fonts-noto-cjk` Noto Sans CJK, `fonts-thai-tlwg`
+//! Garuda), each text cut into runs of one font (`layout::Fonts`), shaped by rustybuzz
+//! as krilla does. Without them such characters print as boxes, and the document says
+//! so in a note naming them (and the log).
 
 mod layout;
 pub mod noise_report;
@@ -40,6 +45,9 @@ use crate::run::StationRecord;
 use crate::storage::{EventRow, RunRow};
 use layout::{BLACK, CONTENT_W, Doc, GREY, MARGIN_X, Op, PAGE_H, PAGE_W};
 use plot::{SERIES_COLORS, Series};
+
+/// Where the fallback fonts are looked for unless `--font-dir` says otherwise.
+pub const DEFAULT_FONT_DIR: &str = "/usr/share/fonts";
 
 /// The software as it names itself on the certificate.
 pub fn software() -> String {
@@ -85,6 +93,8 @@ pub struct CertificateInput {
     pub simulated: bool,
     /// A lever-arm run (its noise model is stated); a noise run's report has none.
     pub kind_is_lever_arm: bool,
+    /// Where the fallback fonts are looked for (`--font-dir`).
+    pub font_dir: std::path::PathBuf,
 }
 
 impl CertificateInput {
@@ -106,6 +116,7 @@ impl CertificateInput {
             ambient_c: None,
             approver: None,
             kind_is_lever_arm: true,
+            font_dir: std::path::PathBuf::from(DEFAULT_FONT_DIR),
             id: row.id,
             label: row.label.clone(),
             created_at: row.created_at.clone(),
@@ -155,6 +166,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     plots_section(&mut d, c);
     signature_section(&mut d, c);
     exact_values_section(&mut d, c);
+    let fonts = fonts_for(&mut d, c)?;
 
     let decorate = decorator("Calibration certificate", c);
     let mut metadata = krilla::metadata::Metadata::new()
@@ -164,7 +176,27 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     if let Some(op) = &c.meta.operator {
         metadata = metadata.authors(vec![op.clone()]);
     }
-    layout::render(&d.pages, decorate, metadata)
+    layout::render(&d.pages, decorate, metadata, &fonts)
+}
+
+/// The fonts to draw with (DejaVu Sans, then the CJK/Hangul/Thai fallbacks found
+/// under `--font-dir`); a note on the document (and in the log) naming any character
+/// none of them covers.
+pub(crate) fn fonts_for(d: &mut Doc, c: &CertificateInput) -> anyhow::Result<layout::Fonts> {
+    let fonts = layout::Fonts::load(&c.font_dir)?;
+    let missing = fonts.uncovered(&d.pages);
+    if !missing.is_empty() {
+        let list: String = missing.iter().collect();
+        tracing::warn!(
+            run = c.id,
+            characters = %list,
+            font_dir = %c.font_dir.display(),
+            fallbacks = ?fonts.found,
+            "no font covers some characters of the document: printed as boxes, and said so on it"
+        );
+        record::font_note(d, &missing);
+    }
+    Ok(fonts)
 }
 
 /// The header and footer of every page of a document titled `title`: its number,

@@ -205,6 +205,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
         false,
     );
 
+    let fonts = super::fonts_for(&mut d, c)?;
     let decorate = decorator("Noise report", c);
     let mut metadata = krilla::metadata::Metadata::new()
         .title(format!("Noise report, run {}", c.id))
@@ -213,5 +214,5 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     if let Some(op) = &c.meta.operator {
         metadata = metadata.authors(vec![op.clone()]);
     }
-    layout::render(&d.pages, decorate, metadata)
+    layout::render(&d.pages, decorate, metadata, &fonts)
 }

@@ -153,3 +153,19 @@ pub fn traceability_fields(d: &mut Doc, c: &CertificateInput) {
     }
     d.field("Approver", &or_dash(c.approver.as_deref()));
 }
+/// A note when some characters could not be printed in any font at hand.
+pub fn font_note(d: &mut Doc, missing: &[char]) {
+    if missing.is_empty() {
+        return;
+    }
+    let list: String = missing.iter().take(20).collect();
+    d.paragraph(
+        &format!(
+            "Note: no font on this station covers the characters “{list}”; they print as \
+             boxes. Install fonts covering them (Debian: fonts-noto-cjk, fonts-thai-tlwg) and \
+             amend the certificate."
+        ),
+        8.0,
+        false,
+    );
+}

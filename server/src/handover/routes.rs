@@ -218,6 +218,7 @@ async fn document_input(
     input.ambient_c = fields.ambient_c;
     input.approver = fields.approver;
     input.kind_is_lever_arm = kind == crate::run::RunKind::LeverArm;
+    input.font_dir = state.config.font_dir.clone();
     Ok(input)
 }
 
