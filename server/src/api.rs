@@ -255,9 +255,17 @@ pub async fn list_runs(
 pub async fn create_run(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<CreateRun>,
-) -> Result<(StatusCode, Json<RunView>), ApiError> {
+) -> Result<Response, ApiError> {
     let id = state.runs.start(&state, req).await?;
-    Ok((StatusCode::CREATED, Json(run_view(&state, id).await?)))
+    let mut response = (StatusCode::CREATED, Json(run_view(&state, id).await?)).into_response();
+    // The audit entry names the run created.
+    response
+        .extensions_mut()
+        .insert(crate::ledger::audit::AuditNote {
+            run: Some(id),
+            ..Default::default()
+        });
+    Ok(response)
 }
 
 /// Run ids are canonical decimals: `1`, never `01`, `+1` or ` 1`.
