@@ -153,7 +153,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
         list.iter()
             .enumerate()
             .map(|(i, s)| Series {
-                name: format!("{}", super::num(&s["index"], 0)),
+                name: super::num(&s["index"], 0),
                 color: SERIES_COLORS[i % 3],
                 points: s["allan"]
                     .as_array()
