@@ -78,6 +78,7 @@ fn main() {
         noise: NoiseModel::default(),
         type_b: TypeBInputs::default(),
         positions,
+        site_latitude_deg: None,
     };
     let reps = 200;
     let t0 = Instant::now();

@@ -101,6 +101,13 @@ pub struct StaticStats {
     pub mean_mps2: [f64; 3],
     /// Sample variance of each channel, (m/s²)².
     pub var_mps2: [f64; 3],
+    /// Gyro means over the same samples, rad/s (null when fed accelerometers only, as
+    /// by a station before the error model, so stored steps stay readable).
+    #[serde(default)]
+    pub gyro_mean_radps: Option<[f64; 3]>,
+    /// Sample variance of each gyro channel, (rad/s)².
+    #[serde(default)]
+    pub gyro_var_radps2: Option<[f64; 3]>,
 }
 
 /// Accumulates one static azimuth window of `samples` indices starting at `first_index`
@@ -113,6 +120,9 @@ pub struct StaticAccumulator {
     previous: Option<u64>,
     count: u64,
     sums: Sums,
+    /// Gyro sums; `gyro_count` samples fed with a gyro (all or none for a usable mean).
+    gyro: Sums,
+    gyro_count: u64,
 }
 
 impl StaticAccumulator {
@@ -132,6 +142,8 @@ impl StaticAccumulator {
             previous: None,
             count: 0,
             sums: Sums::EMPTY,
+            gyro: Sums::EMPTY,
+            gyro_count: 0,
         })
     }
 
@@ -140,8 +152,30 @@ impl StaticAccumulator {
         self.last
     }
 
+    /// Accelerometers only (the lever arms alone).
     #[inline]
     pub fn push(&mut self, index: u64, accel_mps2: &[f64; 3]) -> Result<Push, GatingError> {
+        self.push_with(index, accel_mps2, None)
+    }
+
+    /// Accelerometers and gyros (the error model needs the gyro means too).
+    #[inline]
+    pub fn push_imu(
+        &mut self,
+        index: u64,
+        accel_mps2: &[f64; 3],
+        gyro_radps: &[f64; 3],
+    ) -> Result<Push, GatingError> {
+        self.push_with(index, accel_mps2, Some(gyro_radps))
+    }
+
+    #[inline]
+    fn push_with(
+        &mut self,
+        index: u64,
+        accel_mps2: &[f64; 3],
+        gyro_radps: Option<&[f64; 3]>,
+    ) -> Result<Push, GatingError> {
         if let Some(p) = self.previous
             && index <= p
         {
@@ -159,6 +193,10 @@ impl StaticAccumulator {
         }
         self.count += 1;
         self.sums.add(1.0, accel_mps2);
+        if let Some(g) = gyro_radps {
+            self.gyro.add(1.0, g);
+            self.gyro_count += 1;
+        }
         Ok(if index == self.last {
             Push::Done
         } else {
@@ -189,6 +227,8 @@ impl StaticAccumulator {
             lost: expected - self.count,
             mean_mps2: self.sums.mean(),
             var_mps2: self.sums.var(),
+            gyro_mean_radps: (self.gyro_count == self.count).then(|| self.gyro.mean()),
+            gyro_var_radps2: (self.gyro_count == self.count).then(|| self.gyro.var()),
         })
     }
 }
@@ -203,6 +243,12 @@ pub struct RevolutionStats {
     pub lost_weight: f64,
     pub mean_mps2: [f64; 3],
     pub var_mps2: [f64; 3],
+    /// Gyro means over the revolution, rad/s (null when fed accelerometers only).
+    #[serde(default)]
+    pub gyro_mean_radps: Option<[f64; 3]>,
+    /// Sample variance of each gyro channel within the revolution, (rad/s)².
+    #[serde(default)]
+    pub gyro_var_radps2: Option<[f64; 3]>,
 }
 
 /// Statistics of one rotation step: exact whole revolutions on the sample clock.
@@ -255,6 +301,9 @@ pub struct RotationGate {
     rev: u32,
     next_boundary: f64,
     sums: Vec<Sums>,
+    gyro: Vec<Sums>,
+    /// Whether every sample came with a gyro.
+    all_gyro: bool,
 }
 
 impl RotationGate {
@@ -293,6 +342,8 @@ impl RotationGate {
             rev: 0,
             next_boundary: per_rev,
             sums: vec![Sums::EMPTY; revolutions as usize],
+            gyro: vec![Sums::EMPTY; revolutions as usize],
+            all_gyro: true,
         })
     }
 
@@ -309,8 +360,30 @@ impl RotationGate {
         self.previous.is_some_and(|p| p >= self.last)
     }
 
+    /// Accelerometers only (the lever arms alone).
     #[inline]
     pub fn push(&mut self, index: u64, accel_mps2: &[f64; 3]) -> Result<Push, GatingError> {
+        self.push_with(index, accel_mps2, None)
+    }
+
+    /// Accelerometers and gyros (the error model needs the gyro means too).
+    #[inline]
+    pub fn push_imu(
+        &mut self,
+        index: u64,
+        accel_mps2: &[f64; 3],
+        gyro_radps: &[f64; 3],
+    ) -> Result<Push, GatingError> {
+        self.push_with(index, accel_mps2, Some(gyro_radps))
+    }
+
+    #[inline]
+    fn push_with(
+        &mut self,
+        index: u64,
+        accel_mps2: &[f64; 3],
+        gyro_radps: Option<&[f64; 3]>,
+    ) -> Result<Push, GatingError> {
         if let Some(p) = self.previous
             && index <= p
         {
@@ -327,6 +400,7 @@ impl RotationGate {
             return Ok(Push::Done);
         }
         self.count += 1;
+        self.all_gyro &= gyro_radps.is_some();
         let pos = (index - self.start) as f64;
         // Skip revolutions wholly before this cell (lost samples).
         while pos >= self.next_boundary && self.rev + 1 < self.n_revs {
@@ -337,6 +411,9 @@ impl RotationGate {
         if cell_end <= self.next_boundary {
             // Fast path: the whole cell is inside the current revolution.
             self.sums[self.rev as usize].add(1.0, accel_mps2);
+            if let Some(g) = gyro_radps {
+                self.gyro[self.rev as usize].add(1.0, g);
+            }
         } else {
             // Split the cell over the boundaries it crosses (exact windows).
             let mut lo = pos;
@@ -344,6 +421,9 @@ impl RotationGate {
                 let hi = cell_end.min(self.next_boundary).min(self.end);
                 if hi > lo {
                     self.sums[self.rev as usize].add(hi - lo, accel_mps2);
+                    if let Some(g) = gyro_radps {
+                        self.gyro[self.rev as usize].add(hi - lo, g);
+                    }
                 }
                 lo = hi;
                 if lo >= cell_end || lo >= self.end || self.rev + 1 >= self.n_revs {
@@ -369,7 +449,7 @@ impl RotationGate {
         }
         let expected = self.last - self.start + 1;
         let mut revolutions = Vec::with_capacity(self.sums.len());
-        for (j, s) in self.sums.iter().enumerate() {
+        for (j, (s, g)) in self.sums.iter().zip(&self.gyro).enumerate() {
             if s.w <= 0.0 {
                 return Err(GatingError::EmptyRevolution {
                     revolution: j as u32 + 1,
@@ -380,6 +460,8 @@ impl RotationGate {
                 lost_weight: (self.per_rev - s.w).max(0.0),
                 mean_mps2: s.mean(),
                 var_mps2: s.var(),
+                gyro_mean_radps: self.all_gyro.then(|| g.mean()),
+                gyro_var_radps2: self.all_gyro.then(|| g.var()),
             });
         }
         Ok(RotationStats {

@@ -41,12 +41,19 @@
 //! and `null` standard/expanded uncertainty; [`observability::check`] refuses such plans
 //! before a run, naming the accelerometer and the blind direction.
 //!
+//! # The error model
+//! The same statics and rotations also give each accelerometer's bias, scale factor and
+//! axis and each gyro's scale factor, axis and (with the site latitude) bias, with their
+//! GUM budget, correlations and per-figure observability: [`model`] (its doc says what the
+//! default plan can and cannot separate, and why).
+//!
 //! # Feeding samples
 //! The server discards `window_samples(settle_s, rate_hz)` samples, feeds exactly
 //! `window_samples(static_dwell_s, rate_hz)` indices into a [`StaticAccumulator`] per
 //! azimuth, and pushes the rotation into a [`RotationGate`] that gates exact revolutions
 //! on the sample clock (fractional boundaries by weighting, lost samples counted) until
-//! it reports [`Push::Done`]. Finished statistics are serde for persistence.
+//! it reports [`Push::Done`]; `push_imu` feeds the gyros as well (the error model needs
+//! them). Finished statistics are serde for persistence.
 
 pub mod acceptance;
 pub mod accumulate;
@@ -54,6 +61,7 @@ pub mod allan;
 pub mod compensate;
 pub mod design;
 pub mod geometry;
+pub mod model;
 pub mod observability;
 pub mod plan;
 pub mod predict;

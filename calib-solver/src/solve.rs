@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::accumulate::{RotationStats, StaticStats};
 use crate::geometry::{GeometryError, TableGeometry, spin_axis_p, w_vector};
+use crate::model::ErrorModel;
 use crate::plan::{ImuLayout, InputError, Plan};
 use crate::predict::NoiseModel;
 use crate::static_fit::{
@@ -38,6 +39,10 @@ pub struct SolveInput {
     #[serde(default)]
     pub type_b: TypeBInputs,
     pub positions: Vec<PositionData>,
+    /// Site latitude, deg, positive north (Earth's vertical rate in the gyro biases);
+    /// None: gyro biases are not reported.
+    #[serde(default)]
+    pub site_latitude_deg: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -196,6 +201,8 @@ pub struct Calibration {
     pub static_fit: Vec<PositionStaticFit>,
     pub relative_arms: Vec<RelativeArm>,
     pub sensitive_axes: Vec<SensitiveAxis>,
+    /// The unit's error model (service-contract.md, "The IMU's whole error model").
+    pub model: ErrorModel,
 }
 
 fn check_input(inp: &SolveInput) -> Result<(), SolveError> {
@@ -204,6 +211,14 @@ fn check_input(inp: &SolveInput) -> Result<(), SolveError> {
     inp.geometry.validate()?;
     inp.noise.validate()?;
     inp.type_b.validate()?;
+    if let Some(l) = inp.site_latitude_deg
+        && !(l.is_finite() && (-90.0..=90.0).contains(&l))
+    {
+        return Err(SolveError::Invalid(InputError {
+            field: "site_latitude_deg".into(),
+            message: "must be within -90..90".into(),
+        }));
+    }
     let plan = &inp.plan;
     if inp.positions.len() != plan.positions.len() {
         return Err(mismatch(
@@ -324,6 +339,21 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
         solved.push(a.solved);
     }
 
+    let model = crate::model::error_model(&crate::model::ModelInput {
+        positions: &inp.positions,
+        spin: &s.spin,
+        angles: &s.angles,
+        az_rad: &s.az_rad,
+        omega: s.omega,
+        fits: &fits,
+        static_vars: &static_weights(&s),
+        q2: drift.q2,
+        q2_nu: drift.nu,
+        q2_estimated: drift.estimated,
+        type_b: &inp.type_b,
+        latitude_deg: inp.site_latitude_deg,
+        nominal_axes: (0..s.n_acc).map(|i| inp.imu.axis(i)).collect(),
+    });
     let per_revolution = per_revolution(&s, &fits, &rev_directions, &sensitive_axes);
     let relative_arms = relative_arms(&solved);
     let chi2 = Chi2 {
@@ -357,6 +387,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
             .collect(),
         relative_arms,
         sensitive_axes,
+        model,
     })
 }
 
@@ -505,11 +536,12 @@ struct SensitiveEstimate {
     scale_from_gravity: bool,
 }
 
-/// Sensitive axis: s·e from the static constants, Â0_k = g·(ω̂_k, s·e) + bias
-/// (calibration-method.md, "Measurement model": the gravity term −(R_BPᵀ g_B, e)).
-fn sensitive_axis(s: &Setup, i: usize, c: &[f64], sigma2: f64) -> SensitiveEstimate {
+/// Variances weighting the static constants in the sensitive-vector fit (from the noise
+/// model, data-independent): white noise of the azimuth means plus the walk over the
+/// span of the positions' first statics.
+fn static_weights(s: &Setup) -> Vec<f64> {
     let inp = s.inp;
-    let e = inp.imu.axis(i);
+    let sigma2 = inp.noise.sample_std_mps2().powi(2);
     let span_s = {
         let f = |p: &PositionData| p.statics[0].first_index as f64 / p.rotation.rate_hz;
         let t0 = inp.positions.iter().map(f).fold(f64::INFINITY, f64::min);
@@ -521,8 +553,7 @@ fn sensitive_axis(s: &Setup, i: usize, c: &[f64], sigma2: f64) -> SensitiveEstim
         t1 - t0
     };
     // Weights from the noise model (data-independent, like the main solution).
-    let se_vars: Vec<f64> = inp
-        .positions
+    inp.positions
         .iter()
         .map(|p| {
             let v = sigma2 * p.statics.iter().map(|s| 1.0 / s.count as f64).sum::<f64>()
@@ -530,7 +561,15 @@ fn sensitive_axis(s: &Setup, i: usize, c: &[f64], sigma2: f64) -> SensitiveEstim
                 + s.q2 * span_s;
             if v > 0.0 { v } else { 1.0 }
         })
-        .collect();
+        .collect()
+}
+
+/// Sensitive axis: s·e from the static constants, Â0_k = g·(ω̂_k, s·e) + bias
+/// (calibration-method.md, "Measurement model": the gravity term −(R_BPᵀ g_B, e)).
+fn sensitive_axis(s: &Setup, i: usize, c: &[f64]) -> SensitiveEstimate {
+    let inp = s.inp;
+    let e = inp.imu.axis(i);
+    let se_vars = static_weights(s);
     let est = estimate_sensitive_vector(&s.spin, c, &se_vars, inp.type_b.gravity_mps2);
     let scale_from_gravity =
         inp.type_b.gravity_std_mps2 / inp.type_b.gravity_mps2 <= inp.type_b.scale_factor_ppm * 1e-6;
@@ -622,7 +661,7 @@ fn solve_accelerometer(
         .collect();
     let nu_c: Vec<f64> = (0..k_n).map(|k| fits[k][i].dof).collect();
     let sigma2 = inp.noise.sample_std_mps2().powi(2);
-    let sens = sensitive_axis(s, i, &c, sigma2);
+    let sens = sensitive_axis(s, i, &c);
     let se = sens.se;
 
     let drift_var: Vec<f64> = drift.unit.iter().map(|d| d * drift.q2).collect();
@@ -677,6 +716,10 @@ fn solve_accelerometer(
             gating_fraction: &gating,
         },
     );
+
+    let chi2 = lever_arm_chi2(s, i, &design, &fit.residuals_mps2, &drift_var, &terms);
+    let mut fit = fit;
+    fit.chi2.chi2 = chi2;
 
     let budget = budget(
         &design,
@@ -733,8 +776,9 @@ struct FitCheck {
     tilt_obs: Vec<HarmonicObservation>,
 }
 
-/// Residuals and χ²: r_k = (Â_k − Â0_k) − (W_k, ρ0), χ² = Σ r_k² / Var(Â_k − Â0_k), with
-/// dof = positions − rank; and the harmonics each position contributes to the tilt.
+/// Residuals and a first χ² (Σ r_k² / Var(Â_k − Â0_k), replaced by [`lever_arm_chi2`]
+/// once the Type B terms are known), dof = positions − rank; and the harmonics each
+/// position contributes to the tilt.
 #[allow(clippy::too_many_arguments)]
 fn residuals_and_chi2(
     s: &Setup,
@@ -800,6 +844,44 @@ fn residuals_and_chi2(
         directions,
         tilt_obs,
     }
+}
+
+/// χ² of one accelerometer's lever-arm residuals against every term that moves them:
+/// r = (I − H)·d, C_r = (I − H)·C·(I − H)ᵀ with C = white noise (from the windows' own
+/// sample variances, so not the few-dof scatter of the means) + the bias drift between
+/// the windows (as the budget counts it, independent between positions) + each Type B
+/// cause's effect on the data; χ² = rᵀ·C_r⁺·r on positions − rank dof.
+fn lever_arm_chi2(
+    s: &Setup,
+    i: usize,
+    design: &Design,
+    residuals: &[f64],
+    drift: &[f64],
+    terms: &[TermEffects],
+) -> f64 {
+    use nalgebra::{DMatrix, DVector};
+    let k_n = s.k_n;
+    let mut c = DMatrix::from_diagonal(&DVector::from_fn(k_n, |k, _| {
+        let p = &s.inp.positions[k];
+        crate::model::white_var_of_static_mean(&p.statics, |st| Some(st.var_mps2[i]))
+            + crate::model::white_var_of_rotation_mean(&p.rotation, |r| Some(r.var_mps2[i]))
+            + drift[k]
+    }));
+    for t in terms {
+        for d in &t.data {
+            let v = DVector::from_column_slice(d);
+            c += &v * v.transpose();
+        }
+    }
+    let ih = DMatrix::from_fn(k_n, k_n, |r, col| {
+        f64::from(u8::from(r == col)) - design.ws[r].dot(&design.coeff(col))
+    });
+    let cr = &ih * c * ih.transpose();
+    crate::model::pinv_quadratic(
+        &cr,
+        &DVector::from_column_slice(residuals),
+        k_n.saturating_sub(design.rank),
+    )
 }
 
 /// Per-position Type A and drift variances of one accelerometer, with their dof.

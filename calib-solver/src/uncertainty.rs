@@ -269,6 +269,9 @@ pub struct TermEffects {
     pub name: &'static str,
     pub shared: bool,
     pub effects: Vec<Vector3<f64>>,
+    /// Per cause, how it moves the data Â_k − Â0_k away from the model (W_k, ρ0), m/s²
+    /// per position: what it does to the residuals (the goodness of fit counts it).
+    pub data: Vec<Vec<f64>>,
 }
 
 impl TermEffects {
@@ -290,6 +293,7 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
     // moves the estimate: the static constant c_k changes by g·(δω̂_k, se).
     let du = tb.table_angle_arcsec * ARCSEC;
     let mut effects = Vec::new();
+    let mut data = Vec::new();
     for k in 0..k_n {
         let (b, g) = ctx.angles[k];
         for (db, dg) in [(du, 0.0), (0.0, du)] {
@@ -307,12 +311,14 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
                 }
             }
             effects.push(design.delta_for_w(&dws, &ctx.rho0, ctx.residuals));
+            data.push(dws.iter().map(|dw| dw.dot(&ctx.rho0)).collect());
         }
     }
     terms.push(TermEffects {
         name: "table angle accuracy",
         shared: true,
         effects,
+        data,
     });
 
     // Rate accuracy: W ∝ ω².
@@ -322,10 +328,12 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
         name: "rate accuracy",
         shared: true,
         effects: vec![design.delta_for_w(&dws, &ctx.rho0, ctx.residuals)],
+        data: vec![dws.iter().map(|dw| dw.dot(&ctx.rho0)).collect()],
     });
 
     // Sensitive axis: the estimate's covariance, or the stated misalignment and scale.
     let mut effects = Vec::new();
+    let mut data = Vec::new();
     let mut perturb = |dse: Vector3<f64>| {
         let dws: Vec<_> = ctx
             .angles
@@ -334,6 +342,7 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
             .map(|(&(b, g), w)| w_of(b, g, &(ctx.se + dse)) - w)
             .collect();
         effects.push(design.delta_for_w(&dws, &ctx.rho0, ctx.residuals));
+        data.push(dws.iter().map(|dw| dw.dot(&ctx.rho0)).collect());
     };
     let name = match ctx.se_fit {
         Some(fit) => {
@@ -368,6 +377,7 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
         name,
         shared: false,
         effects,
+        data,
     });
     // Scale of s·e: from gravity (uncertain as g is, common to all accelerometers) or
     // nominal (the stated scale-factor uncertainty, per accelerometer).
@@ -378,20 +388,27 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
             .zip(&design.ws)
             .map(|(&(b, g), w)| w_of(b, g, &(ctx.se * (1.0 + rel))) - w)
             .collect();
-        design.delta_for_w(&dws, &ctx.rho0, ctx.residuals)
+        (
+            design.delta_for_w(&dws, &ctx.rho0, ctx.residuals),
+            dws.iter().map(|dw| dw.dot(&ctx.rho0)).collect::<Vec<f64>>(),
+        )
     };
     if ctx.se_fit.is_some() {
         if ctx.scale_from_gravity {
+            let (e, d) = scale_perturb(tb.gravity_std_mps2 / tb.gravity_mps2);
             terms.push(TermEffects {
                 name: "scale from local gravity",
                 shared: true,
-                effects: vec![scale_perturb(tb.gravity_std_mps2 / tb.gravity_mps2)],
+                effects: vec![e],
+                data: vec![d],
             });
         } else {
+            let (e, d) = scale_perturb(tb.scale_factor_ppm * 1e-6);
             terms.push(TermEffects {
                 name: "scale factor (nominal)",
                 shared: false,
-                effects: vec![scale_perturb(tb.scale_factor_ppm * 1e-6)],
+                effects: vec![e],
+                data: vec![d],
             });
         }
     }
@@ -399,32 +416,36 @@ pub fn type_b_terms(design: &Design, ctx: &TypeBContext) -> Vec<TermEffects> {
     // Axis intersection: an offset δ fixed in the outer gimbal moves the effective arm by
     // M_k·δ at position k (δd_k = W_k·M_k·δ).
     let mut effects = Vec::new();
+    let mut data = Vec::new();
     for dir in [Vector3::x(), Vector3::z()] {
         let delta = dir * tb.axis_intersection_mm * 1e-3;
         let d: Vec<f64> = (0..k_n)
             .map(|k| design.ws[k].dot(&(outer_to_p(ctx.angles[k].0, ctx.angles[k].1) * delta)))
             .collect();
         effects.push(design.solve(&d));
+        data.push(d);
     }
     terms.push(TermEffects {
         name: "axis intersection",
         shared: true,
         effects,
+        data,
     });
 
     // Revolution gating: a window error ε (fraction of the window) leaves up to H·ε of the
     // gravity harmonic in Â; rms over the unknown phase H·ε/√2.
-    let effects = (0..k_n)
+    let data: Vec<Vec<f64>> = (0..k_n)
         .map(|k| {
             let mut d = vec![0.0; k_n];
             d[k] = ctx.harmonic_mps2[k] * ctx.gating_fraction[k] / std::f64::consts::SQRT_2;
-            design.solve(&d)
+            d
         })
         .collect();
     terms.push(TermEffects {
         name: "revolution gating",
         shared: true,
-        effects,
+        effects: data.iter().map(|d| design.solve(d)).collect(),
+        data,
     });
     terms
 }

@@ -162,6 +162,19 @@ pub struct Config {
         allow_hyphen_values = true
     )]
     pub park_deg: crate::table_api::ParkDeg,
+
+    /// Site latitude, deg, positive north: Earth's rate in the gyro biases of the error
+    /// model (service-contract.md, "The IMU's whole error model"); without it a gyro bias
+    /// is null with the reason.
+    #[arg(long, env = "STATION_SITE_LATITUDE_DEG", value_parser = latitude_deg, allow_hyphen_values = true)]
+    pub site_latitude_deg: Option<f64>,
+}
+
+fn latitude_deg(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && (-90.0..=90.0).contains(&v) => Ok(v),
+        _ => Err(format!("expected a latitude within -90..90 deg, got {s:?}")),
+    }
 }
 
 fn positive_f64(s: &str) -> Result<f64, String> {

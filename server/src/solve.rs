@@ -8,7 +8,7 @@ use crate::AppState;
 use crate::run::StepStats;
 use crate::storage::StepRow;
 
-/// Solves the lever arms from a run's steps (every one finished, its statistics in
+/// Solves the lever arms and the error model from a run's steps (every one finished, its statistics in
 /// [`StepRow::stats`]) with the run's noise model and Type B inputs.
 pub fn solve_steps(
     plan: &Plan,
@@ -17,6 +17,7 @@ pub fn solve_steps(
     steps: &[StepRow],
     noise: &calib_solver::NoiseModel,
     type_b: &calib_solver::TypeBInputs,
+    site_latitude_deg: Option<f64>,
 ) -> Result<calib_solver::Calibration, String> {
     let mut positions = Vec::with_capacity(plan.positions.len());
     for k in 1..=plan.positions.len() as i64 {
@@ -47,6 +48,7 @@ pub fn solve_steps(
         noise: *noise,
         type_b: *type_b,
         positions,
+        site_latitude_deg,
     };
     calib_solver::solve(&input).map_err(|e| e.to_string())
 }

@@ -211,6 +211,7 @@ impl RunManager {
             table_identity: state.devices.table_identity(),
             type_b: Some(state.config.type_b()),
             noise: noise.map(Into::into),
+            site_latitude_deg: state.config.site_latitude_deg,
             ..station_basics(state)
         };
         let steps = request::plan_steps(&plan);
@@ -453,6 +454,7 @@ fn lever_arm_spec(
         geometry: geometry(state),
         noise: station.noise_model(state.config.noise()),
         type_b: state.config.type_b(),
+        site_latitude_deg: station.site_latitude_deg,
     }
 }
 

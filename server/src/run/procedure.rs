@@ -38,6 +38,8 @@ pub(super) struct Spec {
     /// The noise model and Type B inputs the run is solved with.
     pub noise: NoiseModel,
     pub type_b: TypeBInputs,
+    /// Site latitude for the gyro biases (none: null biases).
+    pub site_latitude_deg: Option<f64>,
 }
 
 /// Carries out the run to its end (the end written and published).
@@ -415,7 +417,7 @@ impl Procedure {
         while !acc.is_done() {
             let s = self.src.next(&mut self.rec).await?;
             if s.index >= first {
-                acc.push(s.index, &s.accel_mps2)?;
+                acc.push_imu(s.index, &s.accel_mps2, &s.gyro_radps)?;
             }
             self.publish(false, s.index.saturating_sub(first) as f64 / n as f64);
         }
@@ -446,7 +448,7 @@ impl Procedure {
         while !gate.is_done() {
             let s = self.src.next(&mut self.rec).await?;
             if s.index >= first {
-                gate.push(s.index, &s.accel_mps2)?;
+                gate.push_imu(s.index, &s.accel_mps2, &s.gyro_radps)?;
             }
             self.publish(false, s.index.saturating_sub(first) as f64 / span);
         }
@@ -502,6 +504,7 @@ impl Procedure {
             &spec.steps,
             &spec.noise,
             &spec.type_b,
+            spec.site_latitude_deg,
         )
         .map_err(Stop::Solve)?;
         self.rec.result(&result).await?;

@@ -38,6 +38,9 @@ pub struct StationRecord {
     /// The unit's noise model the run is solved with (its latest noise run's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub noise: Option<StoredNoise>,
+    /// `--site-latitude-deg` at the start (the gyro biases of the error model).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub site_latitude_deg: Option<f64>,
 }
 
 /// A noise model as stored with a run (the fields of [`NoiseUsed`]).

@@ -5,7 +5,11 @@
 //! A_k = s_k·(e_k, f(ρ0_k)) + Δa_k(t) + ξ_k, f(ρ) = ω̇×ρ + ω×(ω×ρ) − g_P
 //! (`PlatterMotion::specific_force`), e_k the true (misaligned) sensitive axis, s_k = 1 +
 //! scale factor error, Δa_k a bias doing a random walk, ξ_k white noise; the result is then
-//! quantised. Gyro k reads ω_k (platter axis k) + bias + white noise.
+//! quantised. Gyro k reads b_k + s_k·(e_k, ω + Ω_e) + white noise: e_k its true
+//! (misaligned) axis, s_k = 1 + its scale factor error, ω the platter's rate relative to
+//! the base and Ω_e Earth's rate (with `site_latitude_deg`: Ω_e·(cos φ·north + sin φ·up),
+//! north = (cos N, 0, −sin N) in B for `north_deg` = N, made horizontal against the true
+//! up of a tilted base; none without a latitude, as before).
 //!
 //! Noise densities are per the Allan convention: a white noise of density N (per √Hz)
 //! sampled at f_s has per-sample σ = N·√f_s, so a T-second average has σ = N/√T.
@@ -23,6 +27,8 @@ use crate::imu::Sample;
 pub use crate::imu::FrameEncoder;
 
 const UG: f64 = 1e-6 * STANDARD_GRAVITY;
+/// Earth's rotation rate, rad/s.
+pub const EARTH_RATE_RADPS: f64 = 7.292_115e-5;
 const DEG: f64 = std::f64::consts::PI / 180.0;
 
 /// One simulated single-axis accelerometer. In a config file `rho0_mm` and `axis` are
@@ -93,6 +99,10 @@ pub struct GyroSimConfig {
     pub bias_dph: f64,
     /// Angle random walk (white rate noise), °/√h.
     pub arw_deg_per_sqrt_h: f64,
+    /// Scale factor error, ppm (s = 1 + ppm·10⁻⁶).
+    pub scale_factor_ppm: f64,
+    /// Small rotation (rotation vector, mrad, in P) taking the nominal axis to the true one.
+    pub misalignment_mrad: [f64; 3],
 }
 
 impl Default for GyroSimConfig {
@@ -100,6 +110,8 @@ impl Default for GyroSimConfig {
         Self {
             bias_dph: 1.0,
             arw_deg_per_sqrt_h: 0.012,
+            scale_factor_ppm: 0.0,
+            misalignment_mrad: [0.0; 3],
         }
     }
 }
@@ -131,6 +143,12 @@ pub struct ImuSimConfig {
     /// Gyros about X, Y, Z of P.
     pub gyros: [GyroSimConfig; 3],
     pub temperature: TemperatureSimConfig,
+    /// Site latitude, deg, positive north: the gyros sense Earth's rate. None: no Earth
+    /// rate (the table's rotation alone).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub site_latitude_deg: Option<f64>,
+    /// Azimuth of north from X_B towards −Z_B, deg (north = (cos, 0, −sin)(north_deg)).
+    pub north_deg: f64,
 }
 
 impl Default for ImuSimConfig {
@@ -177,6 +195,8 @@ impl Default for ImuSimConfig {
                 },
             ],
             temperature: TemperatureSimConfig::default(),
+            site_latitude_deg: None,
+            north_deg: 0.0,
         }
     }
 }
@@ -205,6 +225,8 @@ impl ImuSimConfig {
             *g = GyroSimConfig {
                 bias_dph: 0.0,
                 arw_deg_per_sqrt_h: 0.0,
+                scale_factor_ppm: 0.0,
+                misalignment_mrad: [0.0; 3],
             };
         }
         c.temperature.drift_c_per_h = 0.0;
@@ -263,6 +285,28 @@ impl ImuSimConfig {
                 ));
             }
         }
+        for (k, g) in self.gyros.iter().enumerate() {
+            if !(g.scale_factor_ppm.is_finite() && g.scale_factor_ppm > -1e6) {
+                return Err(err(
+                    format!("gyros[{}].scale_factor_ppm", k + 1),
+                    "must be finite and above -1e6",
+                ));
+            }
+            if !finite(&g.misalignment_mrad) {
+                return Err(err(
+                    format!("gyros[{}].misalignment_mrad", k + 1),
+                    "must be finite",
+                ));
+            }
+        }
+        if let Some(l) = self.site_latitude_deg
+            && !(l.is_finite() && (-90.0..=90.0).contains(&l))
+        {
+            return Err(err("site_latitude_deg".into(), "must be within -90..90"));
+        }
+        if !self.north_deg.is_finite() {
+            return Err(err("north_deg".into(), "must be finite"));
+        }
         let t = &self.temperature;
         if !(t.start_c.is_finite() && t.drift_c_per_h.is_finite()) {
             return Err(err(
@@ -287,11 +331,25 @@ pub struct AccelTruth {
     pub bias_mps2: f64,
 }
 
+/// What a simulated gyro really is.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GyroTruth {
+    /// True (misaligned) unit sensitive axis, in P.
+    pub axis: [f64; 3],
+    /// Scale factor s (1 = perfect).
+    pub scale_factor: f64,
+    pub bias_radps: f64,
+}
+
 /// Truth of the whole simulated IMU.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ImuTruth {
     pub accelerometers: [AccelTruth; 3],
     pub gyro_bias_radps: [f64; 3],
+    pub gyros: [GyroTruth; 3],
+    /// Site latitude (deg) whose Earth rate the gyros sense; None: no Earth rate.
+    pub site_latitude_deg: Option<f64>,
+    pub north_deg: f64,
 }
 
 #[derive(Debug, Clone)]
@@ -310,6 +368,8 @@ struct Accel {
 
 #[derive(Debug, Clone)]
 struct Gyro {
+    e: Vector3<f64>,
+    scale: f64,
     bias_radps: f64,
     /// rad/s per √Hz (= rad/√s).
     arw: f64,
@@ -323,6 +383,8 @@ pub struct ImuModel {
     temperature: TemperatureSimConfig,
     rng: StdRng,
     truth: ImuTruth,
+    /// Earth's rate, rad/s: (horizontal towards north, vertical), and north's azimuth.
+    earth: Option<(f64, f64, f64)>,
 }
 
 impl ImuModel {
@@ -345,9 +407,15 @@ impl ImuModel {
                 lsb: a.quantisation_ug * UG,
             }
         });
-        let gyros = config.gyros.clone().map(|g| Gyro {
-            bias_radps: g.bias_dph * DEG / 3600.0,
-            arw: g.arw_deg_per_sqrt_h * DEG / 60.0,
+        let gyros: [Gyro; 3] = std::array::from_fn(|k| {
+            let g = &config.gyros[k];
+            let m = Rotation3::new(Vector3::from(g.misalignment_mrad) * 1e-3);
+            Gyro {
+                e: (m * Vector3::ith(k, 1.0)).normalize(),
+                scale: 1.0 + g.scale_factor_ppm * 1e-6,
+                bias_radps: g.bias_dph * DEG / 3600.0,
+                arw: g.arw_deg_per_sqrt_h * DEG / 60.0,
+            }
         });
         let truth = ImuTruth {
             accelerometers: accels.clone().map(|a| AccelTruth {
@@ -357,13 +425,29 @@ impl ImuModel {
                 bias_mps2: a.bias_mps2,
             }),
             gyro_bias_radps: gyros.clone().map(|g| g.bias_radps),
+            gyros: gyros.clone().map(|g| GyroTruth {
+                axis: g.e.into(),
+                scale_factor: g.scale,
+                bias_radps: g.bias_radps,
+            }),
+            site_latitude_deg: config.site_latitude_deg,
+            north_deg: config.north_deg,
         };
+        let earth = config.site_latitude_deg.map(|l| {
+            let l = l * DEG;
+            (
+                EARTH_RATE_RADPS * l.cos(),
+                EARTH_RATE_RADPS * l.sin(),
+                config.north_deg * DEG,
+            )
+        });
         Self {
             accels,
             gyros,
             temperature: config.temperature.clone(),
             rng: StdRng::seed_from_u64(seed),
             truth,
+            earth,
         }
     }
 
@@ -394,10 +478,19 @@ impl ImuModel {
             accel_mps2[k] = v;
             a.bias_mps2 += a.random_walk * dt.sqrt() * w;
         }
+        // Earth's rate in P: up against gravity, north made horizontal against it.
+        let earth_p = self.earth.map_or(Vector3::zeros(), |(h, v, n)| {
+            let up = -motion.gravity.normalize();
+            let north_b = Vector3::new(n.cos(), 0.0, -n.sin());
+            let north = motion.r_bp.transpose() * north_b;
+            let north = (north - up * up.dot(&north)).normalize();
+            north * h + up * v
+        });
+        let omega = motion.omega + earth_p;
         let mut gyro_radps = [0.0; 3];
         for (k, g) in self.gyros.iter().enumerate() {
             let n: f64 = self.rng.sample(StandardNormal);
-            gyro_radps[k] = motion.omega[k] + g.bias_radps + g.arw * sqrt_fs * n;
+            gyro_radps[k] = g.scale * g.e.dot(&omega) + g.bias_radps + g.arw * sqrt_fs * n;
         }
         let t_h = index as f64 * dt / 3600.0;
         Sample {
@@ -466,5 +559,44 @@ mod tests {
         // Three accelerometers, no more, no fewer.
         let two = text.rsplit_once("[[accelerometers]]").unwrap().0;
         assert!(toml::from_str::<ImuSimConfig>(two).is_err());
+    }
+
+    /// Gyros read b + s·(e, ω + Ω_e): Earth's rate at the site latitude with north at
+    /// `north_deg` (from X_B towards −Z_B), scale factor and misalignment applied.
+    #[test]
+    fn gyros_sense_earth_rate_with_scale_and_misalignment() {
+        use super::super::kinematics::{BaseAttitude, GimbalState, platter_motion};
+        let mut c = ImuSimConfig::default().ideal();
+        c.site_latitude_deg = Some(47.4);
+        c.north_deg = 25.0;
+        c.gyros[0].scale_factor_ppm = 300.0;
+        c.gyros[0].misalignment_mrad = [0.0, 0.0, 2.0];
+        c.gyros[0].bias_dph = 3.0;
+        let mut m = ImuModel::new(&c, 1);
+        let (l, n) = (47.4 * DEG, 25.0 * DEG);
+        let earth_b = (Vector3::new(n.cos(), 0.0, -n.sin()) * l.cos() + Vector3::y() * l.sin())
+            * EARTH_RATE_RADPS;
+        for (alpha, rate) in [(0.0, 0.0), (1.0, 0.0), (0.3, 0.5)] {
+            let state = GimbalState {
+                angle_rad: [alpha, 0.0, 0.0],
+                rate_rads: [rate, 0.0, 0.0],
+                ..Default::default()
+            };
+            let motion = platter_motion(&state, &BaseAttitude::default());
+            let omega = motion.omega + motion.r_bp.transpose() * earth_b;
+            let s = m.sample(&motion, 0, 1000.0);
+            let e = Rotation3::new(Vector3::new(0.0, 0.0, 2e-3)) * Vector3::x();
+            let expect = 3.0 * DEG / 3600.0 + (1.0 + 300e-6) * e.dot(&omega);
+            assert!(
+                (s.gyro_radps[0] - expect).abs() < 1e-15,
+                "{} vs {expect}",
+                s.gyro_radps[0]
+            );
+            assert!((s.gyro_radps[1] - omega.y).abs() < 1e-15);
+            assert!((s.gyro_radps[2] - omega.z).abs() < 1e-15);
+        }
+        let t = m.truth();
+        assert_eq!(t.gyros[0].scale_factor, 1.0 + 300e-6);
+        assert_eq!(t.site_latitude_deg, Some(47.4));
     }
 }

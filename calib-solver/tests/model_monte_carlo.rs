@@ -1,0 +1,277 @@
+//! Monte Carlo of the error model (`calib_solver::model`): a plan that observes the whole
+//! model (the default positions plus β = ±90° about X and Z and β = 180°), known
+//! accelerometer biases, scale factors and misalignments, gyro biases, scale factors and
+//! misalignments, Earth's rate at a latitude, white noise and a bias random walk. Every
+//! figure must lie within its expanded uncertainty about 95 % of the time, and the lever
+//! arms keep their coverage. `MODEL_MC_SEEDS=n` changes the number of seeds (default 60).
+#![allow(clippy::needless_range_loop)]
+
+mod common;
+
+use calib_solver::model::{DPH, ErrorModel};
+use calib_solver::{ImuLayout, NoiseModel, Plan, Position, TypeBInputs, solve};
+use common::{Truth, earth_rate_b, run_with_truth};
+use nalgebra::Vector3;
+
+/// Default positions plus gravity/spin along ±X, ±Z and −Y.
+pub fn full_plan() -> Plan {
+    let mut plan = Plan {
+        static_dwell_s: 2.0,
+        settle_s: 0.5,
+        revolutions: 8,
+        ..Plan::default()
+    };
+    for (g, b) in [
+        (0.0, 90.0),
+        (0.0, -90.0),
+        (90.0, 90.0),
+        (90.0, -90.0),
+        (0.0, 180.0),
+    ] {
+        plan.positions.push(Position::new(g, b));
+    }
+    plan
+}
+
+struct Unit {
+    truth: Truth,
+    latitude_deg: f64,
+    north_deg: f64,
+}
+
+fn unit(noise: NoiseModel) -> Unit {
+    let rho0 = [[28.0, 5.0, -3.0], [4.0, 60.0, 2.0], [-6.0, 1.0, 40.0]];
+    let mut truth = Truth::nominal(&rho0, noise);
+    let theta = 40.0 * calib_solver::uncertainty::ARCSEC;
+    truth.tilt = [theta * 0.6, theta * 0.8];
+    truth.gap_samples = [700, 250, 300];
+    // Misalignments (mrad) and scale factors (ppm) of the accelerometers and gyros.
+    let acc_mis = [[0.0, 0.4, -0.3], [0.5, 0.0, 0.2], [-0.2, 0.6, 0.0]];
+    let acc_sf = [300.0, -250.0, 120.0];
+    let acc_bias = [0.008, -0.005, 0.012];
+    let gyro_mis = [[0.0, -0.5, 0.3], [0.4, 0.0, -0.6], [0.2, 0.3, 0.0]];
+    let gyro_sf = [150.0, -400.0, 220.0];
+    let gyro_bias_dph = [3.0, -2.0, 1.5];
+    for i in 0..3 {
+        let e = Vector3::ith(i, 1.0) + Vector3::from(acc_mis[i]) * 1e-3;
+        truth.se[i] = e.normalize() * (1.0 + acc_sf[i] * 1e-6);
+        truth.bias_mps2[i] = acc_bias[i];
+        let u = Vector3::ith(i, 1.0) + Vector3::from(gyro_mis[i]) * 1e-3;
+        truth.gyro_u[i] = u.normalize() * (1.0 + gyro_sf[i] * 1e-6);
+        truth.gyro_bias_radps[i] = gyro_bias_dph[i] * DPH;
+    }
+    // A KVH-1750-like gyro: 0.012 °/√h.
+    truth.gyro_noise_rps_rthz = 0.012_f64.to_radians() / 60.0;
+    let (latitude_deg, north_deg) = (47.4, 25.0);
+    truth.earth_b = earth_rate_b(latitude_deg, north_deg);
+    Unit {
+        truth,
+        latitude_deg,
+        north_deg,
+    }
+}
+
+/// Counts of figures inside their expanded uncertainty, per kind.
+#[derive(Default, Debug)]
+struct Coverage {
+    acc_bias: (usize, usize),
+    acc_scale: (usize, usize),
+    acc_axis: (usize, usize),
+    gyro_bias: (usize, usize),
+    gyro_scale: (usize, usize),
+    gyro_axis: (usize, usize),
+    lever_arms: (usize, usize),
+    /// Σ z² per kind for RMS(error/σ) (biases and scales; axes by components).
+    z2: f64,
+    nz: usize,
+    chi2: f64,
+    chi2_dof: usize,
+    north_z2: f64,
+    north_n: usize,
+}
+
+fn add(c: &mut (usize, usize), inside: bool) {
+    c.0 += usize::from(inside);
+    c.1 += 1;
+}
+
+fn frac(c: (usize, usize)) -> f64 {
+    c.0 as f64 / c.1 as f64
+}
+
+/// Angle error of an estimated axis against the truth, decomposed on `axis_perp`, mrad.
+fn tilt_err(axis: [f64; 3], perp: [[f64; 3]; 2], truth: Vector3<f64>) -> [f64; 2] {
+    let t = truth.normalize();
+    let a = Vector3::from(axis);
+    let d = t - a * a.dot(&t);
+    [
+        d.dot(&Vector3::from(perp[0])) * 1e3,
+        d.dot(&Vector3::from(perp[1])) * 1e3,
+    ]
+}
+
+fn check(model: &ErrorModel, u: &Unit, bias_mean: &[f64], cov: &mut Coverage) {
+    let t = &u.truth;
+    for (i, a) in model.accelerometers.iter().enumerate() {
+        assert!(a.not_observed.is_empty(), "{:?}", a.not_observed);
+        let err = a.bias_mps2.unwrap() - bias_mean[i];
+        add(
+            &mut cov.acc_bias,
+            err.abs() <= a.bias_expanded_mps2.unwrap(),
+        );
+        cov.z2 += (err / a.bias_std_mps2.unwrap()).powi(2);
+        let err = a.scale_factor_ppm.unwrap() - (t.se[i].norm() - 1.0) * 1e6;
+        add(
+            &mut cov.acc_scale,
+            err.abs() <= a.scale_factor_expanded_ppm.unwrap(),
+        );
+        cov.z2 += (err / a.scale_factor_std_ppm.unwrap()).powi(2);
+        let d = tilt_err(a.axis.unwrap(), a.axis_perp.unwrap(), t.se[i]);
+        add(
+            &mut cov.acc_axis,
+            d[0].hypot(d[1]) <= a.axis_cone95_mrad.unwrap(),
+        );
+        for c in 0..2 {
+            cov.z2 += (d[c] / a.axis_std_mrad[c].unwrap()).powi(2);
+        }
+        cov.nz += 4;
+    }
+    for (j, g) in model.gyros.iter().enumerate() {
+        assert!(g.not_observed.is_empty(), "{:?}", g.not_observed);
+        let err = g.bias_dph.unwrap() - t.gyro_bias_radps[j] / DPH;
+        add(
+            &mut cov.gyro_bias,
+            err.abs() <= g.bias_expanded_dph.unwrap(),
+        );
+        cov.z2 += (err / g.bias_std_dph.unwrap()).powi(2);
+        let err = g.scale_factor_ppm.unwrap() - (t.gyro_u[j].norm() - 1.0) * 1e6;
+        add(
+            &mut cov.gyro_scale,
+            err.abs() <= g.scale_factor_expanded_ppm.unwrap(),
+        );
+        cov.z2 += (err / g.scale_factor_std_ppm.unwrap()).powi(2);
+        let d = tilt_err(g.axis.unwrap(), g.axis_perp.unwrap(), t.gyro_u[j]);
+        add(
+            &mut cov.gyro_axis,
+            d[0].hypot(d[1]) <= g.axis_cone95_mrad.unwrap(),
+        );
+        for c in 0..2 {
+            cov.z2 += (d[c] / g.axis_std_mrad[c].unwrap()).powi(2);
+        }
+        cov.nz += 4;
+    }
+    for f in &model.goodness_of_fit {
+        cov.chi2 += f.chi2;
+        cov.chi2_dof += f.dof;
+    }
+    if let (Some(n), Some(s)) = (model.north_deg, model.north_std_deg) {
+        let mut d = n - u.north_deg;
+        d = (d + 180.0).rem_euclid(360.0) - 180.0;
+        if std::env::var("MC_DEBUG").is_ok() {
+            println!(
+                "north {n:.3} ± {s:.3} (err {d:.3}); horizontal {:?} ± {:?} expected {:?}",
+                model.earth_rate.measured_horizontal_dph,
+                model.earth_rate.measured_horizontal_std_dph,
+                model.earth_rate.expected_horizontal_dph
+            );
+        }
+        cov.north_z2 += (d / s).powi(2);
+        cov.north_n += 1;
+    }
+}
+
+fn monte_carlo(seeds: u64, seed0: u64) -> Coverage {
+    let plan = full_plan();
+    let imu = ImuLayout::default();
+    let noise = NoiseModel {
+        rate_hz: 100.0,
+        noise_density_ug_rthz: 100.0,
+        bias_random_walk_ug_rts: 4.0,
+    };
+    let u = unit(noise);
+    let mut cov = Coverage::default();
+    for seed in 0..seeds {
+        let (mut input, rt) =
+            run_with_truth(&plan, &imu, &u.truth, TypeBInputs::none(), seed0 + seed);
+        input.site_latitude_deg = Some(u.latitude_deg);
+        let cal = solve(&input).unwrap();
+        check(&cal.model, &u, &rt.accel_bias_mean_mps2, &mut cov);
+        for (i, a) in cal.accelerometers.iter().enumerate() {
+            for j in 0..3 {
+                let err = a.rho0_mm[j] - u.truth.rho0[i][j] * 1e3;
+                add(&mut cov.lever_arms, err.abs() <= a.expanded_mm[j].unwrap());
+            }
+        }
+    }
+    cov
+}
+
+fn report(c: &Coverage) {
+    println!(
+        "coverage of U (k from ν_eff): accelerometer bias {:.3}, scale {:.3}, axis cone {:.3}; \
+         gyro bias {:.3}, scale {:.3}, axis cone {:.3}; lever arms {:.3} ({} figures each kind: {})",
+        frac(c.acc_bias),
+        frac(c.acc_scale),
+        frac(c.acc_axis),
+        frac(c.gyro_bias),
+        frac(c.gyro_scale),
+        frac(c.gyro_axis),
+        frac(c.lever_arms),
+        c.acc_bias.1,
+        c.lever_arms.1
+    );
+    println!(
+        "RMS(error/σ) {:.3}; Σχ²/Σdof {:.3}; north RMS z {:.3} over {}",
+        (c.z2 / c.nz as f64).sqrt(),
+        c.chi2 / c.chi2_dof as f64,
+        (c.north_z2 / c.north_n.max(1) as f64).sqrt(),
+        c.north_n
+    );
+}
+
+#[test]
+fn error_model_covers_the_truth() {
+    let seeds = std::env::var("MODEL_MC_SEEDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(60);
+    let c = monte_carlo(seeds, 7000);
+    report(&c);
+    // Pooled over all figures: 95 % within binomial noise; each kind not far off.
+    let all = [
+        c.acc_bias,
+        c.acc_scale,
+        c.acc_axis,
+        c.gyro_bias,
+        c.gyro_scale,
+        c.gyro_axis,
+    ];
+    let inside: usize = all.iter().map(|x| x.0).sum();
+    let n: usize = all.iter().map(|x| x.1).sum();
+    let pooled = inside as f64 / n as f64;
+    assert!((pooled - 0.95).abs() <= 0.03, "pooled coverage {pooled}");
+    for (name, x) in [
+        ("accelerometer bias", c.acc_bias),
+        ("accelerometer scale", c.acc_scale),
+        ("accelerometer axis", c.acc_axis),
+        ("gyro bias", c.gyro_bias),
+        ("gyro scale", c.gyro_scale),
+        ("gyro axis", c.gyro_axis),
+    ] {
+        assert!(frac(x) >= 0.88, "{name}: coverage {}", frac(x));
+    }
+    assert!(
+        (frac(c.lever_arms) - 0.95).abs() <= 0.04,
+        "lever arms {}",
+        frac(c.lever_arms)
+    );
+    let rms = (c.z2 / c.nz as f64).sqrt();
+    assert!((0.8..=1.25).contains(&rms), "RMS(error/σ) {rms}");
+    let chi = c.chi2 / c.chi2_dof as f64;
+    assert!((0.7..=1.5).contains(&chi), "χ²/dof {chi}");
+    assert!(
+        c.north_n as u64 >= seeds * 9 / 10,
+        "north resolved in {} runs",
+        c.north_n
+    );
+}
