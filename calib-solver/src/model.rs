@@ -87,6 +87,47 @@ pub const EARTH_RATE_RADPS: f64 = 7.292_115e-5;
 /// rad/s per °/h.
 pub const DPH: f64 = std::f64::consts::PI / 648_000.0;
 
+/// Why a sensor's figure is null, by the figure's member name (absent: observed).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct NotObserved {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_mps2: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bias_dph: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale_factor_ppm: Option<String>,
+    /// `axis` (and with it `axis_perp`, `axis_std_mrad`, `axis_cone95_mrad`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axis: Option<String>,
+}
+
+impl NotObserved {
+    pub fn is_empty(&self) -> bool {
+        *self == Self::default()
+    }
+
+    fn from_map(m: BTreeMap<String, String>) -> Self {
+        let get = |k: &str| m.get(k).cloned();
+        Self {
+            bias_mps2: get("bias_mps2"),
+            bias_dph: get("bias_dph"),
+            scale_factor_ppm: get("scale_factor_ppm"),
+            axis: get("axis"),
+        }
+    }
+}
+
+/// Why a model-wide figure is null.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ModelNotObserved {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gyros: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub north_deg: Option<String>,
+}
+
 /// One accelerometer's model figures (contract member names).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -105,7 +146,7 @@ pub struct AccelerometerModel {
     /// The coverage factor of the expanded figures (largest t-factor over them).
     pub coverage_factor: f64,
     /// Why a figure is null, by member name.
-    pub not_observed: BTreeMap<String, String>,
+    pub not_observed: NotObserved,
 }
 
 /// One gyro's model figures (contract member names).
@@ -124,7 +165,7 @@ pub struct GyroModel {
     pub axis_std_mrad: [Option<f64>; 2],
     pub axis_cone95_mrad: Option<f64>,
     pub coverage_factor: f64,
-    pub not_observed: BTreeMap<String, String>,
+    pub not_observed: NotObserved,
 }
 
 /// Correlation matrix of the observed figures, in `names` order.
@@ -207,7 +248,7 @@ pub struct ErrorModel {
     pub correlation: Correlation,
     pub budget: Vec<FigureBudget>,
     pub goodness_of_fit: Vec<SensorFit>,
-    pub not_observed: BTreeMap<String, String>,
+    pub not_observed: ModelNotObserved,
 }
 
 /// What the model needs from the solver's stages (all per position, plan order).
@@ -990,7 +1031,7 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
                 axis_std_mrad: axis_std,
                 axis_cone95_mrad: cone,
                 coverage_factor: k,
-                not_observed: fm.reasons,
+                not_observed: NotObserved::from_map(fm.reasons),
             });
         } else {
             accelerometers.push(AccelerometerModel {
@@ -1006,7 +1047,7 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
                 axis_std_mrad: axis_std,
                 axis_cone95_mrad: cone,
                 coverage_factor: k,
-                not_observed: fm.reasons,
+                not_observed: NotObserved::from_map(fm.reasons),
             });
         }
     }
@@ -1032,7 +1073,7 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
                 axis_std_mrad: [None, None],
                 axis_cone95_mrad: None,
                 coverage_factor: 2.0,
-                not_observed: reasons,
+                not_observed: NotObserved::from_map(reasons),
             });
         }
     }
@@ -1089,7 +1130,10 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
         correlation,
         budget,
         goodness_of_fit,
-        not_observed: not_observed_all,
+        not_observed: ModelNotObserved {
+            gyros: not_observed_all.get("gyros").cloned(),
+            north_deg: not_observed_all.get("north_deg").cloned(),
+        },
     }
 }
 

@@ -275,3 +275,128 @@ fn error_model_covers_the_truth() {
         c.north_n
     );
 }
+
+/// The goodness of fit means something on a short plan: with three revolutions per
+/// position the per-revolution scatter has 2 dof, and a χ² judged against it read a
+/// good fit as "inconsistent" (chance small scatter); judged against every term that
+/// moves the residuals (white noise from the windows' own variances, the bias drift, the
+/// Type B causes) the p-values of correct fits are not piled up near 0 — while a real
+/// misfit (a lever arm that moves between positions) is still caught.
+#[test]
+fn goodness_of_fit_is_calibrated_on_a_short_plan() {
+    use calib_solver::acceptance::fit_check;
+    let plan = Plan {
+        static_dwell_s: 2.0,
+        settle_s: 0.5,
+        revolutions: 3,
+        rate_dps: 200.0,
+        ..Plan::default()
+    };
+    let imu = ImuLayout::default();
+    let noise = NoiseModel {
+        rate_hz: 100.0,
+        noise_density_ug_rthz: 100.0,
+        bias_random_walk_ug_rts: 4.0,
+    };
+    let u = unit(noise);
+    let seeds = 80;
+    let (mut low, mut n, mut model_low, mut model_n) = (0usize, 0usize, 0usize, 0usize);
+    for seed in 0..seeds {
+        let (input, _) = run_with_truth(&plan, &imu, &u.truth, TypeBInputs::default(), 9000 + seed);
+        let cal = solve(&input).unwrap();
+        for c in &cal.chi2.accelerometers {
+            let f = fit_check(c.index, c.chi2, c.dof);
+            low += usize::from(f.p_value.unwrap_or(1.0) < 0.01);
+            n += 1;
+        }
+        for f in &cal.model.goodness_of_fit {
+            let p = fit_check(f.index, f.chi2, f.dof).p_value.unwrap_or(1.0);
+            model_low += usize::from(p < 0.01);
+            model_n += 1;
+        }
+    }
+    println!(
+        "short plan: lever-arm fits with p < 0.01: {low}/{n}; model fits: {model_low}/{model_n}"
+    );
+    assert!(
+        low as f64 <= 0.04 * n as f64,
+        "{low}/{n} lever-arm fits read inconsistent"
+    );
+    assert!(
+        model_low as f64 <= 0.04 * model_n as f64,
+        "{model_low}/{model_n} model fits read inconsistent"
+    );
+    // A misfit: accelerometer 1's arm differs at position 3 by 2 mm (a loose unit).
+    let mut caught = 0;
+    for seed in 0..10 {
+        let (mut input, _) =
+            run_with_truth(&plan, &imu, &u.truth, TypeBInputs::default(), 9500 + seed);
+        let omega = plan.rate_dps.to_radians();
+        let spin = calib_solver::geometry::spin_axis_p(
+            plan.positions[2].beta_deg.to_radians(),
+            plan.positions[2].gamma_deg.to_radians(),
+        ) * omega;
+        let shift = calib_solver::geometry::w_vector(&spin, &u.truth.se[0])
+            .dot(&Vector3::new(0.002, 0.0, 0.0));
+        for r in &mut input.positions[2].rotation.revolutions {
+            r.mean_mps2[0] += shift;
+        }
+        let cal = solve(&input).unwrap();
+        let c = &cal.chi2.accelerometers[0];
+        caught += usize::from(fit_check(c.index, c.chi2, c.dof).p_value.unwrap_or(1.0) < 0.01);
+    }
+    assert!(caught >= 9, "a 2 mm misfit caught in {caught}/10 runs");
+}
+
+/// A figure the plan cannot see is null with the reason: the single-axis preset's statics
+/// see gravity in one direction only; without the site latitude a gyro bias is null.
+#[test]
+fn unobserved_figures_are_null_with_the_reason() {
+    let mut plan = Plan::source_single_axis();
+    plan.static_dwell_s = 2.0;
+    plan.settle_s = 0.5;
+    plan.revolutions = 4;
+    let noise = NoiseModel {
+        rate_hz: 100.0,
+        noise_density_ug_rthz: 100.0,
+        bias_random_walk_ug_rts: 1.0,
+    };
+    let u = unit(noise);
+    let (input, _) = run_with_truth(
+        &plan,
+        &ImuLayout::default(),
+        &u.truth,
+        TypeBInputs::none(),
+        1,
+    );
+    let m = solve(&input).unwrap().model;
+    for a in &m.accelerometers {
+        assert!(a.axis.is_none() && a.axis_cone95_mrad.is_none(), "{a:?}");
+        assert!(
+            a.not_observed.axis.as_deref().unwrap().contains("gravity"),
+            "{a:?}"
+        );
+        assert!(
+            a.bias_mps2.is_none() && a.not_observed.bias_mps2.is_some(),
+            "{a:?}"
+        );
+    }
+    // Gyro 2 (along the only spin axis) has its scale factor; its bias needs the latitude.
+    let g = &m.gyros[1];
+    assert!(g.scale_factor_ppm.is_some(), "{g:?}");
+    assert!(g.bias_dph.is_none());
+    assert!(
+        g.not_observed
+            .bias_dph
+            .as_deref()
+            .unwrap()
+            .contains("latitude"),
+        "{g:?}"
+    );
+    assert!(m.gyros[0].axis.is_none() && m.gyros[0].not_observed.axis.is_some());
+    // The same run with the latitude: gyro 2's bias is observed.
+    let mut input = input;
+    input.site_latitude_deg = Some(u.latitude_deg);
+    let m = solve(&input).unwrap().model;
+    assert!(m.gyros[1].bias_dph.is_some(), "{:?}", m.gyros[1]);
+}

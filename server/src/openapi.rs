@@ -83,6 +83,8 @@ use crate::station_view::StationView;
         crate::handover::Unit,
         crate::handover::RunMetadata,
         crate::handover::routes::CalibrationFile,
+        crate::handover::routes::CalibrationModel,
+        crate::handover::routes::CalibrationSensor,
         crate::handover::routes::CalibrationAccelerometer,
         crate::handover::routes::Repeatability,
         crate::handover::routes::RepeatabilityAccelerometer,

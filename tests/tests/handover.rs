@@ -206,7 +206,7 @@ async fn three_runs_of_one_unit_verdicts_certificate_calibration_file_history_de
             .starts_with("application/json")
     );
     let cal: Value = serde_json::from_slice(&body).unwrap();
-    assert_eq!(cal["format"], "lever-arm-calibration/1");
+    assert_eq!(cal["format"], "imu-calibration/1");
     assert_eq!(cal["run"], id_a.as_str());
     assert_eq!(cal["unit"]["serial"], serial);
     assert_eq!(cal["frame"], "instrument");

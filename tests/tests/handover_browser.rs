@@ -188,7 +188,7 @@ fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) ->
           fetch('/api/runs/{id}/calibration.json').then(r => r.json()).then(j => j.format)])"
     ))?;
     ensure!(
-        got == json!([[200, "application/pdf"], "lever-arm-calibration/1"]),
+        got == json!([[200, "application/pdf"], "imu-calibration/1"]),
         "{got}"
     );
     b.screenshot(&artifact("handover-result.png"))?;

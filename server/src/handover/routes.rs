@@ -78,7 +78,7 @@ pub async fn completed(
 /// `calibration.json`: the file an INS loads (metres, from П).
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct CalibrationFile {
-    /// `lever-arm-calibration/1`.
+    /// `imu-calibration/1` (a superset of `lever-arm-calibration/1`'s members).
     pub format: String,
     pub run: String,
     pub unit: super::Unit,
@@ -87,6 +87,41 @@ pub struct CalibrationFile {
     /// `instrument`: the instrument frame П of the unit's drawing.
     pub frame: String,
     pub accelerometers: Vec<CalibrationAccelerometer>,
+    /// The error model in SI (null for a result solved before the model existed).
+    pub model: Option<CalibrationModel>,
+}
+
+/// The error model as an INS applies it (docs/calibration-file.md): a sensor reads
+/// `bias + scale_factor·(axis · x)`, x the specific force (m/s²) or inertial rate (rad/s).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct CalibrationModel {
+    pub accelerometers: Vec<CalibrationSensor>,
+    pub gyros: Vec<CalibrationSensor>,
+}
+
+/// One sensor of the model; a figure the plan did not observe is null.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct CalibrationSensor {
+    pub index: u64,
+    /// Accelerometers: m/s².
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_mps2: Option<Option<f64>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_expanded_mps2: Option<Option<f64>>,
+    /// Gyros: rad/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_rps: Option<Option<f64>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bias_expanded_rps: Option<Option<f64>>,
+    /// s = 1 + scale_factor_ppm·1e-6 (dimensionless; 1 = perfect).
+    pub scale_factor: Option<f64>,
+    /// Expanded uncertainty of s (dimensionless).
+    pub scale_factor_expanded: Option<f64>,
+    /// Unit sensitive axis, instrument frame.
+    pub axis: Option<[f64; 3]>,
+    /// Half-angle of the 95 % cone about `axis`, rad.
+    pub axis_cone95_rad: Option<f64>,
+    pub coverage_factor: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
@@ -118,13 +153,58 @@ pub fn calibration_file(row: &RunRow, meta: &RunMetadata, result: &Value) -> Cal
         })
         .collect();
     CalibrationFile {
-        format: "lever-arm-calibration/1".into(),
+        format: "imu-calibration/1".into(),
         run: row.id.to_string(),
         unit: meta.unit.clone().unwrap_or_default(),
         date: row.finished_at.clone(),
         frame: "instrument".into(),
         accelerometers,
+        model: calibration_model(&result["model"]),
     }
+}
+
+/// `result.model` in the calibration file's SI members.
+fn calibration_model(m: &Value) -> Option<CalibrationModel> {
+    let sensors = |list: &Value, gyro: bool| -> Vec<CalibrationSensor> {
+        let dph = std::f64::consts::PI / 648_000.0;
+        list.as_array()
+            .map(|a| a.as_slice())
+            .unwrap_or_default()
+            .iter()
+            .map(|s| {
+                let (bias, bias_u) = if gyro {
+                    (
+                        s["bias_dph"].as_f64().map(|v| v * dph),
+                        s["bias_expanded_dph"].as_f64().map(|v| v * dph),
+                    )
+                } else {
+                    (s["bias_mps2"].as_f64(), s["bias_expanded_mps2"].as_f64())
+                };
+                let axis = s["axis"]
+                    .as_array()
+                    .filter(|a| a.len() == 3)
+                    .map(|a| [0, 1, 2].map(|c| a[c].as_f64().unwrap_or(f64::NAN)));
+                CalibrationSensor {
+                    index: s["index"].as_u64().unwrap_or(0),
+                    bias_mps2: (!gyro).then_some(bias),
+                    bias_expanded_mps2: (!gyro).then_some(bias_u),
+                    bias_rps: gyro.then_some(bias),
+                    bias_expanded_rps: gyro.then_some(bias_u),
+                    scale_factor: s["scale_factor_ppm"].as_f64().map(|v| 1.0 + v * 1e-6),
+                    scale_factor_expanded: s["scale_factor_expanded_ppm"]
+                        .as_f64()
+                        .map(|v| v * 1e-6),
+                    axis,
+                    axis_cone95_rad: s["axis_cone95_mrad"].as_f64().map(|v| v * 1e-3),
+                    coverage_factor: s["coverage_factor"].as_f64().unwrap_or(2.0),
+                }
+            })
+            .collect()
+    };
+    m.is_object().then(|| CalibrationModel {
+        accelerometers: sensors(&m["accelerometers"], false),
+        gyros: sensors(&m["gyros"], true),
+    })
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/calibration.json", params(("id" = String, Path)),
