@@ -293,6 +293,19 @@ mod tests {
         assert_eq!(c.imu_format, ImuFormat::Vnimu);
     }
 
+    /// `--site-latitude-deg`: optional, −90..90 (negative south), refused outside naming it.
+    #[test]
+    fn site_latitude_is_optional_and_checked() {
+        assert_eq!(Config::defaults().site_latitude_deg, None);
+        let c = Config::parse_from_env_free(["server", "--site-latitude-deg", "-33.9"]);
+        assert_eq!(c.site_latitude_deg, Some(-33.9));
+        let e = Config::command_for_test()
+            .try_get_matches_from(["server", "--site-latitude-deg", "91"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--site-latitude-deg"), "{e}");
+    }
+
     impl Config {
         fn command_for_test() -> clap::Command {
             use clap::CommandFactory;
