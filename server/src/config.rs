@@ -190,6 +190,12 @@ pub struct Config {
     /// the certificate says so.
     #[arg(long, env = "STATION_FONT_DIR", value_name = "DIR", default_value = crate::certificate::DEFAULT_FONT_DIR)]
     pub font_dir: std::path::PathBuf,
+
+    /// Site latitude, deg, positive north: Earth's rate in the gyro biases of the error
+    /// model (service-contract.md, "The IMU's whole error model"); without it a gyro bias
+    /// is null with the reason.
+    #[arg(long, env = "STATION_SITE_LATITUDE_DEG", value_parser = latitude_deg, allow_hyphen_values = true)]
+    pub site_latitude_deg: Option<f64>,
 }
 
 /// A station id: 1 to 64 letters, digits, `.`, `_` or `-`.
@@ -204,6 +210,13 @@ fn station_name(s: &str) -> Result<String, String> {
         Err(format!(
             "a station id is 1 to 64 letters, digits, '.', '_' or '-', not {s:?}"
         ))
+    }
+}
+
+fn latitude_deg(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && (-90.0..=90.0).contains(&v) => Ok(v),
+        _ => Err(format!("expected a latitude within -90..90 deg, got {s:?}")),
     }
 }
 
@@ -352,6 +365,19 @@ mod tests {
             Config::parse_from_env_free(["server", "--sim-speed", "20", "--imu-format", "vnimu"]);
         assert_eq!(c.sim_speed, Speed::Factor(20.0));
         assert_eq!(c.imu_format, ImuFormat::Vnimu);
+    }
+
+    /// `--site-latitude-deg`: optional, −90..90 (negative south), refused outside naming it.
+    #[test]
+    fn site_latitude_is_optional_and_checked() {
+        assert_eq!(Config::defaults().site_latitude_deg, None);
+        let c = Config::parse_from_env_free(["server", "--site-latitude-deg", "-33.9"]);
+        assert_eq!(c.site_latitude_deg, Some(-33.9));
+        let e = Config::command_for_test()
+            .try_get_matches_from(["server", "--site-latitude-deg", "91"])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("--site-latitude-deg"), "{e}");
     }
 
     impl Config {
