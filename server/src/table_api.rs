@@ -300,7 +300,9 @@ impl Limits {
 #[derive(Debug, Clone, Copy)]
 struct Before {
     axis: Axis,
-    mode: Mode,
+    /// `None`: neither POS nor RATE (the Acutrol3000's `OFF`, interlock open): no mode
+    /// to put back; disabling the axis again restores it.
+    mode: Option<Mode>,
     enabled: bool,
 }
 
@@ -310,7 +312,16 @@ async fn before(table: &TableHandle, wanted: &[(Axis, Mode)]) -> Result<Vec<Befo
     let mut out = Vec::with_capacity(wanted.len());
     for &(a, _) in wanted {
         let q = |c: Command| move |e| table_error(&c, e);
-        let mode = table.mode(a).await.map_err(q(Command::QueryMode(a)))?;
+        let mode = match table
+            .command(Command::QueryMode(a))
+            .await
+            .map_err(q(Command::QueryMode(a)))?
+            .as_str()
+        {
+            "POS" => Some(Mode::Pos),
+            "RATE" => Some(Mode::Rate),
+            _ => None,
+        };
         let st = table.status(a).await.map_err(q(Command::QueryStatus(a)))?;
         out.push(Before {
             axis: a,
@@ -364,7 +375,7 @@ async fn undo(table: &TableHandle, found: &[Before], accepted: &[Command]) -> St
     let changed_mode = |b: &Before| {
         accepted
             .iter()
-            .any(|c| matches!(c, Command::SetMode(x, m) if *x == b.axis && *m != b.mode))
+            .any(|c| matches!(c, Command::SetMode(x, m) if *x == b.axis && Some(*m) != b.mode))
     };
     let enabled = |a: Axis| {
         accepted.iter().any(|c| match c {
@@ -374,8 +385,8 @@ async fn undo(table: &TableHandle, found: &[Before], accepted: &[Command]) -> St
         })
     };
     for b in found {
-        if changed_mode(b) {
-            undo.push(Command::SetMode(b.axis, b.mode));
+        if let Some(mode) = b.mode.filter(|_| changed_mode(b)) {
+            undo.push(Command::SetMode(b.axis, mode));
         }
         if enabled(b.axis) && !b.enabled {
             undo.push(Command::Disable(AxisSel::One(b.axis)));

@@ -237,6 +237,16 @@ async fn manual_moves_and_the_controllers_limit() {
         .unwrap();
     assert_eq!(status, 422, "{v}");
     assert!(
+        v["error"].as_str().unwrap().contains("--max-rate-dps"),
+        "{v}"
+    );
+    // Within --max-rate-dps (300) but above this controller's 250 °/s.
+    let (status, v) = api
+        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 280.0})))
+        .await
+        .unwrap();
+    assert_eq!(status, 422, "{v}");
+    assert!(
         v["error"].as_str().unwrap().contains("rate limit 250"),
         "{v}"
     );

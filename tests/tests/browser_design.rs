@@ -168,15 +168,20 @@ fn drive(b: &mut Chromium, station: &InProcess) -> Result<()> {
         ),
         "{models}"
     );
-    let predicted = b.eval(
-        "Math.max(...[...document.querySelectorAll('#prediction-values td[data-expanded]')].map(td => Number(td.dataset.expanded)))",
-    )?;
-    ensure!(
-        predicted
-            .as_f64()
-            .is_some_and(|p| (p - designed).abs() <= 0.05 * designed + 1e-3),
-        "the prediction's worst U {predicted} vs the design's {designed} mm"
+    // The prediction of the designed plan follows the design's (it is asked again
+    // once the plan lands in the form): wait for it, with a deadline.
+    let worst = "Math.max(...[...document.querySelectorAll('#prediction-values td[data-expanded]')].map(td => Number(td.dataset.expanded)))";
+    let agrees = b.wait_for(
+        "the prediction of the designed plan",
+        &format!(
+            "(() => {{ const p = {worst}; return Math.abs(p - {designed}) <= 0.05 * {designed} + 1e-3; }})()"
+        ),
+        WAIT,
     );
+    if agrees.is_err() {
+        let predicted = b.eval(worst)?;
+        bail!("the prediction's worst U {predicted} vs the design's {designed} mm");
+    }
     b.screenshot(&artifact("browser-design.png"))?;
     // The look-ups made while the unit had no noise run answer 404 on purpose.
     b.forget_errors(|e| e.text.contains("404") && e.text.contains("/api/units/SN-B12/noise"));

@@ -777,8 +777,9 @@ async fn station_predict_and_design_bodies_keep_their_shape() {
         },
         "simulated": "bool",
         "table": {
-            "axes": [axis, axis, axis], "connected": "bool", "error": "null",
-            "identity": "string", "park_deg": n3, "spec": "string"
+            "axes": [axis, axis, axis], "connected": "bool", "dialect": "string",
+            "error": "null", "found_moving": "null", "identity": "string", "park_deg": n3,
+            "spec": "string"
         }
     });
     assert_eq!(shape(&station), expected, "GET /api/station: {station}");
@@ -888,6 +889,7 @@ async fn station_predict_and_design_bodies_keep_their_shape() {
             "max_rate_dps",
             "candidates",
             "design_ms",
+            "warnings",
         ]),
         "{text}"
     );

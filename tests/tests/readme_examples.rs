@@ -1,13 +1,15 @@
 //! The README's examples run as printed: every `curl` command in README.md that talks
 //! to the station, pasted into a shell (only `localhost:8080` replaced by the test
-//! station's address), succeeds (2xx), in the README's order, on the built-in simulator.
+//! station's address, and run 4 of the amendment and retire examples by a short run
+//! measured and certified first), succeeds (2xx), in the README's order, on the built-in
+//! simulator.
 
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
 use serde_json::json;
-use station_tests::{Api, InProcess};
+use station_tests::{Api, InProcess, short_plan};
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(240);
 
@@ -89,6 +91,7 @@ async fn every_curl_in_the_readme_succeeds_as_printed() {
         dir.path().display(),
         std::env::var("PATH").unwrap_or_default()
     );
+    let mut certified: Option<String> = None;
     for cmd in cmds {
         settle(&api).await;
         if cmd.contains("/api/plan/design") && cmd.contains("SN-0042") {
@@ -101,7 +104,29 @@ async fn every_curl_in_the_readme_succeeds_as_printed() {
             let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
             assert_eq!(run["state"], "completed", "{run}");
         }
-        let line = cmd.replace("localhost:8080", &addr);
+        // The README's amendment and retire examples name run 4, the technician's run
+        // with an issued certificate: here a short one, measured and issued first.
+        let mut line = cmd.replace("localhost:8080", &addr);
+        if cmd.contains("/api/runs/4/") {
+            if certified.is_none() {
+                let id = api
+                    .start_run(&json!({"plan": short_plan(),
+                        "unit": {"model": "KVH 1750", "serial": "SN-0042"},
+                        "operator": "J. Doe"}))
+                    .await
+                    .unwrap();
+                let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+                assert_eq!(run["state"], "completed", "{run}");
+                let (status, _) = api
+                    .get_text(&format!("/api/runs/{id}/certificate.pdf"))
+                    .await
+                    .unwrap();
+                assert_eq!(status, 200, "the certificate of run {id} is issued");
+                certified = Some(id);
+            }
+            let id = certified.as_deref().unwrap();
+            line = line.replace("/api/runs/4/", &format!("/api/runs/{id}/"));
+        }
         let out = tokio::task::spawn_blocking({
             let (path, body_file) = (path.clone(), body_file.clone());
             move || {
