@@ -69,7 +69,9 @@ export async function api(path, { method = "GET", body, signal, retryAuth = true
   const headers = { Accept: "application/json" };
   if (body !== undefined) headers["Content-Type"] = "application/json";
   const t = token();
-  if (t && method !== "GET") headers.Authorization = `Bearer ${t}`;
+  // Every request carries the token the technician gave: mutating ones need it, and
+  // with --read-token so does every read.
+  if (t) headers.Authorization = `Bearer ${t}`;
   let res;
   try {
     res = await fetch(path, {
@@ -85,7 +87,7 @@ export async function api(path, { method = "GET", body, signal, retryAuth = true
       path,
     });
   }
-  if (res.status === 401 && retryAuth && method !== "GET") {
+  if (res.status === 401 && retryAuth) {
     const fresh = await askToken();
     if (fresh) {
       setToken(fresh);
