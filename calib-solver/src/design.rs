@@ -17,8 +17,9 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::TableGeometry;
+use crate::model::{Estimate, GyroNoise};
 use crate::observability::check;
-use crate::plan::{ImuLayout, Plan, PlanError};
+use crate::plan::{ImuLayout, Plan, PlanError, Position};
 use crate::predict::{NoiseModel, Prediction, TableMotion, plan_duration_s, predict};
 use crate::uncertainty::TypeBInputs;
 
@@ -32,6 +33,9 @@ pub struct DesignLimits {
     pub min_settle_s: f64,
     /// Shortest static dwell, s.
     pub min_dwell_s: f64,
+    /// The middle (β) axis's travel, ± deg (the protocol's 180 unless the table says
+    /// less): the positions the error model needs are taken within it.
+    pub beta_limit_deg: f64,
 }
 
 impl Default for DesignLimits {
@@ -40,6 +44,7 @@ impl Default for DesignLimits {
             max_rate_dps: 300.0,
             min_settle_s: 1.0,
             min_dwell_s: 1.0,
+            beta_limit_deg: 180.0,
         }
     }
 }
@@ -87,7 +92,50 @@ pub struct DesignedPlan {
     pub default_plan: DefaultComparison,
     /// Candidates predicted.
     pub candidates: usize,
+    /// The plan's predicted error model, when `estimate` asked for one.
+    pub model: Option<crate::model::ErrorModel>,
 }
+
+/// What the design is for beyond the lever arms (`estimate`), and what the model's
+/// prediction needs: the gyros' noise and the site latitude.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Target {
+    pub estimate: Vec<Estimate>,
+    pub gyro: GyroNoise,
+    pub latitude_deg: Option<f64>,
+}
+
+impl Default for Target {
+    /// The lever arms only.
+    fn default() -> Self {
+        Self {
+            estimate: vec![Estimate::LeverArms],
+            gyro: GyroNoise { arw_deg_rth: 0.012 },
+            latitude_deg: None,
+        }
+    }
+}
+
+/// The positions added for the accelerometer model, in order of preference, each set
+/// within the β travel: gravity along ±X and ±Z (β = ±90° at γ = 0° and 90°) and −Y
+/// (β = 180°), else −Y's neighbours at β = ±135°.
+const MODEL_POSITION_SETS: [&[(f64, f64)]; 2] = [
+    &[
+        (0.0, 90.0),
+        (0.0, -90.0),
+        (90.0, 90.0),
+        (90.0, -90.0),
+        (0.0, 180.0),
+    ],
+    &[
+        (0.0, 90.0),
+        (0.0, -90.0),
+        (90.0, 90.0),
+        (90.0, -90.0),
+        (0.0, 135.0),
+        (90.0, -135.0),
+    ],
+];
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum DesignError {
@@ -98,6 +146,10 @@ pub enum DesignError {
          {shortest_s:.0} s)"
     )]
     BudgetTooShort { budget_s: f64, shortest_s: f64 },
+    /// `estimate` asks for figures no plan within the limits (or without the site
+    /// latitude) observes: each named with the reason.
+    #[error("no plan within the table's limits observes what estimate asks for: {}", .0.join("; "))]
+    Unobservable(Vec<String>),
 }
 
 /// Worst expanded uncertainty over every component that has one, mm (a blind
@@ -140,6 +192,33 @@ pub fn design(
     time_budget_s: f64,
     limits: &DesignLimits,
 ) -> Result<DesignedPlan, DesignError> {
+    design_for(
+        imu,
+        geometry,
+        noise,
+        type_b,
+        time_budget_s,
+        limits,
+        &Target::default(),
+    )
+}
+
+/// As [`design`], for `target.estimate`: with `accelerometer_model` the default
+/// positions are joined by the first of [`MODEL_POSITION_SETS`] within the β travel
+/// whose predicted model (`model::predict`) observes every figure asked for; the search
+/// is then the same (the objective stays the lever arms' worst expanded U, which every
+/// run states, the model's figures the condition), and the chosen plan's model is
+/// predicted. Figures no set observes (or a gyro bias without the latitude) are
+/// [`DesignError::Unobservable`], named.
+pub fn design_for(
+    imu: &ImuLayout,
+    geometry: &TableGeometry,
+    noise: &NoiseModel,
+    type_b: &TypeBInputs,
+    time_budget_s: f64,
+    limits: &DesignLimits,
+    target: &Target,
+) -> Result<DesignedPlan, DesignError> {
     imu.validate()?;
     noise.validate()?;
     type_b.validate()?;
@@ -159,6 +238,49 @@ pub fn design(
     }
     let motion = TableMotion::default();
     let default = Plan::default();
+    let wants_model = target.estimate.iter().any(|e| *e != Estimate::LeverArms);
+    let model_of = |plan: &Plan| {
+        crate::model::predict(plan, imu, noise, &target.gyro, type_b, target.latitude_deg)
+    };
+    // The positions each cycle visits: the default's, and those the model needs.
+    let mut positions = default.positions.clone();
+    if wants_model {
+        let mut missing = Vec::new();
+        let sets: Vec<Vec<Position>> = std::iter::once(Vec::new())
+            .filter(|_| !target.estimate.contains(&Estimate::AccelerometerModel))
+            .chain(MODEL_POSITION_SETS.iter().map(|set| {
+                set.iter()
+                    .map(|&(g, b)| Position::new(g, b))
+                    .collect::<Vec<_>>()
+            }))
+            .filter(|set| {
+                set.iter()
+                    .all(|p| p.beta_deg.abs() <= limits.beta_limit_deg + 1e-9)
+            })
+            .collect();
+        let mut found = false;
+        for set in &sets {
+            let mut plan = default.clone();
+            plan.positions.extend(set.iter().copied());
+            let m = model_of(&plan)?;
+            missing = crate::model::unobserved(&m, &target.estimate);
+            if missing.is_empty() {
+                positions = plan.positions;
+                found = true;
+                break;
+            }
+        }
+        if !found {
+            if missing.is_empty() {
+                missing.push(format!(
+                    "accelerometer model: its positions (β = ±90°, ±135°, 180°) exceed the \
+                     table's β travel of ±{}°",
+                    limits.beta_limit_deg
+                ));
+            }
+            return Err(DesignError::Unobservable(missing));
+        }
+    }
     let default_pred = predict(&default, imu, geometry, noise, type_b).ok();
     let default_s = plan_duration_s(&default, &motion);
     let dwells: Vec<f64> = DWELLS_S
@@ -188,13 +310,14 @@ pub fn design(
         shortest_s: f64::INFINITY,
         nodes: std::collections::HashMap::new(),
     };
-    if default_s <= time_budget_s && default.rate_dps <= limits.max_rate_dps {
+    if positions == default.positions
+        && default_s <= time_budget_s
+        && default.rate_dps <= limits.max_rate_dps
+    {
         search.consider(default.clone());
     }
     let plan_at = |n: Node, revolutions: u32| Plan {
-        positions: (0..CYCLES[n[0]])
-            .flat_map(|_| default.positions.clone())
-            .collect(),
+        positions: (0..CYCLES[n[0]]).flat_map(|_| positions.clone()).collect(),
         azimuths: AZIMUTHS[n[1]],
         static_dwell_s: dwells[n[2]],
         settle_s: settle,
@@ -267,7 +390,13 @@ pub fn design(
         });
     };
     let limiting = limiting(&plan, &predicted, imu, geometry, noise, type_b);
+    let model = if wants_model {
+        Some(model_of(&plan)?)
+    } else {
+        None
+    };
     Ok(DesignedPlan {
+        model,
         plan,
         predicted,
         worst_expanded_mm: worst,
@@ -495,6 +624,76 @@ mod tests {
         assert_eq!(worst_expanded_mm(&again), d.worst_expanded_mm);
         let s = d.limiting.shares;
         assert!((s.white_noise + s.bias_drift + s.type_b - 1.0).abs() < 1e-9);
+    }
+
+    /// `estimate` with the whole model: the designed plan adds β = ±90° and 180°, fits
+    /// the budget and its predicted model observes every figure; a β travel of ±150°
+    /// takes the ±135° set instead; without the latitude the gyro biases are refused,
+    /// named; a travel of ±60° cannot give the accelerometer model at all.
+    #[test]
+    fn the_model_adds_its_positions_within_the_travel_or_is_refused_by_name() {
+        let (imu, g, n, tb) = (
+            ImuLayout::default(),
+            TableGeometry::default(),
+            tactical_mems(),
+            TypeBInputs::default(),
+        );
+        let all = vec![
+            Estimate::LeverArms,
+            Estimate::AccelerometerModel,
+            Estimate::GyroModel,
+        ];
+        let target = Target {
+            estimate: all.clone(),
+            latitude_deg: Some(47.4),
+            ..Target::default()
+        };
+        let limits = DesignLimits::default();
+        let d = design_for(&imu, &g, &n, &tb, 1800.0, &limits, &target).unwrap();
+        assert!(
+            d.predicted.duration_s <= 1800.0,
+            "{}",
+            d.predicted.duration_s
+        );
+        let has = |b: f64| d.plan.positions.iter().any(|p| p.beta_deg == b);
+        assert!(
+            has(90.0) && has(-90.0) && has(180.0),
+            "{:?}",
+            d.plan.positions
+        );
+        let m = d.model.as_ref().unwrap();
+        assert!(crate::model::unobserved(m, &all).is_empty());
+        assert!(
+            m.accelerometers
+                .iter()
+                .all(|a| a.bias.bias_std_mps2.is_some())
+        );
+        // ±150° of travel: the ±135° set.
+        let narrow = DesignLimits {
+            beta_limit_deg: 150.0,
+            ..limits
+        };
+        let d = design_for(&imu, &g, &n, &tb, 1800.0, &narrow, &target).unwrap();
+        assert!(d.plan.positions.iter().all(|p| p.beta_deg.abs() <= 150.0));
+        assert!(d.plan.positions.iter().any(|p| p.beta_deg == 135.0));
+        // No latitude: the gyro biases are named.
+        let no_lat = Target {
+            latitude_deg: None,
+            ..target.clone()
+        };
+        let e = design_for(&imu, &g, &n, &tb, 1800.0, &limits, &no_lat).unwrap_err();
+        let msg = e.to_string();
+        assert!(
+            msg.contains("gyro 1 bias_dph") && msg.contains("latitude"),
+            "{msg}"
+        );
+        // ±60°: the accelerometer model's positions are out of reach.
+        let tight = DesignLimits {
+            beta_limit_deg: 60.0,
+            ..limits
+        };
+        let e = design_for(&imu, &g, &n, &tb, 1800.0, &tight, &target).unwrap_err();
+        assert!(e.to_string().contains("accelerometer model"), "{e}");
     }
 
     #[test]

@@ -128,14 +128,96 @@ pub struct ModelNotObserved {
     pub north_deg: Option<String>,
 }
 
-/// One accelerometer's model figures (contract member names).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// An accelerometer's bias, m/s² (contract member names).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct AccelerometerModel {
-    pub index: usize,
+pub struct AccelerometerBias {
     pub bias_mps2: Option<f64>,
     pub bias_std_mps2: Option<f64>,
     pub bias_expanded_mps2: Option<f64>,
+}
+
+/// A gyro's bias, °/h (contract member names).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct GyroBias {
+    pub bias_dph: Option<f64>,
+    pub bias_std_dph: Option<f64>,
+    pub bias_expanded_dph: Option<f64>,
+}
+
+/// The bias members of one kind of sensor: the only figures whose names (their unit)
+/// differ between accelerometers and gyros.
+pub trait BiasFigure {
+    /// The value's member name (`bias_mps2`, `bias_dph`), also its key in `not_observed`.
+    const NAME: &'static str;
+    /// Its unit as the budget prints it.
+    const UNIT: &'static str;
+    /// The sensor kind's word in figure names.
+    const SENSOR: &'static str;
+    /// Reported unit per SI unit (m/s², rad/s).
+    const PER_SI: f64;
+    fn new(value: Option<f64>, std: Option<f64>, expanded: Option<f64>) -> Self;
+    /// (value, standard, expanded) in the reported unit.
+    fn figures(&self) -> (Option<f64>, Option<f64>, Option<f64>);
+    /// The same in SI (m/s², rad/s).
+    fn si(&self) -> (Option<f64>, Option<f64>, Option<f64>) {
+        let (v, u, x) = self.figures();
+        let f = |o: Option<f64>| o.map(|v| v / Self::PER_SI);
+        (f(v), f(u), f(x))
+    }
+}
+
+impl BiasFigure for AccelerometerBias {
+    const NAME: &'static str = "bias_mps2";
+    const UNIT: &'static str = "m/s²";
+    const SENSOR: &'static str = "accelerometer";
+    const PER_SI: f64 = 1.0;
+    fn new(
+        bias_mps2: Option<f64>,
+        bias_std_mps2: Option<f64>,
+        bias_expanded_mps2: Option<f64>,
+    ) -> Self {
+        Self {
+            bias_mps2,
+            bias_std_mps2,
+            bias_expanded_mps2,
+        }
+    }
+    fn figures(&self) -> (Option<f64>, Option<f64>, Option<f64>) {
+        (self.bias_mps2, self.bias_std_mps2, self.bias_expanded_mps2)
+    }
+}
+
+impl BiasFigure for GyroBias {
+    const NAME: &'static str = "bias_dph";
+    const UNIT: &'static str = "°/h";
+    const SENSOR: &'static str = "gyro";
+    const PER_SI: f64 = 1.0 / DPH;
+    fn new(
+        bias_dph: Option<f64>,
+        bias_std_dph: Option<f64>,
+        bias_expanded_dph: Option<f64>,
+    ) -> Self {
+        Self {
+            bias_dph,
+            bias_std_dph,
+            bias_expanded_dph,
+        }
+    }
+    fn figures(&self) -> (Option<f64>, Option<f64>, Option<f64>) {
+        (self.bias_dph, self.bias_std_dph, self.bias_expanded_dph)
+    }
+}
+
+/// One sensor's model figures (contract member names): an accelerometer's
+/// ([`AccelerometerModel`]) or a gyro's ([`GyroModel`]), told apart by their bias.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct SensorModel<B> {
+    pub index: usize,
+    #[serde(flatten)]
+    pub bias: B,
     pub scale_factor_ppm: Option<f64>,
     pub scale_factor_std_ppm: Option<f64>,
     pub scale_factor_expanded_ppm: Option<f64>,
@@ -149,23 +231,32 @@ pub struct AccelerometerModel {
     pub not_observed: NotObserved,
 }
 
-/// One gyro's model figures (contract member names).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct GyroModel {
-    pub index: usize,
-    pub bias_dph: Option<f64>,
-    pub bias_std_dph: Option<f64>,
-    pub bias_expanded_dph: Option<f64>,
-    pub scale_factor_ppm: Option<f64>,
-    pub scale_factor_std_ppm: Option<f64>,
-    pub scale_factor_expanded_ppm: Option<f64>,
-    pub axis: Option<[f64; 3]>,
-    pub axis_perp: Option<[[f64; 3]; 2]>,
-    pub axis_std_mrad: [Option<f64>; 2],
-    pub axis_cone95_mrad: Option<f64>,
-    pub coverage_factor: f64,
-    pub not_observed: NotObserved,
+/// One accelerometer's model figures.
+pub type AccelerometerModel = SensorModel<AccelerometerBias>;
+/// One gyro's model figures.
+pub type GyroModel = SensorModel<GyroBias>;
+
+impl<B: BiasFigure> SensorModel<B> {
+    /// A sensor none of whose figures is observed, every one for `reason`.
+    fn unobserved(index: usize, reason: &str) -> Self {
+        let mut reasons = BTreeMap::new();
+        for f in [B::NAME, "scale_factor_ppm", "axis"] {
+            reasons.insert(f.to_string(), reason.to_string());
+        }
+        Self {
+            index,
+            bias: B::new(None, None, None),
+            scale_factor_ppm: None,
+            scale_factor_std_ppm: None,
+            scale_factor_expanded_ppm: None,
+            axis: None,
+            axis_perp: None,
+            axis_std_mrad: [None, None],
+            axis_cone95_mrad: None,
+            coverage_factor: 2.0,
+            not_observed: NotObserved::from_map(reasons),
+        }
+    }
 }
 
 /// Correlation matrix of the observed figures, in `names` order.
@@ -239,7 +330,10 @@ pub struct EarthRate {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ErrorModel {
+    // Inline: both are `SensorModel<B>`, one schema name for two shapes otherwise.
+    #[cfg_attr(feature = "openapi", schema(inline))]
     pub accelerometers: Vec<AccelerometerModel>,
+    #[cfg_attr(feature = "openapi", schema(inline))]
     pub gyros: Vec<GyroModel>,
     /// Azimuth of north from X_B towards −Z_B, deg (north = (cos, 0, −sin)(north_deg)).
     pub north_deg: Option<f64>,
@@ -269,6 +363,10 @@ pub(crate) struct ModelInput<'a> {
     pub type_b: &'a TypeBInputs,
     pub latitude_deg: Option<f64>,
     pub nominal_axes: Vec<Vector3<f64>>,
+    /// A prediction ([`predict`]): the gyros' Type A is the white noise the windows'
+    /// variances expect (noise-free means have no scatter), as the accelerometers' fits
+    /// already carry it.
+    pub expected: bool,
 }
 
 /// A contribution to the covariance of the raw parameters, in parts with their dof.
@@ -393,6 +491,13 @@ fn any_perp(e: &Vector3<f64>) -> Vector3<f64> {
     e.cross(&t).normalize()
 }
 
+/// A sensor's axis, perpendiculars and null reasons, formed before its figures.
+struct Formed {
+    axis: Option<Vector3<f64>>,
+    perp: [Vector3<f64>; 2],
+    reasons: BTreeMap<String, String>,
+}
+
 /// One sensor's stage result, before the figures are formed.
 struct Sensor {
     /// 0-based sensor slot (accelerometers, then gyros).
@@ -415,6 +520,20 @@ struct Sensor {
     data_cov: DMatrix<f64>,
     /// Columns of `h` (hat) projected residual test; data count.
     fit_h: DMatrix<f64>,
+}
+
+impl Sensor {
+    /// (sensor word, reported bias unit per SI, bias member name, bias unit).
+    fn bias_members(&self) -> (&'static str, f64, &'static str, &'static str) {
+        fn of<B: BiasFigure>() -> (&'static str, f64, &'static str, &'static str) {
+            (B::SENSOR, B::PER_SI, B::NAME, B::UNIT)
+        }
+        if self.gyro {
+            of::<GyroBias>()
+        } else {
+            of::<AccelerometerBias>()
+        }
+    }
 }
 
 pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
@@ -625,7 +744,7 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
         let m_axis: Vector3<f64> = (0..k_n).map(|k| inp.spin[k] * wk[k]).sum();
         for j in 0..n_gyro {
             let slot = n_acc + j;
-            let hf: Vec<HarmonicFit> = inp
+            let mut hf: Vec<HarmonicFit> = inp
                 .positions
                 .iter()
                 .map(|p| {
@@ -642,7 +761,7 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
                     fit_harmonic(j + 1, inp.az_rad, &means, &vars)
                 })
                 .collect();
-            let rots: Vec<(f64, f64, f64)> = inp
+            let mut rots: Vec<(f64, f64, f64)> = inp
                 .positions
                 .iter()
                 .map(|p| {
@@ -655,6 +774,14 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
                     revolution_mean(&revs)
                 })
                 .collect();
+            if inp.expected {
+                for (k, p) in inp.positions.iter().enumerate() {
+                    let gv = |v: Option<[f64; 3]>| v.map(|v| v[j]);
+                    hf[k].constant_std_mps2 =
+                        white_var_of_static_mean(&p.statics, |s| gv(s.gyro_var_radps2)).sqrt();
+                    rots[k].1 = white_var_of_rotation_mean(&p.rotation, |r| gv(r.gyro_var_radps2));
+                }
+            }
             // Data order: [c_1..c_K, r_1..r_K].
             let data = DVector::from_fn(2 * k_n, |e, _| {
                 if e < k_n {
@@ -811,21 +938,11 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
     let mut fig_names = vec![String::new(); nr];
     let mut fig_units = vec![""; nr];
     let mut values = vec![0.0; nr];
-    struct Formed {
-        axis: Option<Vector3<f64>>,
-        perp: [Vector3<f64>; 2],
-        reasons: BTreeMap<String, String>,
-    }
     let mut formed: Vec<Formed> = Vec::new();
     for s in &sensors {
         let u = Vector3::new(s.raw[0], s.raw[1], s.raw[2]);
         let b0 = P * s.slot;
-        let kind = if s.gyro { "gyro" } else { "accelerometer" };
-        let (bias_scale, bias_name, bias_unit) = if s.gyro {
-            (1.0 / DPH, "bias_dph", "°/h")
-        } else {
-            (1.0, "bias_mps2", "m/s²")
-        };
+        let (kind, bias_scale, bias_name, bias_unit) = s.bias_members();
         let mut reasons = BTreeMap::new();
         // Direction used for the figures: the estimate where observed, else nominal.
         let n_u = u.norm();
@@ -996,10 +1113,15 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
             .collect(),
     };
 
-    // ---- Assemble per sensor.
-    let mut accelerometers = Vec::new();
-    let mut gyros = Vec::new();
-    for (s, fm) in sensors.iter().zip(formed) {
+    // ---- Assemble per sensor: one path for both kinds, the bias members by kind.
+    fn assemble<B: BiasFigure>(
+        s: &Sensor,
+        fm: Formed,
+        fig_ok: &[bool],
+        fig_cov: &DMatrix<f64>,
+        k_fig: &[f64],
+        values: &[f64],
+    ) -> SensorModel<B> {
         let b0 = P * s.slot;
         let std = |f: usize| fig_ok[b0 + f].then(|| fig_cov[(b0 + f, b0 + f)].max(0.0).sqrt());
         let k = (0..P)
@@ -1012,70 +1134,39 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
         let axis_std = [std(2), std(3)];
         let cone =
             both.then(|| cone_radius(axis_std[0].unwrap(), axis_std[1].unwrap(), 0.95) * k / 2.0);
-        let axis = fm.axis.filter(|_| both).map(|a| a.into());
-        let perp = fm
-            .axis
-            .filter(|_| both)
-            .map(|_| [fm.perp[0].into(), fm.perp[1].into()]);
+        SensorModel {
+            index: s.index,
+            bias: B::new(val(0), std(0), std(0).map(|u| u * k)),
+            scale_factor_ppm: val(1),
+            scale_factor_std_ppm: std(1),
+            scale_factor_expanded_ppm: std(1).map(|u| u * k),
+            axis: fm.axis.filter(|_| both).map(|a| a.into()),
+            axis_perp: fm
+                .axis
+                .filter(|_| both)
+                .map(|_| [fm.perp[0].into(), fm.perp[1].into()]),
+            axis_std_mrad: axis_std,
+            axis_cone95_mrad: cone,
+            coverage_factor: k,
+            not_observed: NotObserved::from_map(fm.reasons),
+        }
+    }
+    let mut accelerometers = Vec::new();
+    let mut gyros = Vec::new();
+    for (s, fm) in sensors.iter().zip(formed) {
         if s.gyro {
-            gyros.push(GyroModel {
-                index: s.index,
-                bias_dph: val(0),
-                bias_std_dph: std(0),
-                bias_expanded_dph: std(0).map(|u| u * k),
-                scale_factor_ppm: val(1),
-                scale_factor_std_ppm: std(1),
-                scale_factor_expanded_ppm: std(1).map(|u| u * k),
-                axis,
-                axis_perp: perp,
-                axis_std_mrad: axis_std,
-                axis_cone95_mrad: cone,
-                coverage_factor: k,
-                not_observed: NotObserved::from_map(fm.reasons),
-            });
+            gyros.push(assemble(s, fm, &fig_ok, &fig_cov, &k_fig, &values));
         } else {
-            accelerometers.push(AccelerometerModel {
-                index: s.index,
-                bias_mps2: val(0),
-                bias_std_mps2: std(0),
-                bias_expanded_mps2: std(0).map(|u| u * k),
-                scale_factor_ppm: val(1),
-                scale_factor_std_ppm: std(1),
-                scale_factor_expanded_ppm: std(1).map(|u| u * k),
-                axis,
-                axis_perp: perp,
-                axis_std_mrad: axis_std,
-                axis_cone95_mrad: cone,
-                coverage_factor: k,
-                not_observed: NotObserved::from_map(fm.reasons),
-            });
+            accelerometers.push(assemble(s, fm, &fig_ok, &fig_cov, &k_fig, &values));
         }
     }
     if !have_gyro {
-        for j in 0..n_gyro {
-            let mut reasons = BTreeMap::new();
-            for f in ["bias_dph", "scale_factor_ppm", "axis"] {
-                reasons.insert(
-                    f.to_string(),
-                    "the run's steps carry no gyro means (recorded without them)".to_string(),
-                );
-            }
-            gyros.push(GyroModel {
-                index: j + 1,
-                bias_dph: None,
-                bias_std_dph: None,
-                bias_expanded_dph: None,
-                scale_factor_ppm: None,
-                scale_factor_std_ppm: None,
-                scale_factor_expanded_ppm: None,
-                axis: None,
-                axis_perp: None,
-                axis_std_mrad: [None, None],
-                axis_cone95_mrad: None,
-                coverage_factor: 2.0,
-                not_observed: NotObserved::from_map(reasons),
-            });
-        }
+        gyros.extend((0..n_gyro).map(|j| {
+            GyroModel::unobserved(
+                j + 1,
+                "the run's steps carry no gyro means (recorded without them)",
+            )
+        }));
     }
 
     // ---- Goodness of fit per sensor: χ² = rᵀ C_r⁺ r, C_r = (I − H) C (I − H)ᵀ.
@@ -1088,7 +1179,7 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
             let dof = n.saturating_sub(s.lsq.rank);
             let chi2 = pinv_quadratic(&cr, &s.residuals, dof);
             SensorFit {
-                sensor: if s.gyro { "gyro" } else { "accelerometer" }.into(),
+                sensor: s.bias_members().0.into(),
                 index: s.index,
                 fit: s.fit_name.into(),
                 chi2,
@@ -1135,6 +1226,232 @@ pub(crate) fn error_model(inp: &ModelInput) -> ErrorModel {
             north_deg: not_observed_all.get("north_deg").cloned(),
         },
     }
+}
+
+/// What a plan is designed and predicted for (`estimate` of `/api/plan/predict` and
+/// `/api/plan/design`): the lever arms (always solved), and optionally the
+/// accelerometers' and gyros' error models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Estimate {
+    LeverArms,
+    AccelerometerModel,
+    GyroModel,
+}
+
+/// The model figures a plan's prediction leaves null that `estimate` asks for, each as
+/// "accelerometer 2 bias_mps2: <why>" (empty: the plan observes everything asked for).
+pub fn unobserved(model: &ErrorModel, estimate: &[Estimate]) -> Vec<String> {
+    fn of<B: BiasFigure>(sensors: &[SensorModel<B>], out: &mut Vec<String>) {
+        for s in sensors {
+            let n = &s.not_observed;
+            let bias = if B::NAME == "bias_dph" {
+                &n.bias_dph
+            } else {
+                &n.bias_mps2
+            };
+            for (name, why) in [
+                (B::NAME, bias),
+                ("scale_factor_ppm", &n.scale_factor_ppm),
+                ("axis", &n.axis),
+            ] {
+                if let Some(why) = why {
+                    out.push(format!("{} {} {name}: {why}", B::SENSOR, s.index));
+                }
+            }
+        }
+    }
+    let mut out = Vec::new();
+    if estimate.contains(&Estimate::AccelerometerModel) {
+        of(&model.accelerometers, &mut out);
+    }
+    if estimate.contains(&Estimate::GyroModel) {
+        if let Some(why) = &model.not_observed.gyros {
+            out.push(format!("gyros: {why}"));
+        }
+        of(&model.gyros, &mut out);
+    }
+    out
+}
+
+/// The gyro noise a model prediction assumes: white rate noise (angle random walk).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct GyroNoise {
+    /// Angle random walk, °/√h (ADEV of the rate = ARW/√τ).
+    pub arw_deg_rth: f64,
+}
+
+impl GyroNoise {
+    /// White rate noise density, rad/s/√Hz (°/√h · π/180 / 60).
+    pub fn density_rps_rthz(&self) -> f64 {
+        self.arw_deg_rth.to_radians() / 60.0
+    }
+}
+
+/// The error model a plan is expected to give: its synthetic run of a nominal unit (zero
+/// biases and scale errors, nominal axes, no lever arm) on the plan's timeline
+/// ([`crate::predict::plan_duration_s`]'s moves), every window with the noise model's
+/// white variance, goes through the solver's own model (the same design, walk, Type B
+/// and ν_eff), its Type A being the white noise the windows expect. So the predicted
+/// standard and expanded figures are what `solve` states for such a run; the values
+/// are the nominal unit's and the goodness of fit is empty. `latitude_deg` as the
+/// station's `--site-latitude-deg` (without it the gyro biases are null, as in a run).
+pub fn predict(
+    plan: &crate::Plan,
+    imu: &crate::ImuLayout,
+    noise: &crate::NoiseModel,
+    gyro: &GyroNoise,
+    type_b: &TypeBInputs,
+    latitude_deg: Option<f64>,
+) -> Result<ErrorModel, crate::plan::InputError> {
+    use crate::accumulate::{RevolutionStats, RotationStats, StaticStats};
+    use crate::geometry::spin_axis_p;
+    plan.validate()?;
+    imu.validate()?;
+    noise.validate()?;
+    type_b.validate()?;
+    if !(gyro.arw_deg_rth.is_finite() && gyro.arw_deg_rth >= 0.0) {
+        return Err(crate::plan::InputError {
+            field: "gyro_noise.arw_deg_rth".into(),
+            message: "must be ≥ 0".into(),
+        });
+    }
+    let fs = noise.rate_hz;
+    let g = type_b.gravity_mps2;
+    let sigma2 = noise.sample_std_mps2().powi(2);
+    let sigma_g2 = gyro.density_rps_rthz().powi(2) * fs;
+    let q2 = noise.q_mps2_rts().powi(2);
+    let omega = plan.rate_dps.to_radians();
+    let omega_v = latitude_deg.map_or(0.0, |l| EARTH_RATE_RADPS * l.to_radians().sin());
+    let motion = crate::predict::TableMotion::default();
+    let n_acc = imu.accelerometers.len();
+    let angles: Vec<(f64, f64)> = plan
+        .positions
+        .iter()
+        .map(|p| (p.beta_deg.to_radians(), p.gamma_deg.to_radians()))
+        .collect();
+    let spin: Vec<Vector3<f64>> = angles.iter().map(|&(b, gm)| spin_axis_p(b, gm)).collect();
+    let az_rad: Vec<f64> = (0..plan.azimuths)
+        .map(|n| plan.azimuth_deg(n).to_radians())
+        .collect();
+    let idx = |t: f64| (t * fs).round() as u64;
+    let n_static = crate::plan::window_samples(plan.static_dwell_s, fs).max(1);
+    let per_rev = fs * plan.revolution_s();
+    let mut positions = Vec::new();
+    let (mut t0, mut prev) = (0.0, (0.0, 0.0));
+    for (k, p) in plan.positions.iter().enumerate() {
+        let mv = crate::predict::move_s(
+            (p.beta_deg - prev.0)
+                .abs()
+                .max((p.gamma_deg - prev.1).abs()),
+            &motion,
+        ) + plan.settle_s;
+        let tl = crate::predict::position_timeline(plan, &motion, mv);
+        let acc: [f64; 3] = std::array::from_fn(|i| {
+            if i < n_acc {
+                g * spin[k].dot(&imu.axis(i))
+            } else {
+                0.0
+            }
+        });
+        let rate = |w: f64| -> [f64; 3] { std::array::from_fn(|j| w * spin[k][j]) };
+        let statics = tl
+            .statics
+            .iter()
+            .map(|&(a, _)| {
+                let first = idx(t0 + a);
+                StaticStats {
+                    first_index: first,
+                    last_index: first + n_static - 1,
+                    rate_hz: fs,
+                    count: n_static,
+                    lost: 0,
+                    mean_mps2: acc,
+                    var_mps2: [sigma2; 3],
+                    gyro_mean_radps: Some(rate(omega_v)),
+                    gyro_var_radps2: Some([sigma_g2; 3]),
+                }
+            })
+            .collect();
+        let start = idx(t0 + tl.rotation.0);
+        let count = (per_rev * f64::from(plan.revolutions)).round() as u64;
+        let rotation = RotationStats {
+            start_index: start,
+            last_index: start + count.max(1) - 1,
+            rate_hz: fs,
+            rate_dps: plan.rate_dps,
+            samples_per_revolution: per_rev,
+            count,
+            lost: 0,
+            revolutions: (0..plan.revolutions)
+                .map(|_| RevolutionStats {
+                    weight: per_rev,
+                    lost_weight: 0.0,
+                    mean_mps2: acc,
+                    var_mps2: [sigma2; 3],
+                    gyro_mean_radps: Some(rate(omega + omega_v)),
+                    gyro_var_radps2: Some([sigma_g2; 3]),
+                })
+                .collect(),
+        };
+        positions.push(crate::solve::PositionData { statics, rotation });
+        t0 += tl.end_s;
+        prev = (p.beta_deg, p.gamma_deg);
+    }
+    // The accelerometers' static fits, their Type A the white noise the windows expect.
+    let dof = if plan.azimuths >= 4 {
+        f64::from(plan.azimuths) - 3.0
+    } else {
+        f64::INFINITY
+    };
+    let fits: Vec<Vec<HarmonicFit>> = positions
+        .iter()
+        .map(|p| {
+            (0..n_acc)
+                .map(|i| {
+                    let means: Vec<f64> = p.statics.iter().map(|s| s.mean_mps2[i]).collect();
+                    let vars: Vec<f64> = p
+                        .statics
+                        .iter()
+                        .map(|s| s.var_mps2[i] / s.count as f64)
+                        .collect();
+                    let mut f = fit_harmonic(i + 1, &az_rad, &means, &vars);
+                    f.constant_std_mps2 =
+                        white_var_of_static_mean(&p.statics, |s| Some(s.var_mps2[i])).sqrt();
+                    f.dof = dof;
+                    f
+                })
+                .collect()
+        })
+        .collect();
+    let static_vars = crate::solve::static_weights_of(&positions, sigma2, q2, plan.azimuths);
+    let mut model = error_model(&ModelInput {
+        positions: &positions,
+        spin: &spin,
+        angles: &angles,
+        az_rad: &az_rad,
+        omega,
+        fits: &fits,
+        static_vars: &static_vars,
+        q2,
+        q2_nu: f64::INFINITY,
+        q2_estimated: false,
+        type_b,
+        latitude_deg,
+        nominal_axes: (0..n_acc).map(|i| imu.axis(i)).collect(),
+        expected: true,
+    });
+    // A prediction has no data to judge or to find north in.
+    model.goodness_of_fit.clear();
+    model.north_deg = None;
+    model.north_std_deg = None;
+    model.earth_rate.measured_horizontal_dph = None;
+    model.earth_rate.measured_horizontal_std_dph = None;
+    model.not_observed.north_deg =
+        Some("a prediction: north is estimated from a run's gyros at the static azimuths".into());
+    Ok(model)
 }
 
 /// White-noise variance of a position's static constant (the mean of its azimuth

@@ -99,7 +99,7 @@ impl Default for TableMotion {
     }
 }
 
-fn move_s(deg: f64, m: &TableMotion) -> f64 {
+pub(crate) fn move_s(deg: f64, m: &TableMotion) -> f64 {
     let d = deg.abs();
     if d == 0.0 {
         return 0.0;

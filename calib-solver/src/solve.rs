@@ -201,8 +201,11 @@ pub struct Calibration {
     pub static_fit: Vec<PositionStaticFit>,
     pub relative_arms: Vec<RelativeArm>,
     pub sensitive_axes: Vec<SensitiveAxis>,
-    /// The unit's error model (service-contract.md, "The IMU's whole error model").
-    pub model: ErrorModel,
+    /// The unit's error model (service-contract.md, "The IMU's whole error model");
+    /// always solved, absent from results stored before the model existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[cfg_attr(feature = "openapi", schema(nullable = false))]
+    pub model: Option<ErrorModel>,
 }
 
 fn check_input(inp: &SolveInput) -> Result<(), SolveError> {
@@ -353,6 +356,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
         type_b: &inp.type_b,
         latitude_deg: inp.site_latitude_deg,
         nominal_axes: (0..s.n_acc).map(|i| inp.imu.axis(i)).collect(),
+        expected: false,
     });
     let per_revolution = per_revolution(&s, &fits, &rev_directions, &sensitive_axes);
     let relative_arms = relative_arms(&solved);
@@ -387,7 +391,7 @@ pub fn solve(inp: &SolveInput) -> Result<Calibration, SolveError> {
             .collect(),
         relative_arms,
         sensitive_axes,
-        model,
+        model: Some(model),
     })
 }
 
@@ -540,25 +544,35 @@ struct SensitiveEstimate {
 /// model, data-independent): white noise of the azimuth means plus the walk over the
 /// span of the positions' first statics.
 fn static_weights(s: &Setup) -> Vec<f64> {
-    let inp = s.inp;
-    let sigma2 = inp.noise.sample_std_mps2().powi(2);
+    static_weights_of(
+        &s.inp.positions,
+        s.inp.noise.sample_std_mps2().powi(2),
+        s.q2,
+        s.inp.plan.azimuths,
+    )
+}
+
+/// Weights' variances of the static constants from the noise model (data-independent,
+/// like the main solution): white noise σ² over the windows plus q² over the statics'
+/// span. Shared with the model's prediction (`model::predict`).
+pub(crate) fn static_weights_of(
+    positions: &[PositionData],
+    sigma2: f64,
+    q2: f64,
+    azimuths: u32,
+) -> Vec<f64> {
     let span_s = {
         let f = |p: &PositionData| p.statics[0].first_index as f64 / p.rotation.rate_hz;
-        let t0 = inp.positions.iter().map(f).fold(f64::INFINITY, f64::min);
-        let t1 = inp
-            .positions
-            .iter()
-            .map(f)
-            .fold(f64::NEG_INFINITY, f64::max);
+        let t0 = positions.iter().map(f).fold(f64::INFINITY, f64::min);
+        let t1 = positions.iter().map(f).fold(f64::NEG_INFINITY, f64::max);
         t1 - t0
     };
-    // Weights from the noise model (data-independent, like the main solution).
-    inp.positions
+    positions
         .iter()
         .map(|p| {
             let v = sigma2 * p.statics.iter().map(|s| 1.0 / s.count as f64).sum::<f64>()
-                / (inp.plan.azimuths as f64).powi(2)
-                + s.q2 * span_s;
+                / f64::from(azimuths).powi(2)
+                + q2 * span_s;
             if v > 0.0 { v } else { 1.0 }
         })
         .collect()

@@ -28,9 +28,16 @@ pub struct HarmonicFit {
     pub residual_std_mps2: f64,
     /// Degrees of freedom of the constant (null in JSON when infinite: three azimuths).
     #[cfg_attr(feature = "openapi", schema(value_type = Option<f64>))]
+    #[serde(deserialize_with = "null_is_infinite")]
     pub dof: f64,
     /// Standard uncertainty of the constant, m/s².
     pub constant_std_mps2: f64,
+}
+
+/// Reads back what serde_json writes for a non-finite f64 (`null`) as +∞ (an unbounded
+/// dof), so a stored fit decodes to what was stored.
+fn null_is_infinite<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::INFINITY))
 }
 
 /// Fits c + a cos α + b sin α. `mean_var` is each azimuth mean's variance from its own
@@ -231,4 +238,29 @@ pub(crate) fn estimate_sensitive_vector(
             .map(|r| Vector3::new(pinv[(0, r)], pinv[(1, r)], pinv[(2, r)]) / vars[r].sqrt())
             .collect(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_infinite_dof_round_trips_through_json_as_null() {
+        let az: Vec<f64> = [0.0f64, 120.0, 240.0]
+            .iter()
+            .map(|d| d.to_radians())
+            .collect();
+        let fit = fit_harmonic(1, &az, &[9.8, 9.7, 9.9], &[1e-6; 3]);
+        assert!(fit.dof.is_infinite());
+        let json = serde_json::to_string(&fit).unwrap();
+        assert!(json.contains("\"dof\":null"), "{json}");
+        let back: HarmonicFit = serde_json::from_str(&json).expect("a stored fit decodes");
+        assert!(back.dof.is_infinite(), "{back:?}");
+        // A finite dof stays the number it was.
+        let five: Vec<f64> = (0..5).map(|i| f64::from(i) * 1.2).collect();
+        let fit = fit_harmonic(1, &five, &[9.8, 9.7, 9.9, 9.8, 9.7], &[1e-6; 5]);
+        let back: HarmonicFit =
+            serde_json::from_str(&serde_json::to_string(&fit).unwrap()).unwrap();
+        assert_eq!(back.dof, 2.0);
+    }
 }

@@ -8,7 +8,7 @@
 
 mod common;
 
-use calib_solver::model::{DPH, ErrorModel};
+use calib_solver::model::{BiasFigure, DPH, ErrorModel, SensorModel};
 use calib_solver::{ImuLayout, NoiseModel, Plan, Position, TypeBInputs, solve};
 use common::{Truth, earth_rate_b, run_with_truth};
 use nalgebra::Vector3;
@@ -71,15 +71,19 @@ fn unit(noise: NoiseModel) -> Unit {
     }
 }
 
+/// Counts of one sensor kind's figures inside their expanded uncertainty.
+#[derive(Default, Debug, Clone, Copy)]
+struct KindCoverage {
+    bias: (usize, usize),
+    scale: (usize, usize),
+    axis: (usize, usize),
+}
+
 /// Counts of figures inside their expanded uncertainty, per kind.
 #[derive(Default, Debug)]
 struct Coverage {
-    acc_bias: (usize, usize),
-    acc_scale: (usize, usize),
-    acc_axis: (usize, usize),
-    gyro_bias: (usize, usize),
-    gyro_scale: (usize, usize),
-    gyro_axis: (usize, usize),
+    acc: KindCoverage,
+    gyro: KindCoverage,
     lever_arms: (usize, usize),
     /// Σ z² per kind for RMS(error/σ) (biases and scales; axes by components).
     z2: f64,
@@ -110,55 +114,52 @@ fn tilt_err(axis: [f64; 3], perp: [[f64; 3]; 2], truth: Vector3<f64>) -> [f64; 2
     ]
 }
 
+/// One sensor's figures against its truth: the bias (SI), the sensitive vector s·e.
+fn check_sensor<B: BiasFigure + std::fmt::Debug>(
+    m: &SensorModel<B>,
+    true_bias_si: f64,
+    true_se: Vector3<f64>,
+    kind: &mut KindCoverage,
+    z2: &mut f64,
+    nz: &mut usize,
+) {
+    assert!(m.not_observed.is_empty(), "{:?}", m.not_observed);
+    let (bias, bias_std, bias_u) = m.bias.figures();
+    let err = bias.unwrap() - true_bias_si * B::PER_SI;
+    add(&mut kind.bias, err.abs() <= bias_u.unwrap());
+    *z2 += (err / bias_std.unwrap()).powi(2);
+    let err = m.scale_factor_ppm.unwrap() - (true_se.norm() - 1.0) * 1e6;
+    add(
+        &mut kind.scale,
+        err.abs() <= m.scale_factor_expanded_ppm.unwrap(),
+    );
+    *z2 += (err / m.scale_factor_std_ppm.unwrap()).powi(2);
+    let d = tilt_err(m.axis.unwrap(), m.axis_perp.unwrap(), true_se);
+    add(
+        &mut kind.axis,
+        d[0].hypot(d[1]) <= m.axis_cone95_mrad.unwrap(),
+    );
+    for c in 0..2 {
+        *z2 += (d[c] / m.axis_std_mrad[c].unwrap()).powi(2);
+    }
+    *nz += 4;
+}
+
 fn check(model: &ErrorModel, u: &Unit, bias_mean: &[f64], cov: &mut Coverage) {
     let t = &u.truth;
     for (i, a) in model.accelerometers.iter().enumerate() {
-        assert!(a.not_observed.is_empty(), "{:?}", a.not_observed);
-        let err = a.bias_mps2.unwrap() - bias_mean[i];
-        add(
-            &mut cov.acc_bias,
-            err.abs() <= a.bias_expanded_mps2.unwrap(),
+        check_sensor(
+            a,
+            bias_mean[i],
+            t.se[i],
+            &mut cov.acc,
+            &mut cov.z2,
+            &mut cov.nz,
         );
-        cov.z2 += (err / a.bias_std_mps2.unwrap()).powi(2);
-        let err = a.scale_factor_ppm.unwrap() - (t.se[i].norm() - 1.0) * 1e6;
-        add(
-            &mut cov.acc_scale,
-            err.abs() <= a.scale_factor_expanded_ppm.unwrap(),
-        );
-        cov.z2 += (err / a.scale_factor_std_ppm.unwrap()).powi(2);
-        let d = tilt_err(a.axis.unwrap(), a.axis_perp.unwrap(), t.se[i]);
-        add(
-            &mut cov.acc_axis,
-            d[0].hypot(d[1]) <= a.axis_cone95_mrad.unwrap(),
-        );
-        for c in 0..2 {
-            cov.z2 += (d[c] / a.axis_std_mrad[c].unwrap()).powi(2);
-        }
-        cov.nz += 4;
     }
     for (j, g) in model.gyros.iter().enumerate() {
-        assert!(g.not_observed.is_empty(), "{:?}", g.not_observed);
-        let err = g.bias_dph.unwrap() - t.gyro_bias_radps[j] / DPH;
-        add(
-            &mut cov.gyro_bias,
-            err.abs() <= g.bias_expanded_dph.unwrap(),
-        );
-        cov.z2 += (err / g.bias_std_dph.unwrap()).powi(2);
-        let err = g.scale_factor_ppm.unwrap() - (t.gyro_u[j].norm() - 1.0) * 1e6;
-        add(
-            &mut cov.gyro_scale,
-            err.abs() <= g.scale_factor_expanded_ppm.unwrap(),
-        );
-        cov.z2 += (err / g.scale_factor_std_ppm.unwrap()).powi(2);
-        let d = tilt_err(g.axis.unwrap(), g.axis_perp.unwrap(), t.gyro_u[j]);
-        add(
-            &mut cov.gyro_axis,
-            d[0].hypot(d[1]) <= g.axis_cone95_mrad.unwrap(),
-        );
-        for c in 0..2 {
-            cov.z2 += (d[c] / g.axis_std_mrad[c].unwrap()).powi(2);
-        }
-        cov.nz += 4;
+        let (b, u) = (t.gyro_bias_radps[j], t.gyro_u[j]);
+        check_sensor(g, b, u, &mut cov.gyro, &mut cov.z2, &mut cov.nz);
     }
     for f in &model.goodness_of_fit {
         cov.chi2 += f.chi2;
@@ -195,7 +196,12 @@ fn monte_carlo(seeds: u64, seed0: u64) -> Coverage {
             run_with_truth(&plan, &imu, &u.truth, TypeBInputs::none(), seed0 + seed);
         input.site_latitude_deg = Some(u.latitude_deg);
         let cal = solve(&input).unwrap();
-        check(&cal.model, &u, &rt.accel_bias_mean_mps2, &mut cov);
+        check(
+            cal.model.as_ref().expect("solved with a model"),
+            &u,
+            &rt.accel_bias_mean_mps2,
+            &mut cov,
+        );
         for (i, a) in cal.accelerometers.iter().enumerate() {
             for j in 0..3 {
                 let err = a.rho0_mm[j] - u.truth.rho0[i][j] * 1e3;
@@ -206,18 +212,28 @@ fn monte_carlo(seeds: u64, seed0: u64) -> Coverage {
     cov
 }
 
+/// Every kind of figure with its name, for the report and the checks.
+fn kinds(c: &Coverage) -> [(&'static str, (usize, usize)); 6] {
+    [
+        ("accelerometer bias", c.acc.bias),
+        ("accelerometer scale", c.acc.scale),
+        ("accelerometer axis cone", c.acc.axis),
+        ("gyro bias", c.gyro.bias),
+        ("gyro scale", c.gyro.scale),
+        ("gyro axis cone", c.gyro.axis),
+    ]
+}
+
 fn report(c: &Coverage) {
+    let each: Vec<String> = kinds(c)
+        .iter()
+        .map(|(name, x)| format!("{name} {:.3}", frac(*x)))
+        .collect();
     println!(
-        "coverage of U (k from ν_eff): accelerometer bias {:.3}, scale {:.3}, axis cone {:.3}; \
-         gyro bias {:.3}, scale {:.3}, axis cone {:.3}; lever arms {:.3} ({} figures each kind: {})",
-        frac(c.acc_bias),
-        frac(c.acc_scale),
-        frac(c.acc_axis),
-        frac(c.gyro_bias),
-        frac(c.gyro_scale),
-        frac(c.gyro_axis),
+        "coverage of U (k from ν_eff): {}; lever arms {:.3} ({} figures each kind: {})",
+        each.join(", "),
         frac(c.lever_arms),
-        c.acc_bias.1,
+        c.acc.bias.1,
         c.lever_arms.1
     );
     println!(
@@ -238,26 +254,11 @@ fn error_model_covers_the_truth() {
     let c = monte_carlo(seeds, 7000);
     report(&c);
     // Pooled over all figures: 95 % within binomial noise; each kind not far off.
-    let all = [
-        c.acc_bias,
-        c.acc_scale,
-        c.acc_axis,
-        c.gyro_bias,
-        c.gyro_scale,
-        c.gyro_axis,
-    ];
-    let inside: usize = all.iter().map(|x| x.0).sum();
-    let n: usize = all.iter().map(|x| x.1).sum();
+    let inside: usize = kinds(&c).iter().map(|x| x.1.0).sum();
+    let n: usize = kinds(&c).iter().map(|x| x.1.1).sum();
     let pooled = inside as f64 / n as f64;
     assert!((pooled - 0.95).abs() <= 0.03, "pooled coverage {pooled}");
-    for (name, x) in [
-        ("accelerometer bias", c.acc_bias),
-        ("accelerometer scale", c.acc_scale),
-        ("accelerometer axis", c.acc_axis),
-        ("gyro bias", c.gyro_bias),
-        ("gyro scale", c.gyro_scale),
-        ("gyro axis", c.gyro_axis),
-    ] {
+    for (name, x) in kinds(&c) {
         assert!(frac(x) >= 0.88, "{name}: coverage {}", frac(x));
     }
     assert!(
@@ -309,7 +310,12 @@ fn goodness_of_fit_is_calibrated_on_a_short_plan() {
             low += usize::from(f.p_value.unwrap_or(1.0) < 0.01);
             n += 1;
         }
-        for f in &cal.model.goodness_of_fit {
+        for f in &cal
+            .model
+            .as_ref()
+            .expect("solved with a model")
+            .goodness_of_fit
+        {
             let p = fit_check(f.index, f.chi2, f.dof).p_value.unwrap_or(1.0);
             model_low += usize::from(p < 0.01);
             model_n += 1;
@@ -369,7 +375,7 @@ fn unobserved_figures_are_null_with_the_reason() {
         TypeBInputs::none(),
         1,
     );
-    let m = solve(&input).unwrap().model;
+    let m = solve(&input).unwrap().model.expect("solved with a model");
     for a in &m.accelerometers {
         assert!(a.axis.is_none() && a.axis_cone95_mrad.is_none(), "{a:?}");
         assert!(
@@ -377,14 +383,14 @@ fn unobserved_figures_are_null_with_the_reason() {
             "{a:?}"
         );
         assert!(
-            a.bias_mps2.is_none() && a.not_observed.bias_mps2.is_some(),
+            a.bias.bias_mps2.is_none() && a.not_observed.bias_mps2.is_some(),
             "{a:?}"
         );
     }
     // Gyro 2 (along the only spin axis) has its scale factor; its bias needs the latitude.
     let g = &m.gyros[1];
     assert!(g.scale_factor_ppm.is_some(), "{g:?}");
-    assert!(g.bias_dph.is_none());
+    assert!(g.bias.bias_dph.is_none());
     assert!(
         g.not_observed
             .bias_dph
@@ -397,6 +403,78 @@ fn unobserved_figures_are_null_with_the_reason() {
     // The same run with the latitude: gyro 2's bias is observed.
     let mut input = input;
     input.site_latitude_deg = Some(u.latitude_deg);
-    let m = solve(&input).unwrap().model;
-    assert!(m.gyros[1].bias_dph.is_some(), "{:?}", m.gyros[1]);
+    let m = solve(&input).unwrap().model.expect("solved with a model");
+    assert!(m.gyros[1].bias.bias_dph.is_some(), "{:?}", m.gyros[1]);
+}
+
+/// The prediction (`model::predict`) is the solver's own model on the plan's expected
+/// run: its standard uncertainties match what the solver states for real runs of the
+/// plan (the mean over seeds) and the scatter of the errors, figure by figure.
+#[test]
+fn predicted_model_matches_the_achieved_uncertainty() {
+    use calib_solver::model::{GyroNoise, predict};
+    let plan = full_plan();
+    let imu = ImuLayout::default();
+    let noise = NoiseModel {
+        rate_hz: 100.0,
+        noise_density_ug_rthz: 100.0,
+        bias_random_walk_ug_rts: 4.0,
+    };
+    let u = unit(noise);
+    let gyro = GyroNoise {
+        arw_deg_rth: u.truth.gyro_noise_rps_rthz.to_degrees() * 60.0,
+    };
+    let p = predict(
+        &plan,
+        &imu,
+        &noise,
+        &gyro,
+        &TypeBInputs::none(),
+        Some(u.latitude_deg),
+    )
+    .unwrap();
+    assert!(
+        calib_solver::model::unobserved(
+            &p,
+            &[
+                calib_solver::model::Estimate::AccelerometerModel,
+                calib_solver::model::Estimate::GyroModel
+            ]
+        )
+        .is_empty(),
+        "{:?}",
+        p.accelerometers
+    );
+    // Per figure (as the budget names them): predicted σ, Σ stated σ, Σ error².
+    let predicted: Vec<(String, f64)> = p.budget.iter().map(|b| (b.name.clone(), b.std)).collect();
+    let seeds = 30;
+    let mut stated = vec![0.0; predicted.len()];
+    for seed in 0..seeds {
+        let (mut input, _) =
+            run_with_truth(&plan, &imu, &u.truth, TypeBInputs::none(), 12_000 + seed);
+        input.site_latitude_deg = Some(u.latitude_deg);
+        let m = solve(&input).unwrap().model.expect("solved with a model");
+        for (i, (name, _)) in predicted.iter().enumerate() {
+            let b = m.budget.iter().find(|b| &b.name == name).unwrap();
+            stated[i] += b.std / seeds as f64;
+        }
+    }
+    let mut worst: f64 = 1.0;
+    for ((name, pred), st) in predicted.iter().zip(&stated) {
+        let r = pred / st;
+        println!("{name}: predicted σ {pred:.4e}, stated {st:.4e} (ratio {r:.3})");
+        worst = if (r.ln()).abs() > worst.ln().abs() {
+            r
+        } else {
+            worst
+        };
+    }
+    println!(
+        "worst predicted/stated ratio {worst:.3} over {} figures",
+        predicted.len()
+    );
+    assert!(
+        (0.8..=1.25).contains(&worst),
+        "a predicted σ is {worst:.3}× the stated one"
+    );
 }

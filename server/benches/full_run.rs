@@ -27,7 +27,7 @@ async fn main() -> anyhow::Result<()> {
     let t0 = Instant::now();
     let id = state
         .runs
-        .start(&state, server::api::CreateRun::default())
+        .start(&state.run_deps(), server::api::CreateRun::default())
         .await
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let run = loop {
@@ -41,18 +41,18 @@ async fn main() -> anyhow::Result<()> {
     };
     let wall = t0.elapsed().as_secs_f64();
     anyhow::ensure!(
-        run.state == server::run::RunState::Completed,
+        run.state == server::model::RunState::Completed,
         "run ended {}: {:?}",
         run.state,
         run.error
     );
     let samples = run.samples_logged.unwrap_or(0);
     let truth = station.sim.as_ref().map(|s| s.truth.rho0_mm());
-    let result: serde_json::Value = serde_json::from_str(
-        &server::storage::result_json(&state.pool, id)
-            .await?
-            .unwrap_or_default(),
-    )?;
+    let result = state.store.result(id).await?;
+    let calibration = result
+        .as_ref()
+        .and_then(|r| r.lever_arm())
+        .ok_or_else(|| anyhow::anyhow!("run {id} completed without a lever-arm result"))?;
     println!("full default plan on the built-in simulator (max speed):");
     println!(
         "  wall time {wall:.1} s for {samples} samples ({:.0} samples/s), goal <= 30 s",
@@ -68,18 +68,9 @@ async fn main() -> anyhow::Result<()> {
         );
     }
     if let Some(truth) = truth {
-        for (k, a) in result["accelerometers"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .enumerate()
-        {
-            let rho: Vec<f64> = (0..3)
-                .map(|c| a["rho0_mm"][c].as_f64().unwrap_or(f64::NAN))
-                .collect();
-            let u: Vec<f64> = (0..3)
-                .map(|c| a["expanded_mm"][c].as_f64().unwrap_or(f64::NAN))
-                .collect();
+        for (k, a) in calibration.accelerometers.iter().enumerate() {
+            let rho = a.rho0_mm;
+            let u = a.expanded_mm.map(|u| u.unwrap_or(f64::NAN));
             println!(
                 "  accelerometer {}: error [{:+.4}, {:+.4}, {:+.4}] mm, U [{:.4}, {:.4}, {:.4}] mm",
                 k + 1,

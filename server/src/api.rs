@@ -5,39 +5,43 @@ use std::time::Duration;
 
 use axum::Json;
 use axum::extract::{Path, Request, State};
-use axum::http::{Method, StatusCode, header};
+use axum::http::{StatusCode, header};
 use axum::middleware::Next;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
-use calib_solver::{ImuLayout, Plan};
+use calib_solver::ImuLayout;
 use futures::{Stream, StreamExt};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use utoipa::ToSchema;
 
 use crate::AppState;
-use crate::error::{ApiError, ErrorBody, JsonBody};
-use crate::run::{RunKind, RunProgress, RunState, StationRecord, StepKind, StepState};
+use crate::error::{ApiError, ErrorBody, JsonBody, parse_id};
+use crate::model::result::RunResult;
+use crate::model::{RunKind, RunPlan, RunState, StepKind, StepRow, StepState};
+use crate::run::RunProgress;
 use crate::storage;
 
 // ---------------------------------------------------------------------------------
 // Bodies
 
+/// A run's refusal, at the HTTP edge: each kind is its status.
+impl From<crate::run::RunError> for ApiError {
+    fn from(e: crate::run::RunError) -> Self {
+        use crate::run::RunError;
+        match e {
+            RunError::Invalid { field, message } => ApiError::Invalid { field, message },
+            RunError::Conflict(m) => ApiError::Conflict(m),
+            RunError::NotFound(m) => ApiError::NotFound(m),
+            RunError::Unavailable(m) => ApiError::Unavailable(m),
+            RunError::Storage(e) => e.into(),
+            RunError::Internal(e) => ApiError::Internal(e),
+        }
+    }
+}
+
 pub use crate::run::request::CreateRun;
 
-/// `POST /api/plan/predict` body.
-#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct PredictRequest {
-    pub plan: Option<Plan>,
-    pub imu: Option<ImuLayout>,
-    /// Predict a rank-deficient plan too (default false: 422); the body then has
-    /// `observable: false`, null figures for blind components and a `blind` list.
-    pub allow_unobservable: Option<bool>,
-    /// The noise model to predict with (default: the station's `--noise-*` flags).
-    pub noise: Option<crate::planning::NoiseInput>,
-    /// Predict with this unit's latest completed noise run.
-    pub serial: Option<String>,
-}
+pub use crate::planning::PredictRequest;
 
 /// `GET /healthz`.
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -69,10 +73,10 @@ pub struct RunView {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
-    #[schema(value_type = crate::planning::RunPlan)]
-    pub plan: serde_json::Value,
-    #[schema(value_type = ImuLayout)]
-    pub imu: serde_json::Value,
+    /// The plan as accepted (null when this version cannot read the stored one).
+    pub plan: Option<RunPlan>,
+    /// The IMU layout as accepted (null when unreadable by this version).
+    pub imu: Option<ImuLayout>,
     pub warmup_s: f64,
     /// The run was started with the operator's opt-in to a rank-deficient plan.
     pub allow_unobservable: bool,
@@ -139,8 +143,8 @@ pub struct StepView {
     pub lost: i64,
 }
 
-impl From<storage::StepRow> for StepView {
-    fn from(s: storage::StepRow) -> Self {
+impl From<StepRow> for StepView {
+    fn from(s: StepRow) -> Self {
         StepView {
             index: s.index,
             position: s.position,
@@ -160,27 +164,32 @@ impl From<storage::StepRow> for StepView {
 // ---------------------------------------------------------------------------------
 // Auth
 
-/// Mutating requests need `Authorization: Bearer <token>` when `--api-token` is set
-/// (`POST /api/plan/predict` and `/design` compute and change nothing, so they count as
-/// reads); with `--read-token`, every read of the API needs the read token or the API
-/// token (the page's files and `/healthz` stay open: this layer wraps `/api/*` only).
+/// Which token a route asks for: every router of the API is wrapped in
+/// [`require_token`] with one (`app` in lib.rs), so no path list decides.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    /// Reads, and what computes without changing anything (`POST /api/plan/predict`,
+    /// `/design`): open, or with `--read-token` the read token or the API token.
+    Read,
+    /// Everything that changes the station, its table or its records (`POST /api/table/stop`
+    /// included): with `--api-token`, that token.
+    Write,
+}
+
+/// The token check of a router of `access` routes (`Authorization: Bearer <token>`);
+/// the page's files and `/healthz` are outside every such router and stay open.
 pub async fn require_token(
-    State(state): State<AppState>,
+    State((state, access)): State<(AppState, Access)>,
     req: Request,
     next: Next,
 ) -> Result<Response, ApiError> {
-    // A plan prediction is a POST (it carries a body) but changes nothing.
-    let mutating = !matches!(*req.method(), Method::GET | Method::HEAD | Method::OPTIONS)
-        && req.uri().path() != "/api/plan/predict"
-        && req.uri().path() != "/api/plan/design";
     let api = state.config.api_token.as_deref();
-    let accepted: Vec<&str> = if mutating {
-        api.into_iter().collect()
-    } else {
-        match state.config.read_token.as_deref() {
+    let accepted: Vec<&str> = match access {
+        Access::Write => api.into_iter().collect(),
+        Access::Read => match state.config.read_token.as_deref() {
             Some(read) => [Some(read), api].into_iter().flatten().collect(),
             None => Vec::new(),
-        }
+        },
     };
     if !accepted.is_empty() {
         // Every Authorization value is looked at (the guard refuses two on every
@@ -263,27 +272,17 @@ pub async fn list_runs(
     State(state): State<AppState>,
     axum::extract::Query(q): axum::extract::Query<crate::handover::routes::ListQuery>,
 ) -> Result<Json<Vec<RunSummary>>, ApiError> {
-    let rows = storage::runs(&state.pool).await?;
     // Retired runs are kept, never listed (GET /api/runs/{id} still shows them).
-    let retired = crate::ledger::store::retired_ids(&state.pool).await?;
-    let mut meta = crate::handover::store::metadata_all(&state.pool, q.serial.as_deref()).await?;
-    let kinds = crate::run_meta::kinds(&state.pool).await?;
+    let rows = state.store.runs(q.serial.as_deref()).await?;
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
-        // With `?serial=` only that unit's runs are in `meta`.
-        let Some(handover) = meta.remove(&r.id) else {
-            continue;
-        };
-        if retired.contains(&r.id) {
-            continue;
-        }
+        let handover = r.metadata;
         let live = state.runs.progress(r.id).await;
         let run_state = live.map_or(r.state, |p| p.state);
-        let verdict = match (&handover.acceptance, run_state) {
-            (Some(_), RunState::Completed) => storage::result_json(&state.pool, r.id)
-                .await?
-                .and_then(|json| serde_json::from_str::<serde_json::Value>(&json).ok())
-                .and_then(|result| crate::handover::verdict(&result, &handover)),
+        let verdict = match (&r.result, run_state) {
+            (Some(result), RunState::Completed) => result
+                .lever_arm()
+                .and_then(|c| crate::handover::verdict(c, &handover)),
             _ => None,
         };
         out.push(RunSummary {
@@ -293,7 +292,7 @@ pub async fn list_runs(
             created_at: r.created_at,
             finished_at: r.finished_at,
             handover,
-            kind: kinds.get(&r.id).copied().unwrap_or(RunKind::LeverArm),
+            kind: r.kind,
             verdict,
         });
     }
@@ -314,7 +313,7 @@ pub async fn create_run(
     State(state): State<AppState>,
     JsonBody(req): JsonBody<CreateRun>,
 ) -> Result<Response, ApiError> {
-    let id = state.runs.start(&state, req).await?;
+    let id = state.runs.start(&state.run_deps(), req).await?;
     let mut response = (StatusCode::CREATED, Json(run_view(&state, id).await?)).into_response();
     // The audit entry names the run created.
     response
@@ -326,28 +325,22 @@ pub async fn create_run(
     Ok(response)
 }
 
-/// Run ids are canonical decimals: `1`, never `01`, `+1` or ` 1`.
-pub(crate) fn parse_id(id: &str) -> Result<i64, ApiError> {
-    let canonical = !id.is_empty()
-        && id.bytes().all(|b| b.is_ascii_digit())
-        && (id == "0" || !id.starts_with('0'));
-    match id.parse::<i64>() {
-        Ok(v) if canonical => Ok(v),
-        _ => Err(ApiError::NotFound(format!(
-            "run {id:?} (run ids are decimal numbers without sign or leading zeros)"
-        ))),
-    }
-}
-
-/// The run's body: the stored row, with live progress while it is active.
+/// The run's body: the stored run (one query), with live progress while it is active.
 pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
-    let row = storage::run(&state.pool, id)
+    let storage::RunDetail {
+        run: row,
+        metadata: handover,
+        fields,
+        issued,
+        steps,
+    } = state
+        .store
+        .run_detail(id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
     let live = state.runs.progress(id).await;
-    let handover = crate::handover::store::metadata(&state.pool, id).await?;
-    let kind = crate::run_meta::kind(&state.pool, id).await?;
-    let ledger = crate::ledger::run_ledger(state, id, kind, &handover).await?;
+    let kind = row.kind;
+    let ledger = crate::ledger::run_ledger(id, kind, &handover, fields, &issued);
     // While the run is active its writes are still in flight: count what is on disk
     // only once it has ended.
     let samples_logged = if live.as_ref().is_some_and(|p| !p.state.is_terminal()) {
@@ -359,13 +352,11 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
     let (run_state, error, progress) = match live {
         Some(p) => (p.state, p.error.clone(), progress_view(&p)),
         None => {
-            let steps = storage::steps(&state.pool, id).await?;
-            let total = steps.len() as i64;
-            let done = steps.iter().filter(|s| s.state == StepState::Done).count() as i64;
-            let first_open = steps
-                .iter()
-                .find(|s| s.state != StepState::Done)
-                .map(|s| s.index);
+            let storage::StepCounts {
+                total,
+                done,
+                first_open,
+            } = steps;
             let fraction = if row.state == RunState::Completed {
                 1.0
             } else if total > 0 {
@@ -403,12 +394,10 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         created_at: row.created_at,
         started_at: row.started_at,
         finished_at: row.finished_at,
-        plan: serde_json::from_str(&row.plan_json).unwrap_or(serde_json::Value::Null),
-        imu: serde_json::from_str(&row.imu_json).unwrap_or(serde_json::Value::Null),
+        plan: row.plan,
+        imu: row.imu,
         warmup_s: row.warmup_s,
-        allow_unobservable: StationRecord::parse(&row.station_json)
-            .allow_unobservable
-            .unwrap_or(false),
+        allow_unobservable: row.station.allow_unobservable.unwrap_or(false),
         samples_logged,
         certificate: ledger.certificate,
         certificate_unavailable: ledger.certificate_unavailable,
@@ -448,7 +437,7 @@ pub async fn get_steps(
 ) -> Result<Json<Vec<StepView>>, ApiError> {
     let id = parse_id(&id)?;
     ensure_run(&state, id).await?;
-    let steps = storage::steps(&state.pool, id).await?;
+    let steps = state.store.steps(id).await?;
     Ok(Json(steps.into_iter().map(StepView::from).collect()))
 }
 
@@ -460,22 +449,25 @@ pub async fn get_log(
 ) -> Result<Json<Vec<storage::EventRow>>, ApiError> {
     let id = parse_id(&id)?;
     ensure_run(&state, id).await?;
-    Ok(Json(storage::events(&state.pool, id).await?))
+    Ok(Json(state.store.events(id).await?))
 }
 
 async fn ensure_run(state: &AppState, id: i64) -> Result<storage::RunRow, ApiError> {
-    storage::run(&state.pool, id)
+    state
+        .store
+        .run(id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/result", params(("id" = String, Path)),
-    responses((status = 200, description = "a lever-arm run's calibration, with the verdict and goodness of fit, or a noise run's Allan analysis", body = crate::planning::RunResult),
-        (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody)))]
+    responses((status = 200, description = "a lever-arm run's calibration, with the verdict and goodness of fit, or a noise run's Allan analysis", body = RunResult),
+        (status = 404, body = ErrorBody), (status = 409, description = "not completed", body = ErrorBody),
+        (status = 500, description = "the stored result does not decode (the run and the member named)", body = ErrorBody)))]
 pub async fn get_result(
     State(state): State<AppState>,
     Path(id): Path<String>,
-) -> Result<Response, ApiError> {
+) -> Result<Json<RunResult>, ApiError> {
     let id = parse_id(&id)?;
     let row = ensure_run(&state, id).await?;
     let live = state.runs.progress(id).await;
@@ -485,13 +477,11 @@ pub async fn get_result(
             "run {id} is {run_state}; its result exists once it is completed"
         )));
     }
-    let json = storage::result_json(&state.pool, id)
-        .await?
-        .ok_or_else(|| {
-            ApiError::Internal(anyhow::anyhow!("run {id} completed without a result"))
-        })?;
-    let json = crate::handover::augmented_result_json(&state.pool, id, &json).await?;
-    Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
+    let stored = state.store.result(id).await?.ok_or_else(|| {
+        ApiError::Internal(anyhow::anyhow!("run {id} completed without a result"))
+    })?;
+    let meta = state.store.metadata(id).await?;
+    Ok(Json(crate::handover::served_result(stored, &meta)))
 }
 
 #[utoipa::path(post, path = "/api/runs/{id}/abort", params(("id" = String, Path)),
@@ -528,8 +518,50 @@ pub async fn resume_run(
     Path(id): Path<String>,
 ) -> Result<Json<RunView>, ApiError> {
     let id = parse_id(&id)?;
-    state.runs.resume(&state, id).await?;
+    state.runs.resume(&state.run_deps(), id).await?;
     Ok(Json(run_view(&state, id).await?))
+}
+
+/// `POST /api/runs/{id}/retire` (the record's, `crate::ledger`): answers the run's body.
+#[utoipa::path(post, path = "/api/runs/{id}/retire", params(("id" = String, Path)),
+    request_body = crate::ledger::routes::RetireRequest, security(("bearer" = [])),
+    responses((status = 200, description = "retired: hidden from listings, kept whole (its certificate and samples too)", body = RunView),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, description = "the run is active, or already retired", body = ErrorBody),
+        (status = 422, description = "no reason given", body = ErrorBody)))]
+pub async fn retire(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    JsonBody(req): JsonBody<crate::ledger::routes::RetireRequest>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    let reason = crate::ledger::routes::check_reason(&req.reason)?;
+    if state.store.run(id).await?.is_none() {
+        return Err(ApiError::NotFound(format!("run \"{id}\"")));
+    }
+    let at = crate::ledger::utc_now();
+    let done = state
+        .runs
+        .when_not_active(id, state.store.retire(id, &at, &reason))
+        .await
+        .map_err(|id| {
+            ApiError::Conflict(format!(
+                "run {id} is active; abort it (or wait for it to end) before retiring it"
+            ))
+        })??;
+    if !done {
+        return Err(ApiError::Conflict(format!("run {id} is already retired")));
+    }
+    tracing::info!(run = id, %reason, "run retired");
+    let body = Json(run_view(&state, id).await?).into_response();
+    Ok(crate::ledger::routes::with_note(
+        body,
+        crate::ledger::audit::AuditNote {
+            run: Some(id),
+            reason: Some(reason),
+            detail: Some("run retired: hidden from listings, kept with its record".into()),
+        },
+    ))
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/samples.csv", params(("id" = String, Path)),
@@ -542,10 +574,8 @@ pub async fn samples_csv(
     let id = parse_id(&id)?;
     let row = ensure_run(&state, id).await?;
     // The sample clock the run was measured on, and each step's kind/position/azimuth.
-    let rate_hz = StationRecord::parse(&row.station_json)
-        .imu_rate_hz
-        .unwrap_or(state.config.imu_rate);
-    let step_cols = crate::handover::step_columns(&storage::steps(&state.pool, id).await?);
+    let rate_hz = row.station.imu_rate_hz.unwrap_or(state.config.imu_rate);
+    let step_cols = crate::handover::step_columns(&state.store.steps(id).await?);
     let mut head = crate::handover::samples_csv_units(rate_hz);
     head.push_str(
         "run,step,index,ax,ay,az,gx,gy,gz,temp_c,attempt,t_s,step_kind,position,azimuth_deg\n",
@@ -553,37 +583,35 @@ pub async fn samples_csv(
     let header_line =
         futures::stream::once(async move { Ok::<_, std::io::Error>(bytes::Bytes::from(head)) });
     // Rows are grouped into chunks of ~256 to keep the per-chunk overhead low.
-    let rows = storage::samples(&state.pool, id)
-        .chunks(256)
-        .map(move |chunk| {
-            use std::fmt::Write;
-            let mut s = String::with_capacity(chunk.len() * 140);
-            for r in chunk {
-                let r = r.map_err(std::io::Error::other)?;
-                let step = r.step.map(|v| v.to_string()).unwrap_or_default();
-                let cols = r
-                    .step
-                    .and_then(|k| step_cols.get(&k))
-                    .map_or(",,", String::as_str);
-                let _ = writeln!(
-                    s,
-                    "{},{},{},{},{},{},{},{},{},{},{},{},{cols}",
-                    r.run_id,
-                    step,
-                    r.idx,
-                    r.ax,
-                    r.ay,
-                    r.az,
-                    r.gx,
-                    r.gy,
-                    r.gz,
-                    r.temp_c,
-                    r.attempt,
-                    r.idx as f64 / rate_hz
-                );
-            }
-            Ok(bytes::Bytes::from(s))
-        });
+    let rows = state.store.samples(id).chunks(256).map(move |chunk| {
+        use std::fmt::Write;
+        let mut s = String::with_capacity(chunk.len() * 140);
+        for r in chunk {
+            let r = r.map_err(std::io::Error::other)?;
+            let step = r.step.map(|v| v.to_string()).unwrap_or_default();
+            let cols = r
+                .step
+                .and_then(|k| step_cols.get(&k))
+                .map_or(",,", String::as_str);
+            let _ = writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{},{},{},{},{cols}",
+                r.run_id,
+                step,
+                r.idx,
+                r.ax,
+                r.ay,
+                r.az,
+                r.gx,
+                r.gy,
+                r.gz,
+                r.temp_c,
+                r.attempt,
+                r.idx as f64 / rate_hz
+            );
+        }
+        Ok(bytes::Bytes::from(s))
+    });
     let body = axum::body::Body::from_stream(header_line.chain(rows));
     Ok((
         [
@@ -594,6 +622,61 @@ pub async fn samples_csv(
             ),
         ],
         body,
+    )
+        .into_response())
+}
+
+#[utoipa::path(get, path = "/api/runs/{id}/samples.parquet", params(("id" = String, Path)),
+    responses((status = 200, description = "the rows and columns of samples.csv, typed (int64 run, step, index, attempt, position; float64 ax..gz, temp_c, t_s, azimuth_deg, equal to the CSV's values; string step_kind): Apache Parquet, float columns byte-stream-split, zstd, streamed in row groups", content_type = "application/vnd.apache.parquet"),
+        (status = 404, body = ErrorBody)))]
+pub async fn samples_parquet(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = parse_id(&id)?;
+    let row = ensure_run(&state, id).await?;
+    let rate_hz = row.station.imu_rate_hz.unwrap_or(state.config.imu_rate);
+    let steps = state.store.steps(id).await?;
+    let file = crate::samples_parquet::ParquetSamples::new(rate_hz, &steps)
+        .map_err(|e| ApiError::Internal(anyhow::anyhow!("parquet: {e}")))?;
+    // Pulls sample rows until a row group is complete, then hands its bytes on: one
+    // row group in memory whatever the run's size.
+    let rows = state.store.samples(id);
+    let body = futures::stream::unfold(Some((rows, file)), |state| async move {
+        let (mut rows, mut file) = state?;
+        loop {
+            match rows.next().await {
+                Some(Ok(r)) => match file.push(&r) {
+                    Ok(Some(bytes)) => {
+                        return Some((Ok(bytes::Bytes::from(bytes)), Some((rows, file))));
+                    }
+                    Ok(None) => {}
+                    Err(e) => return Some((Err(std::io::Error::other(e)), None)),
+                },
+                Some(Err(e)) => return Some((Err(std::io::Error::other(e)), None)),
+                None => {
+                    return Some((
+                        file.finish()
+                            .map(bytes::Bytes::from)
+                            .map_err(std::io::Error::other),
+                        None,
+                    ));
+                }
+            }
+        }
+    });
+    Ok((
+        [
+            (
+                header::CONTENT_TYPE,
+                "application/vnd.apache.parquet".to_string(),
+            ),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"run-{id}-samples.parquet\""),
+            ),
+        ],
+        axum::body::Body::from_stream(body),
     )
         .into_response())
 }
@@ -742,7 +825,7 @@ async fn progress_event(state: &AppState, id: i64, p: &RunProgress) -> Event {
 
 /// Whether run `id`'s end is written (its `finished_at` set; a vanished run counts).
 async fn end_on_disk(state: &AppState, id: i64) -> bool {
-    match storage::run(&state.pool, id).await {
+    match state.store.run(id).await {
         Ok(Some(row)) => row.finished_at.is_some(),
         Ok(None) => true,
         // A storage fault: nothing to wait for.

@@ -2,8 +2,10 @@
 //!
 //! The first eight flags are `service-contract.md`'s; the rest are the station's own.
 
+use std::fmt;
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::str::FromStr;
 
 use calib_solver::predict::NoiseModel;
 use calib_solver::uncertainty::TypeBInputs;
@@ -11,6 +13,10 @@ use clap::Parser;
 use table_driver::imu::{GyroWords, ImuFormat};
 use table_driver::sim::Speed;
 use table_driver::transport::DeviceSpec;
+
+/// Where the certificate's fallback fonts are looked for unless `--font-dir` says
+/// otherwise.
+pub const DEFAULT_FONT_DIR: &str = "/usr/share/fonts";
 
 /// Turntable calibration station: drives the table, logs the IMU, solves the lever arms.
 #[derive(Debug, Clone, Parser)]
@@ -129,6 +135,11 @@ pub struct Config {
     #[arg(long, env = "STATION_NOISE_BIAS_WALK_UG_RTS", default_value_t = NoiseModel::default().bias_random_walk_ug_rts, value_parser = non_negative_f64)]
     pub noise_bias_walk_ug_rts: f64,
 
+    /// Noise model for plan prediction: gyro angle random walk, °/√h (the error model's
+    /// gyro figures, `estimate: ["gyro_model"]`).
+    #[arg(long, env = "STATION_NOISE_GYRO_ARW_DEG_RTH", default_value_t = 0.012, value_parser = non_negative_f64)]
+    pub noise_gyro_arw_deg_rth: f64,
+
     /// The table's rate limit, °/s: plans above it are refused (422 naming
     /// `plan.rate_dps`) and the designer stays below it.
     #[arg(long, env = "STATION_MAX_RATE_DPS", default_value_t = 300.0, value_parser = positive_f64)]
@@ -140,7 +151,7 @@ pub struct Config {
 
     /// A web origin (`scheme://host[:port]`) besides the station's own whose pages may
     /// send mutating requests (repeatable; the variable takes a comma-separated list).
-    #[arg(long, env = "STATION_ALLOW_ORIGIN", value_delimiter = ',', value_parser = crate::guard::normalize_origin)]
+    #[arg(long, env = "STATION_ALLOW_ORIGIN", value_delimiter = ',', value_parser = normalize_origin)]
     pub allow_origin: Vec<String>,
 
     /// A host name besides localhost, 127.0.0.1 and [::1] that requests may address the
@@ -161,7 +172,7 @@ pub struct Config {
         default_value = "0,0,0",
         allow_hyphen_values = true
     )]
-    pub park_deg: crate::table_api::ParkDeg,
+    pub park_deg: ParkDeg,
 
     /// When set, every read of the API (`GET /api/*`, plan prediction and design) needs
     /// `Authorization: Bearer <this token or the --api-token>`; the page's files and
@@ -188,7 +199,7 @@ pub struct Config {
     /// Where the certificate looks for fonts covering CJK, Hangul and Thai (Debian's
     /// `fonts-noto-cjk`, `fonts-thai-tlwg`); without them such names print as boxes and
     /// the certificate says so.
-    #[arg(long, env = "STATION_FONT_DIR", value_name = "DIR", default_value = crate::certificate::DEFAULT_FONT_DIR)]
+    #[arg(long, env = "STATION_FONT_DIR", value_name = "DIR", default_value = DEFAULT_FONT_DIR)]
     pub font_dir: std::path::PathBuf,
 
     /// Site latitude, deg, positive north: Earth's rate in the gyro biases of the error
@@ -263,6 +274,14 @@ impl Config {
     }
 
     /// The Type B inputs of the uncertainty budget.
+    /// The table geometry in force: `--table-geometry`'s, else the method's default.
+    pub fn geometry(&self) -> calib_solver::geometry::TableGeometry {
+        self.table_geometry
+            .as_ref()
+            .map(|g| crate::table_geometry::to_solver(&g.wiring))
+            .unwrap_or_default()
+    }
+
     pub fn type_b(&self) -> TypeBInputs {
         TypeBInputs {
             table_angle_arcsec: self.typeb_table_angle_arcsec,
@@ -308,6 +327,89 @@ impl Config {
         }
         let m = cmd.get_matches_from(args);
         Config::from_arg_matches(&m).expect("station flags")
+    }
+}
+
+/// `--park-deg A1,A2,A3`: controller angles of axes 1, 2, 3 where a completed run, and
+/// `POST /api/table/park`, leave the table.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ParkDeg(pub [f64; 3]);
+
+impl Default for ParkDeg {
+    fn default() -> Self {
+        ParkDeg([0.0; 3])
+    }
+}
+
+impl FromStr for ParkDeg {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let bad = || format!("{s:?}: expected three angles A1,A2,A3 in degrees, e.g. 0,0,0");
+        let v: Vec<f64> = s
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|_| bad())?;
+        match v[..] {
+            [a, b, c] => {
+                for (i, x) in [a, b, c].iter().enumerate() {
+                    if !(x.is_finite() && x.abs() <= 360.0) {
+                        return Err(format!(
+                            "{s:?}: the angle of axis {} must be within ±360°",
+                            i + 1
+                        ));
+                    }
+                }
+                Ok(ParkDeg([a, b, c]))
+            }
+            _ => Err(bad()),
+        }
+    }
+}
+
+impl fmt::Display for ParkDeg {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let [a, b, c] = self.0;
+        write!(f, "{a},{b},{c}")
+    }
+}
+
+/// `--allow-origin` value parser: `scheme://host[:port]` (no path), normalised.
+pub fn normalize_origin(s: &str) -> Result<String, String> {
+    let t = s.trim().trim_end_matches('/').to_ascii_lowercase();
+    let Some((scheme, rest)) = t.split_once("://") else {
+        return Err(format!(
+            "expected an origin like http://host:port, got {s:?}"
+        ));
+    };
+    if !matches!(scheme, "http" | "https") || rest.is_empty() || rest.contains(['/', '?', '#']) {
+        return Err(format!(
+            "expected an origin like http://host:port (no path), got {s:?}"
+        ));
+    }
+    let (host, port) = split_host_port(rest);
+    let default_port = if scheme == "https" { 443 } else { 80 };
+    Ok(match port {
+        Some(p) if p != default_port => format!("{scheme}://{host}:{p}"),
+        _ => format!("{scheme}://{host}"),
+    })
+}
+
+/// `host[:port]` → (host lower-cased, port); IPv6 literals keep their brackets.
+pub(crate) fn split_host_port(s: &str) -> (String, Option<u16>) {
+    let s = s.trim();
+    if s.starts_with('[') {
+        if let Some(end) = s.find(']') {
+            let host = s[..=end].to_ascii_lowercase();
+            let port = s[end + 1..].strip_prefix(':').and_then(|p| p.parse().ok());
+            return (host, port);
+        }
+        return (s.to_ascii_lowercase(), None);
+    }
+    match s.rsplit_once(':') {
+        Some((h, p)) if !h.contains(':') => (h.to_ascii_lowercase(), p.parse().ok()),
+        _ => (s.to_ascii_lowercase(), None),
     }
 }
 
@@ -385,5 +487,20 @@ mod tests {
             use clap::CommandFactory;
             Config::command()
         }
+    }
+
+    #[test]
+    fn park_deg_parses_three_angles_and_names_the_problem() {
+        assert_eq!("0,0,0".parse::<ParkDeg>(), Ok(ParkDeg([0.0; 3])));
+        assert_eq!(
+            " 90, -45 ,10.5".parse::<ParkDeg>(),
+            Ok(ParkDeg([90.0, -45.0, 10.5]))
+        );
+        assert_eq!(ParkDeg([90.0, -45.0, 10.5]).to_string(), "90,-45,10.5");
+        for bad in ["", "1,2", "1,2,3,4", "a,b,c", "0,0,nan"] {
+            assert!(bad.parse::<ParkDeg>().is_err(), "{bad}");
+        }
+        let e = "0,400,0".parse::<ParkDeg>().unwrap_err();
+        assert!(e.contains("axis 2"), "{e}");
     }
 }

@@ -1,6 +1,9 @@
-//! The HTTP layer's one error type: each variant is one status; the body is
-//! `{"error": "<words>", "field": "<name or null>"}`. Internal errors are logged and
-//! answered with a generic message, never leaked.
+//! The HTTP edge's shared vocabulary: its one error type (each variant is one status;
+//! the body is `{"error": "<words>", "field": "<name or null>"}`; internal errors are
+//! logged and answered with a generic message, never leaked), the JSON body extractor
+//! and the run id of a path. It imports only what lies below the edge (`model`,
+//! `storage`), so every module with routes may use it; the run's refusals are mapped
+//! to statuses where the run is called (`impl From<RunError> for ApiError`, `api`).
 
 use axum::Json;
 use axum::http::StatusCode;
@@ -34,6 +37,10 @@ pub enum ApiError {
     /// the storage and the reason, never a bare `500`.
     #[error("storage: {0}")]
     Storage(String),
+    /// A stored value this version cannot read (a run's result that does not decode):
+    /// `500` naming the run and what failed (never the generic internal words).
+    #[error("{0}")]
+    Unreadable(String),
     #[error(transparent)]
     Internal(#[from] anyhow::Error),
 }
@@ -56,45 +63,50 @@ impl ApiError {
             ApiError::Unauthorized => StatusCode::UNAUTHORIZED,
             ApiError::Unavailable(_) | ApiError::Storage(_) => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::Internal(e) if storage_cause(e).is_some() => StatusCode::SERVICE_UNAVAILABLE,
-            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::Unreadable(_) | ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
 }
 
-/// A run's refusal, at the HTTP edge: each kind is its status.
-impl From<crate::run::RunError> for ApiError {
-    fn from(e: crate::run::RunError) -> Self {
-        use crate::run::RunError;
-        match e {
-            RunError::Invalid { field, message } => ApiError::Invalid { field, message },
-            RunError::Conflict(m) => ApiError::Conflict(m),
-            RunError::NotFound(m) => ApiError::NotFound(m),
-            RunError::Unavailable(m) => ApiError::Unavailable(m),
-            RunError::Storage(e) => e.into(),
-            RunError::Internal(e) => ApiError::Internal(e),
+/// A validator's refusal naming the field: `422`.
+impl From<crate::model::FieldError> for ApiError {
+    fn from(e: crate::model::FieldError) -> Self {
+        ApiError::Invalid {
+            field: e.field,
+            message: e.message,
         }
+    }
+}
+
+/// Run ids in paths are canonical decimals: `1`, never `01`, `+1` or ` 1` (404
+/// otherwise). Every route taking `{id}` parses it here.
+pub fn parse_id(id: &str) -> Result<i64, ApiError> {
+    let canonical = !id.is_empty()
+        && id.bytes().all(|b| b.is_ascii_digit())
+        && (id == "0" || !id.starts_with('0'));
+    match id.parse::<i64>() {
+        Ok(v) if canonical => Ok(v),
+        _ => Err(ApiError::NotFound(format!(
+            "run {id:?} (run ids are decimal numbers without sign or leading zeros)"
+        ))),
     }
 }
 
 impl From<crate::storage::StorageError> for ApiError {
     fn from(e: crate::storage::StorageError) -> Self {
+        if let crate::storage::StorageError::UnreadableResult { .. } = e {
+            tracing::error!(error = %e, "unreadable stored result");
+            return ApiError::Unreadable(e.to_string());
+        }
         tracing::error!(error = %e, "storage error");
         ApiError::Storage(e.to_string())
-    }
-}
-
-impl From<sqlx::Error> for ApiError {
-    fn from(e: sqlx::Error) -> Self {
-        crate::storage::StorageError::from(e).into()
     }
 }
 
 /// The storage failure behind an internal error, if that is what it is.
 fn storage_cause(e: &anyhow::Error) -> Option<String> {
     e.chain().find_map(|c| {
-        if c.downcast_ref::<crate::storage::StorageError>().is_some()
-            || c.downcast_ref::<sqlx::Error>().is_some()
-        {
+        if c.downcast_ref::<crate::storage::StorageError>().is_some() {
             Some(c.to_string())
         } else {
             None

@@ -39,6 +39,8 @@ use axum::http::{HeaderMap, HeaderValue, Method, StatusCode, Uri, header};
 use axum::response::{IntoResponse, Response};
 use tower::{Layer, Service};
 
+use crate::config::{normalize_origin, split_host_port};
+
 use crate::error::ErrorBody;
 
 /// The page's Content-Security-Policy: everything from the station itself, nothing
@@ -78,44 +80,6 @@ impl GuardConfig {
 
     fn host_rule_applies(&self) -> bool {
         self.listen.is_some_and(|l| l.ip().is_loopback()) || !self.allow_hosts.is_empty()
-    }
-}
-
-/// `--allow-origin` value parser: `scheme://host[:port]` (no path), normalised.
-pub fn normalize_origin(s: &str) -> Result<String, String> {
-    let t = s.trim().trim_end_matches('/').to_ascii_lowercase();
-    let Some((scheme, rest)) = t.split_once("://") else {
-        return Err(format!(
-            "expected an origin like http://host:port, got {s:?}"
-        ));
-    };
-    if !matches!(scheme, "http" | "https") || rest.is_empty() || rest.contains(['/', '?', '#']) {
-        return Err(format!(
-            "expected an origin like http://host:port (no path), got {s:?}"
-        ));
-    }
-    let (host, port) = split_host_port(rest);
-    let default_port = if scheme == "https" { 443 } else { 80 };
-    Ok(match port {
-        Some(p) if p != default_port => format!("{scheme}://{host}:{p}"),
-        _ => format!("{scheme}://{host}"),
-    })
-}
-
-/// `host[:port]` → (host lower-cased, port); IPv6 literals keep their brackets.
-fn split_host_port(s: &str) -> (String, Option<u16>) {
-    let s = s.trim();
-    if s.starts_with('[') {
-        if let Some(end) = s.find(']') {
-            let host = s[..=end].to_ascii_lowercase();
-            let port = s[end + 1..].strip_prefix(':').and_then(|p| p.parse().ok());
-            return (host, port);
-        }
-        return (s.to_ascii_lowercase(), None);
-    }
-    match s.rsplit_once(':') {
-        Some((h, p)) if !h.contains(':') => (h.to_ascii_lowercase(), p.parse().ok()),
-        _ => (s.to_ascii_lowercase(), None),
     }
 }
 

@@ -2,12 +2,14 @@
 //! logs every IMU sample to SQLite, solves the lever arms and serves the REST API of
 //! `service-contract.md` (plus ARCHITECTURE.md's) and the technician's page.
 //!
-//! - [`config`]: flags and `STATION_*` variables; [`dblock`]: one station per database.
-//! - [`storage`]: SQLite (all SQL) and the writer task.
+//! - [`model`]: the domain types every layer shares (imports nothing of the server).
+//! - [`config`]: flags and `STATION_*` variables.
+//! - [`storage`]: every SQL string, behind the [`storage::Store`] seam (SQLite engine,
+//!   one station per database file), and the writer task.
 //! - [`devices`]: the table client and the IMU pump task (live stats, forwarding).
 //! - [`run`]: the run manager, request checks, and the run tasks (lever-arm procedure,
 //!   noise run) on a shared sample source, recorder and progress; [`solve`]: steps →
-//!   solver, predictions; [`planning`], [`run_meta`]: plan design, noise models, kinds.
+//!   solver, predictions; [`planning`]: plan design, noise models.
 //! - [`api`], [`station_view`], [`table_api`] (manual table control), [`web`],
 //!   [`openapi`]: HTTP, behind [`guard`] and served by [`http`].
 //! - [`table_geometry`]: `--table-geometry`, the table's wiring.
@@ -19,17 +21,17 @@
 pub mod api;
 pub mod certificate;
 pub mod config;
-pub mod dblock;
 pub mod devices;
 pub mod error;
 pub mod guard;
 pub mod handover;
 pub mod http;
 pub mod ledger;
+pub mod model;
 pub mod openapi;
 pub mod planning;
 pub mod run;
-pub mod run_meta;
+pub mod samples_parquet;
 pub mod solve;
 pub mod station_view;
 pub mod storage;
@@ -46,7 +48,6 @@ use anyhow::Context;
 use axum::Router;
 use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
-use sqlx::SqlitePool;
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
 
@@ -56,7 +57,8 @@ pub use config::Config;
 #[derive(Clone)]
 pub struct AppState {
     pub config: Arc<Config>,
-    pub pool: SqlitePool,
+    /// The database (every read, and the writes made outside a run's writer).
+    pub store: storage::Store,
     pub writer: storage::Writer,
     pub devices: devices::Devices,
     pub runs: run::RunManager,
@@ -66,13 +68,29 @@ pub struct AppState {
     pub table_rest: table_rest::TableRest,
 }
 
+impl AppState {
+    /// What the run manager uses of the station.
+    pub fn run_deps(&self) -> run::RunDeps {
+        run::RunDeps {
+            config: self.config.clone(),
+            store: self.store.clone(),
+            writer: self.writer.clone(),
+            devices: self.devices.clone(),
+            shutdown: self.shutdown.clone(),
+        }
+    }
+}
+
 /// Every route of the station.
 pub fn app(state: AppState) -> Router {
     let body_limit = state.config.body_limit;
-    let api = Router::new()
+    let auth =
+        |access| axum::middleware::from_fn_with_state((state.clone(), access), api::require_token);
+    // Reads, and what computes without changing anything: `Access::Read`.
+    let reads = Router::new()
         .route("/api/station", get(api::station))
         .route("/api/station/events", get(api::station_events))
-        .route("/api/runs", get(api::list_runs).post(api::create_run))
+        .route("/api/runs", get(api::list_runs))
         .route("/api/runs/{id}", get(api::get_run))
         .route("/api/runs/{id}/steps", get(api::get_steps))
         .route("/api/runs/{id}/log", get(api::get_log))
@@ -82,25 +100,29 @@ pub fn app(state: AppState) -> Router {
             "/api/runs/{id}/samples.csv",
             get(api::samples_csv).layer(tower_http::compression::CompressionLayer::new()),
         )
+        .route("/api/runs/{id}/samples.parquet", get(api::samples_parquet))
+        .route("/api/plan/predict", post(api::predict))
+        .route("/api/plan/design", post(planning::design))
+        .route("/api/units/{serial}/noise", get(planning::unit_noise))
+        .route("/api/openapi.json", get(openapi::openapi_json))
+        .merge(handover::routes::reads())
+        .merge(ledger::routes::reads())
+        .route_layer(auth(api::Access::Read));
+    // What changes the station, its table or its records: `Access::Write`.
+    let writes = Router::new()
+        .route("/api/runs", post(api::create_run))
         .route("/api/runs/{id}/abort", post(api::abort_run))
         .route("/api/runs/{id}/resume", post(api::resume_run))
-        .route("/api/plan/predict", post(api::predict))
+        .route("/api/runs/{id}/retire", post(api::retire))
         .route("/api/table/move", post(table_api::table_move))
         .route("/api/table/rate", post(table_api::table_rate))
         .route("/api/table/stop", post(table_api::table_stop))
         .route("/api/table/home", post(table_api::table_home))
         .route("/api/table/park", post(table_api::table_park))
         .route("/api/table/clear", post(table_api::table_clear))
-        .route("/api/plan/design", post(planning::design))
-        .route("/api/units/{serial}/noise", get(planning::unit_noise))
-        .route("/api/openapi.json", get(openapi::openapi_json))
-        .merge(handover::routes::routes())
-        .merge(ledger::routes::routes())
-        .route_layer(axum::middleware::from_fn_with_state(
-            state.clone(),
-            api::require_token,
-        ))
-        .fallback(api_not_found);
+        .merge(handover::routes::writes())
+        .route_layer(auth(api::Access::Write));
+    let api = reads.merge(writes).fallback(api_not_found);
     Router::new()
         .route("/healthz", get(api::healthz))
         .merge(api)
@@ -130,7 +152,7 @@ pub struct Station {
     background: Vec<tokio::task::JoinHandle<()>>,
     writer_task: tokio::task::JoinHandle<()>,
     /// This process's hold on the database (released when the station is dropped).
-    _db_lock: Option<dblock::DbLock>,
+    _db_lock: Option<storage::DbLock>,
 }
 
 impl Station {
@@ -154,19 +176,36 @@ impl Station {
     pub async fn start_locked(
         config: Config,
         sim: Option<table_driver::sim::SimConfig>,
-        db_lock: Option<dblock::DbLock>,
+        db_lock: Option<storage::DbLock>,
     ) -> anyhow::Result<Station> {
         check_config(&config)?;
         let db_lock = match db_lock {
             Some(l) => Some(l),
-            None => dblock::DbLock::acquire(&config.db)?,
+            None => storage::DbLock::acquire(&config.db)?,
         };
-        let pool = storage::open(&config.db)
+        let store = storage::Store::open(&config.db)
             .await
             .with_context(|| format!("opening the database {}", config.db))?;
-        let interrupted = storage::mark_interrupted(&pool).await?;
-        if let Err(e) = handover::store::prepare(&pool).await {
+        let interrupted = store.mark_interrupted().await?;
+        if let Err(e) = store.prepare_space().await {
             tracing::warn!(error = %e, "incremental auto-vacuum not enabled; deletes use VACUUM");
+        }
+        // A database of an earlier version: its sample rows into chunks, before the
+        // writer or any request touches samples.
+        let converted = store
+            .convert_legacy_samples(None)
+            .await
+            .context("converting the samples of earlier runs into chunks")?;
+        if converted.samples > 0 {
+            match store.reclaim_space().await {
+                Ok(pages) => tracing::info!(
+                    freed_pages = pages,
+                    "space of the old sample rows given back"
+                ),
+                Err(e) => {
+                    tracing::warn!(error = %e, "samples converted, but the space was not given back")
+                }
+            }
         }
         for id in &interrupted {
             tracing::warn!(
@@ -174,13 +213,13 @@ impl Station {
                 "run was active when the station stopped: now interrupted"
             );
         }
-        let (writer, _stats, writer_task) = storage::Writer::spawn(pool.clone(), 256);
+        let (writer, _stats, writer_task) = store.spawn_writer(256);
         let shutdown = CancellationToken::new();
         let (devices, sim_side, mut background) =
             devices::Devices::connect(&config, sim, shutdown.clone()).await?;
         let state = AppState {
             config: Arc::new(config),
-            pool,
+            store,
             writer,
             devices,
             runs: run::RunManager::default(),
@@ -201,7 +240,7 @@ impl Station {
             checked,
             pending,
         )));
-        background.push(tokio::spawn(sweep_orphans(state.pool.clone())));
+        background.push(tokio::spawn(sweep_orphans(state.store.clone())));
         Ok(Station {
             state,
             sim: sim_side,
@@ -227,8 +266,11 @@ impl Station {
         for t in background {
             t.abort();
         }
+        let store = state.store.clone();
         drop(state);
         let _ = tokio::time::timeout(Duration::from_secs(5), writer_task).await;
+        // Last: the database's files are final when `stop` returns.
+        let _ = tokio::time::timeout(Duration::from_secs(5), store.close()).await;
     }
 }
 
@@ -264,8 +306,8 @@ pub async fn serve(
 
 /// Removes what a crash left of deleted runs (samples, steps, events, results of runs
 /// that no longer exist) and gives the space back, in the background after start-up.
-async fn sweep_orphans(pool: SqlitePool) {
-    match storage::sweep_orphans(&pool).await {
+async fn sweep_orphans(store: storage::Store) {
+    match store.sweep_orphans().await {
         Ok(s) if s.is_empty() => {}
         Ok(s) => {
             tracing::warn!(
@@ -275,7 +317,7 @@ async fn sweep_orphans(pool: SqlitePool) {
                 results = s.results,
                 "removed the rows of runs deleted before (a crash during DELETE left them)"
             );
-            match handover::store::reclaim(&pool).await {
+            match store.reclaim_space().await {
                 Ok(pages) => tracing::info!(freed_pages = pages, "space given back"),
                 Err(e) => tracing::warn!(error = %e, "swept, but the space was not given back"),
             }
@@ -366,7 +408,7 @@ async fn run_main(config: Config) -> anyhow::Result<()> {
     check_config(&config)?;
     // The database lock comes first: a second station on a held database exits before
     // it binds, opens a device or touches the database.
-    let db_lock = dblock::DbLock::acquire(&config.db)?;
+    let db_lock = storage::DbLock::acquire(&config.db)?;
     // The common soft limit of 1,024 open files is few for a server: up to the hard one.
     match http::raise_nofile_limit() {
         Ok((before, after)) if before < after => {

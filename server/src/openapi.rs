@@ -4,19 +4,16 @@
 //! body with the statuses served. `tests/tests/openapi.rs` validates real responses
 //! against it.
 //!
-//! Most bodies are the types their handlers build; run and step states and step kinds
-//! are the real enums (`crate::run`), named `RunStateName`, `StepStateName`,
-//! `StepKindName` here. Schema-only types remain below for what is stored as JSON and
-//! served as read: the run's result (`CalibrationResult`, `GoodnessOfFit`: the stored
-//! calibration with what `handover` adds), field by field.
-
-#![allow(dead_code)] // schema-only types: described, never built
+//! Every body is the type its handler serves (the run's result: `model::result`'s
+//! `RunResult`, `CalibrationResult`, `GoodnessOfFit`, the solver's `Calibration`); run
+//! and step states and step kinds are the real enums (`crate::run`), named
+//! `RunStateName`, `StepStateName`, `StepKindName` here. Left to describe by schema
+//! only: a run's stored plan (`RunPlan`, until the plan is decoded to a typed value).
 
 use axum::Json;
-use serde::Serialize;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
 use utoipa::openapi::{ContentBuilder, HttpMethod, RefOr, ResponseBuilder};
-use utoipa::{Modify, OpenApi, ToSchema};
+use utoipa::{Modify, OpenApi};
 
 use crate::api;
 use crate::api::Health;
@@ -41,19 +38,21 @@ use crate::station_view::StationView;
         api::run_events,
         api::get_result,
         api::samples_csv,
+        api::samples_parquet,
         api::abort_run,
         api::resume_run,
         api::predict,
         crate::handover::routes::calibration_json,
+        crate::handover::kalibr::kalibr_imu_yaml,
         crate::handover::routes::certificate_pdf,
         crate::handover::routes::repeatability,
         crate::handover::routes::delete_run,
         crate::handover::routes::drop_samples,
         crate::planning::design,
         crate::planning::unit_noise,
-        crate::ledger::routes::create_amendment,
+        crate::handover::routes::create_amendment,
         crate::ledger::routes::amendment_pdf,
-        crate::ledger::routes::retire,
+        api::retire,
         crate::ledger::routes::audit,
     ),
     components(schemas(
@@ -67,8 +66,9 @@ use crate::station_view::StationView;
         crate::error::ErrorBody,
         crate::storage::EventRow,
         calib_solver::Calibration,
-        CalibrationResult,
-        GoodnessOfFit,
+        crate::model::result::CalibrationResult,
+        crate::model::result::GoodnessOfFit,
+        crate::model::result::RunResult,
         calib_solver::acceptance::Criterion,
         calib_solver::acceptance::Acceptance,
         calib_solver::acceptance::ComponentVerdict,
@@ -76,15 +76,18 @@ use crate::station_view::StationView;
         calib_solver::acceptance::FitCheck,
         calib_solver::acceptance::FitConsistency,
         calib_solver::Prediction,
+        // `SensorModel<B>` flattens its bias member: the two kinds are referenced by name.
+        calib_solver::model::AccelerometerBias,
+        calib_solver::model::GyroBias,
         calib_solver::NoiseModel,
         calib_solver::TypeBInputs,
         calib_solver::TableGeometry,
         Health,
         StationView,
-        crate::run::RunState,
-        crate::run::StepKind,
-        crate::run::StepState,
-        crate::run::RunKind,
+        crate::model::RunState,
+        crate::model::StepKind,
+        crate::model::StepState,
+        crate::model::RunKind,
         crate::handover::Unit,
         crate::handover::RunMetadata,
         crate::handover::routes::CalibrationFile,
@@ -100,14 +103,15 @@ use crate::station_view::StationView;
         crate::planning::NoiseUsed,
         crate::planning::UnitNoise,
         crate::planning::PredictResponse,
-        crate::planning::RunPlan,
-        crate::planning::NoisePlan,
-        crate::planning::RunResult,
-        crate::run::noise::NoiseResult,
-        crate::run::noise::NoiseAccelerometer,
-        crate::run::noise::NoiseGyro,
-        crate::run::noise::AllanPointUg,
-        crate::run::noise::AllanPointDegH,
+        crate::model::RunPlan,
+        crate::model::NoisePlan,
+        crate::model::NoiseKind,
+        crate::model::EventKind,
+        crate::model::result::NoiseResult,
+        crate::model::result::NoiseAccelerometer,
+        crate::model::result::NoiseGyro,
+        crate::model::result::AllanPointUg,
+        crate::model::result::AllanPointDegH,
         calib_solver::design::Limiting,
         calib_solver::design::Shares,
         calib_solver::design::DefaultComparison,
@@ -115,7 +119,7 @@ use crate::station_view::StationView;
         crate::ledger::CertificateView,
         crate::ledger::AmendmentView,
         crate::ledger::Retired,
-        crate::ledger::store::AuditEntry,
+        crate::storage::AuditEntry,
         crate::ledger::routes::RetireRequest,
         crate::ledger::routes::AmendmentRequest,
     ))
@@ -267,34 +271,4 @@ fn optional_bodies(doc: &mut utoipa::openapi::OpenApi) {
             }
         }
     }
-}
-
-/// `GET /api/runs/{id}/result`: the solver's [`calib_solver::Calibration`] with what the
-/// handover adds (`handover::augment_result`).
-#[derive(Serialize, ToSchema)]
-pub struct CalibrationResult {
-    #[serde(flatten)]
-    calibration: calib_solver::Calibration,
-    /// The verdict by ILAC-G8's guarded rule; present when the run has an acceptance
-    /// criterion.
-    #[schema(nullable = false)]
-    #[serde(skip_serializing_if = "Option::is_none")]
-    acceptance: Option<calib_solver::acceptance::Acceptance>,
-    /// The χ² check of each accelerometer's fit in numbers and words; present when the
-    /// fit has χ² figures.
-    #[schema(nullable = false)]
-    #[serde(skip_serializing_if = "Option::is_none")]
-    goodness_of_fit: Option<GoodnessOfFit>,
-}
-
-/// The result's `goodness_of_fit`.
-#[derive(Serialize, ToSchema)]
-pub struct GoodnessOfFit {
-    /// One sentence over every accelerometer.
-    summary: String,
-    /// Below this p-value the residuals are too large for the stated noise.
-    p_low: f64,
-    /// Above this p-value the residuals are suspiciously small.
-    p_high: f64,
-    accelerometers: Vec<calib_solver::acceptance::FitCheck>,
 }

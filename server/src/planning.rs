@@ -12,9 +12,28 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 use crate::AppState;
-use crate::api::PredictRequest;
 use crate::error::{ApiError, ErrorBody, JsonBody};
-use crate::run_meta;
+use crate::model::result::NoiseResult;
+use crate::run::RunError;
+
+/// `POST /api/plan/predict` body.
+#[derive(Debug, Clone, Default, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PredictRequest {
+    pub plan: Option<Plan>,
+    pub imu: Option<ImuLayout>,
+    /// Predict a rank-deficient plan too (default false: 422); the body then has
+    /// `observable: false`, null figures for blind components and a `blind` list.
+    pub allow_unobservable: Option<bool>,
+    /// The noise model to predict with (default: the station's `--noise-*` flags).
+    pub noise: Option<NoiseInput>,
+    /// Predict with this unit's latest completed noise run.
+    pub serial: Option<String>,
+    /// What to predict (default `["lever_arms"]`); with `accelerometer_model` or
+    /// `gyro_model` the body has `model`, and a plan that leaves one of their figures
+    /// null is 422 naming it (unless `allow_unobservable`).
+    pub estimate: Option<Vec<calib_solver::model::Estimate>>,
+}
 
 /// A noise model given with a request (IEEE Std 952 convention, accelerometers).
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, Serialize, ToSchema)]
@@ -26,6 +45,9 @@ pub struct NoiseInput {
     pub bias_walk_ug_rts: f64,
     /// Bias instability (the ADEV floor), µg: informative, the prediction does not use it.
     pub bias_instability_ug: Option<f64>,
+    /// Gyro angle random walk, °/√h (the model's gyro figures; default the station's
+    /// `--noise-gyro-arw-deg-rth`).
+    pub gyro_arw_deg_rth: Option<f64>,
 }
 
 /// The noise model used, and where it came from.
@@ -33,25 +55,32 @@ pub struct NoiseInput {
 pub struct NoiseUsed {
     pub white_ug_rthz: f64,
     pub bias_walk_ug_rts: f64,
+    /// Gyro angle random walk, °/√h (a noise run: the largest over its gyros).
+    pub gyro_arw_deg_rth: f64,
     /// `request`, `noise_run` or `station` (the `--noise-*` flags).
     pub source: String,
     /// The noise run's id when `source` is `noise_run`.
     pub run: Option<String>,
 }
 
-/// The figures of a unit's noise run used for planning: the largest white noise and the
-/// largest bias walk over its accelerometers (the worst one limits every plan).
-fn noise_from_result(result: &serde_json::Value) -> Option<(f64, f64)> {
-    let accs = result["accelerometers"].as_array()?;
-    let mut white: Option<f64> = None;
-    let mut walk: Option<f64> = None;
-    for a in accs {
-        let w = a["white_ug_rthz"].as_f64()?;
-        let k = a["bias_walk_ug_rts"].as_f64()?;
-        white = Some(white.map_or(w, |v| v.max(w)));
-        walk = Some(walk.map_or(k, |v| v.max(k)));
+impl From<NoiseUsed> for crate::model::StoredNoise {
+    fn from(n: NoiseUsed) -> Self {
+        crate::model::StoredNoise {
+            white_ug_rthz: n.white_ug_rthz,
+            bias_walk_ug_rts: n.bias_walk_ug_rts,
+            source: n.source,
+            run: n.run,
+        }
     }
-    Some((white?, walk?))
+}
+
+/// The largest angle random walk over a noise run's gyros, °/√h.
+fn gyro_arw_of(result: &NoiseResult) -> Option<f64> {
+    result
+        .gyros
+        .iter()
+        .filter_map(|g| g.arw_deg_rth)
+        .reduce(f64::max)
 }
 
 /// Largest relative standard uncertainty of a bias walk K a noise run may have for the
@@ -68,13 +97,13 @@ pub const WALK_DURATION_FACTOR: f64 = 10.0;
 /// relative standard uncertainty above [`WALK_REL_U_MAX`], or a run shorter than
 /// [`WALK_DURATION_FACTOR`] × the crossover τ = √3·N/K where white noise N and walk K
 /// contribute alike (ADEV N/√τ = K·√(τ/3)).
-pub fn walk_warnings(run: i64, result: &serde_json::Value) -> Vec<String> {
-    let duration = result["duration_s"].as_f64();
+pub fn walk_warnings(run: i64, result: &NoiseResult) -> Vec<String> {
+    let duration = Some(result.duration_s);
     let mut out = Vec::new();
-    for a in result["accelerometers"].as_array().into_iter().flatten() {
-        let i = a["index"].as_u64().unwrap_or(0);
-        let n = a["white_ug_rthz"].as_f64();
-        let (Some(k), Some(n)) = (a["bias_walk_ug_rts"].as_f64().filter(|k| *k > 0.0), n) else {
+    for a in &result.accelerometers {
+        let i = a.index;
+        let n = a.white_ug_rthz;
+        let (Some(k), Some(n)) = (a.bias_walk_ug_rts.filter(|k| *k > 0.0), n) else {
             out.push(format!(
                 "noise run {run} did not resolve accelerometer {i}'s bias random walk (no K \
                  estimated): the design's drift term is a guess; record a longer noise run \
@@ -87,7 +116,7 @@ pub fn walk_warnings(run: i64, result: &serde_json::Value) -> Vec<String> {
         let mut why = Vec::new();
         // K's uncertainty falls about as 1/√duration.
         let mut advised_s = needed_s;
-        if let Some(u) = a["bias_walk_ug_rts_u"].as_f64()
+        if let Some(u) = a.bias_walk_ug_rts_u
             && u / k > WALK_REL_U_MAX
         {
             if let Some(d) = duration {
@@ -124,10 +153,10 @@ pub async fn resolve_noise(
     state: &AppState,
     noise: Option<NoiseInput>,
     serial: Option<&str>,
-) -> Result<(NoiseModel, NoiseUsed), ApiError> {
+) -> Result<(NoiseModel, NoiseUsed), RunError> {
     let rate_hz = state.config.imu_rate;
     match (noise, serial) {
-        (Some(_), Some(_)) => Err(ApiError::invalid(
+        (Some(_), Some(_)) => Err(RunError::invalid(
             "noise",
             "give either noise or serial, not both",
         )),
@@ -139,9 +168,10 @@ pub async fn resolve_noise(
                     "noise.bias_instability_ug",
                     n.bias_instability_ug.unwrap_or(0.0),
                 ),
+                ("noise.gyro_arw_deg_rth", n.gyro_arw_deg_rth.unwrap_or(0.0)),
             ] {
                 if !(v.is_finite() && (0.0..1e6).contains(&v)) {
-                    return Err(ApiError::invalid(
+                    return Err(RunError::invalid(
                         f,
                         format!("{f} must be a number ≥ 0 (and below 10⁶)"),
                     ));
@@ -156,6 +186,9 @@ pub async fn resolve_noise(
                 NoiseUsed {
                     white_ug_rthz: n.white_ug_rthz,
                     bias_walk_ug_rts: n.bias_walk_ug_rts,
+                    gyro_arw_deg_rth: n
+                        .gyro_arw_deg_rth
+                        .unwrap_or(state.config.noise_gyro_arw_deg_rth),
                     source: "request".into(),
                     run: None,
                 },
@@ -164,10 +197,12 @@ pub async fn resolve_noise(
         (None, Some(serial)) => {
             let serial = serial.trim();
             if serial.is_empty() {
-                return Err(ApiError::invalid("serial", "serial must not be empty"));
+                return Err(RunError::invalid("serial", "serial must not be empty"));
             }
-            let Some((id, json, _)) = run_meta::latest_noise_run(&state.pool, serial).await? else {
-                return Err(ApiError::invalid(
+            let Some(crate::storage::NoiseRun { id, result, .. }) =
+                state.store.latest_noise_run(serial).await?
+            else {
+                return Err(RunError::invalid(
                     "serial",
                     format!(
                         "unit {serial:?} has no completed noise run: record one (POST /api/runs \
@@ -175,9 +210,8 @@ pub async fn resolve_noise(
                     ),
                 ));
             };
-            let v: serde_json::Value = serde_json::from_str(&json).map_err(anyhow::Error::from)?;
-            let (white, walk) = noise_from_result(&v).ok_or_else(|| {
-                ApiError::Internal(anyhow::anyhow!("noise run {id} has no figures"))
+            let (white, walk) = result.planning_figures().ok_or_else(|| {
+                RunError::Internal(anyhow::anyhow!("noise run {id} has no figures"))
             })?;
             Ok((
                 NoiseModel {
@@ -188,6 +222,8 @@ pub async fn resolve_noise(
                 NoiseUsed {
                     white_ug_rthz: white,
                     bias_walk_ug_rts: walk,
+                    gyro_arw_deg_rth: gyro_arw_of(&result)
+                        .unwrap_or(state.config.noise_gyro_arw_deg_rth),
                     source: "noise_run".into(),
                     run: Some(id.to_string()),
                 },
@@ -200,6 +236,7 @@ pub async fn resolve_noise(
                 NoiseUsed {
                     white_ug_rthz: n.noise_density_ug_rthz,
                     bias_walk_ug_rts: n.bias_random_walk_ug_rts,
+                    gyro_arw_deg_rth: state.config.noise_gyro_arw_deg_rth,
                     source: "station".into(),
                     run: None,
                 },
@@ -208,28 +245,14 @@ pub async fn resolve_noise(
     }
 }
 
-/// The noise model a lever-arm run of unit `serial` is solved with: its latest noise
-/// run's, stored in the run's station record (`None`: the station's flags).
-pub async fn noise_for_unit(
-    state: &AppState,
-    serial: Option<&str>,
-) -> Result<Option<NoiseUsed>, ApiError> {
-    let Some(serial) = serial else {
-        return Ok(None);
-    };
-    match resolve_noise(state, None, Some(serial)).await {
-        Ok((_, used)) => Ok(Some(used)),
-        Err(ApiError::Invalid { .. }) => Ok(None),
-        Err(e) => Err(e),
-    }
-}
-
-/// `POST /api/plan/predict` with the request's noise model (the body gains `noise`).
-pub async fn predict(state: &AppState, req: PredictRequest) -> Result<PredictResponse, ApiError> {
+/// `POST /api/plan/predict` with the request's noise model (the body gains `noise`, and
+/// `model` when `estimate` asks for the error model).
+pub async fn predict(state: &AppState, req: PredictRequest) -> Result<PredictResponse, RunError> {
     let plan = req.plan.unwrap_or_default();
     let imu = req.imu.unwrap_or_default();
     let allow = req.allow_unobservable.unwrap_or(false);
-    crate::run::validate(state, &plan, &imu, allow)?;
+    let estimate = estimate_of(req.estimate)?;
+    crate::run::validate(&state.config, &plan, &imu, allow)?;
     let (noise, used) = resolve_noise(state, req.noise, req.serial.as_deref()).await?;
     let prediction = crate::solve::predict_with_noise(
         state,
@@ -238,11 +261,69 @@ pub async fn predict(state: &AppState, req: PredictRequest) -> Result<PredictRes
         &calib_solver::TableGeometry::default(),
         &noise,
     )
-    .map_err(|e| ApiError::invalid("plan", e))?;
+    .map_err(|e| RunError::invalid("plan", e))?;
+    let model = predicted_model(state, &plan, &imu, &noise, &used, &estimate, allow)?;
     Ok(PredictResponse {
         prediction,
+        model,
         noise: used,
     })
+}
+
+/// `estimate` checked: the default `["lever_arms"]`, an empty list refused.
+fn estimate_of(
+    estimate: Option<Vec<calib_solver::model::Estimate>>,
+) -> Result<Vec<calib_solver::model::Estimate>, RunError> {
+    match estimate {
+        None => Ok(vec![calib_solver::model::Estimate::LeverArms]),
+        Some(e) if e.is_empty() => Err(RunError::invalid(
+            "estimate",
+            "estimate must name at least one of lever_arms, accelerometer_model, gyro_model",
+        )),
+        Some(e) => Ok(e),
+    }
+}
+
+/// The plan's predicted error model when `estimate` asks for it (`None` otherwise); a
+/// figure asked for that the plan leaves null is 422 on `estimate`, named with the
+/// reason, unless `allow` (then it is null in the body, as in a run's result).
+fn predicted_model(
+    state: &AppState,
+    plan: &Plan,
+    imu: &ImuLayout,
+    noise: &NoiseModel,
+    used: &NoiseUsed,
+    estimate: &[calib_solver::model::Estimate],
+    allow: bool,
+) -> Result<Option<calib_solver::model::ErrorModel>, RunError> {
+    if estimate
+        .iter()
+        .all(|e| *e == calib_solver::model::Estimate::LeverArms)
+    {
+        return Ok(None);
+    }
+    let model = calib_solver::model::predict(
+        plan,
+        imu,
+        noise,
+        &calib_solver::model::GyroNoise {
+            arw_deg_rth: used.gyro_arw_deg_rth,
+        },
+        &state.config.type_b(),
+        state.config.site_latitude_deg,
+    )
+    .map_err(|e| RunError::invalid(e.field.clone(), e.to_string()))?;
+    let missing = calib_solver::model::unobserved(&model, estimate);
+    if !missing.is_empty() && !allow {
+        return Err(RunError::invalid(
+            "estimate",
+            format!(
+                "the plan does not observe what estimate asks for: {}",
+                missing.join("; ")
+            ),
+        ));
+    }
+    Ok(Some(model))
 }
 
 /// `POST /api/plan/predict`'s answer: the prediction (a blind component's figures null)
@@ -251,6 +332,12 @@ pub async fn predict(state: &AppState, req: PredictRequest) -> Result<PredictRes
 pub struct PredictResponse {
     #[serde(flatten)]
     pub prediction: calib_solver::Prediction,
+    /// With `estimate` naming `accelerometer_model` or `gyro_model`: the figures the
+    /// plan is expected to give, with the result's member names (`result.model`): their
+    /// standard and expanded uncertainties and budgets are the prediction, the values
+    /// those of the nominal unit predicted (zero bias and scale error, nominal axes).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub model: Option<calib_solver::model::ErrorModel>,
     pub noise: NoiseUsed,
 }
 
@@ -264,6 +351,10 @@ pub struct DesignRequest {
     pub noise: Option<NoiseInput>,
     /// Design for this unit's latest completed noise run.
     pub serial: Option<String>,
+    /// What to design for (default `["lever_arms"]`): with `accelerometer_model` the
+    /// plan adds β = ±90° and 180° (±135° within a shorter travel); figures no plan
+    /// observes (a gyro bias without `--site-latitude-deg`) are 422 naming them.
+    pub estimate: Option<Vec<calib_solver::model::Estimate>>,
 }
 
 /// `POST /api/plan/design` answer.
@@ -281,6 +372,8 @@ pub struct DesignResponse {
     /// The default plan under the same model: worst U, duration, whether it fits.
     pub default_plan: calib_solver::design::DefaultComparison,
     pub noise: NoiseUsed,
+    /// The rate ceiling designed within, °/s: `--max-rate-dps`, or the controller's
+    /// own rate limit on the spun axis when lower.
     pub max_rate_dps: f64,
     /// Candidate plans predicted, and the time the design took.
     pub candidates: usize,
@@ -289,6 +382,25 @@ pub struct DesignResponse {
     /// the bias random walk (its K uncertain by more than 50 %, or the run shorter than
     /// 10 × the white/walk crossover τ). Empty when nothing is.
     pub warnings: Vec<String>,
+}
+
+/// What the designer may choose within: the station's `--max-rate-dps` and, where the
+/// controller states its own ceilings (Acutrol3000 `:LIM:ABS?`, read at connect), the
+/// spun axis's rate limit and the middle axis's travel, so that a designed plan is one
+/// `POST /api/runs` accepts.
+fn design_limits(state: &AppState) -> DesignLimits {
+    let geometry = crate::run::geometry(&state.config);
+    let controller = state.devices.table.snapshot().limits;
+    let defaults = DesignLimits::default();
+    let rate = crate::run::request::rate_ceiling_dps(&geometry, &controller);
+    DesignLimits {
+        max_rate_dps: rate.map_or(state.config.max_rate_dps, |r| {
+            r.min(state.config.max_rate_dps)
+        }),
+        beta_limit_deg: crate::run::request::beta_travel_deg(&geometry, &controller)
+            .map_or(defaults.beta_limit_deg, |b| b.min(defaults.beta_limit_deg)),
+        ..defaults
+    }
 }
 
 #[utoipa::path(post, path = "/api/plan/design", request_body = DesignRequest,
@@ -300,48 +412,58 @@ pub async fn design(
 ) -> Result<Json<DesignResponse>, ApiError> {
     let imu = req.imu.unwrap_or_default();
     imu.validate()
-        .map_err(|e| ApiError::invalid(e.field.clone(), e.to_string()))?;
+        .map_err(|e| RunError::invalid(e.field.clone(), e.to_string()))?;
+    let estimate = estimate_of(req.estimate)?;
     let (noise, used) = resolve_noise(&state, req.noise, req.serial.as_deref()).await?;
-    let limits = DesignLimits {
-        max_rate_dps: state.config.max_rate_dps,
-        ..DesignLimits::default()
+    let target = calib_solver::design::Target {
+        estimate: estimate.clone(),
+        gyro: calib_solver::model::GyroNoise {
+            arw_deg_rth: used.gyro_arw_deg_rth,
+        },
+        latitude_deg: state.config.site_latitude_deg,
     };
+    let limits = design_limits(&state);
     let type_b = state.config.type_b();
     let budget = req.time_budget_s;
     let imu2 = imu.clone();
     let started = std::time::Instant::now();
     let designed: DesignedPlan = tokio::task::spawn_blocking(move || {
-        calib_solver::design::design(
+        calib_solver::design::design_for(
             &imu2,
             &calib_solver::TableGeometry::default(),
             &noise,
             &type_b,
             budget,
             &limits,
+            &target,
         )
     })
     .await
     .map_err(|e| ApiError::Internal(e.into()))?
     .map_err(|e| match e {
         calib_solver::design::DesignError::Invalid(p) => {
-            ApiError::invalid(p.field.clone(), p.to_string())
+            RunError::invalid(p.field.clone(), p.to_string())
         }
-        e => ApiError::invalid("time_budget_s", e.to_string()),
+        e @ calib_solver::design::DesignError::Unobservable(_) => {
+            RunError::invalid("estimate", e.to_string())
+        }
+        e => RunError::invalid("time_budget_s", e.to_string()),
     })?;
     let design_ms = started.elapsed().as_secs_f64() * 1e3;
     let warnings = match (&used.run, req.serial.as_deref()) {
-        (Some(_), Some(serial)) => {
-            match run_meta::latest_noise_run(&state.pool, serial.trim()).await? {
-                Some((id, json, _)) => serde_json::from_str(&json)
-                    .map(|v| walk_warnings(id, &v))
-                    .unwrap_or_default(),
-                None => Vec::new(),
-            }
-        }
+        (Some(_), Some(serial)) => match state.store.latest_noise_run(serial.trim()).await? {
+            Some(n) => walk_warnings(n.id, &n.result),
+            None => Vec::new(),
+        },
         _ => Vec::new(),
     };
     // The plan is checked exactly as POST /api/runs will check it.
-    crate::run::validate(&state, &designed.plan, &imu, false)?;
+    crate::run::validate(&state.config, &designed.plan, &imu, false)?;
+    crate::run::request::check_controller_limits(
+        &designed.plan,
+        &crate::run::geometry(&state.config),
+        &state.devices.table.snapshot().limits,
+    )?;
     let prediction = crate::solve::predict_with_noise(
         &state,
         &designed.plan,
@@ -349,18 +471,19 @@ pub async fn design(
         &calib_solver::TableGeometry::default(),
         &noise,
     )
-    .map_err(|e| ApiError::invalid("plan", e))?;
+    .map_err(|e| RunError::invalid("plan", e))?;
     Ok(Json(DesignResponse {
         plan: designed.plan,
         predicted: PredictResponse {
             prediction,
+            model: designed.model,
             noise: used.clone(),
         },
         worst_expanded_mm: designed.worst_expanded_mm,
         limiting: designed.limiting,
         default_plan: designed.default_plan,
         noise: used,
-        max_rate_dps: state.config.max_rate_dps,
+        max_rate_dps: limits.max_rate_dps,
         candidates: designed.candidates,
         design_ms,
         warnings,
@@ -375,34 +498,7 @@ pub struct UnitNoise {
     pub run: String,
     pub finished_at: Option<String>,
     /// Its result (`GET /api/runs/{run}/result`).
-    #[schema(value_type = crate::run::noise::NoiseResult)]
-    pub result: serde_json::Value,
-}
-
-/// A run's plan as `GET /api/runs/{id}` shows it (schema only): a lever-arm run's
-/// plan, or what a noise run records.
-#[derive(Serialize, ToSchema)]
-#[serde(untagged)]
-pub enum RunPlan {
-    LeverArm(Plan),
-    Noise(NoisePlan),
-}
-
-/// A noise run's "plan": the IMU at rest for `duration_s` of the sample clock.
-#[derive(Serialize, ToSchema)]
-pub struct NoisePlan {
-    /// Always `noise`.
-    pub kind: String,
-    pub duration_s: f64,
-}
-
-/// `GET /api/runs/{id}/result` (schema only): a lever-arm calibration or a noise run's
-/// Allan analysis (`"kind": "noise"`).
-#[derive(Serialize, ToSchema)]
-#[serde(untagged)]
-pub enum RunResult {
-    LeverArm(Box<crate::openapi::CalibrationResult>),
-    Noise(crate::run::noise::NoiseResult),
+    pub result: NoiseResult,
 }
 
 #[utoipa::path(get, path = "/api/units/{serial}/noise", params(("serial" = String, Path)),
@@ -412,7 +508,11 @@ pub async fn unit_noise(
     State(state): State<AppState>,
     Path(serial): Path<String>,
 ) -> Result<Json<UnitNoise>, ApiError> {
-    let Some((id, json, finished_at)) = run_meta::latest_noise_run(&state.pool, &serial).await?
+    let Some(crate::storage::NoiseRun {
+        id,
+        result,
+        finished_at,
+    }) = state.store.latest_noise_run(&serial).await?
     else {
         return Err(ApiError::NotFound(format!(
             "a completed noise run of unit {serial:?}"
@@ -422,19 +522,40 @@ pub async fn unit_noise(
         serial,
         run: id.to_string(),
         finished_at,
-        result: serde_json::from_str(&json).map_err(anyhow::Error::from)?,
+        result,
     }))
 }
 
 #[cfg(test)]
 mod tests {
     use super::walk_warnings;
-    use serde_json::json;
+    use crate::model::result::{NoiseAccelerometer, NoiseResult};
 
-    fn run(duration_s: f64, n: f64, k: Option<f64>, k_u: Option<f64>) -> serde_json::Value {
-        json!({"kind": "noise", "duration_s": duration_s, "accelerometers": [
-            {"index": 1, "white_ug_rthz": n, "bias_walk_ug_rts": k, "bias_walk_ug_rts_u": k_u}
-        ]})
+    fn run(duration_s: f64, n: f64, k: Option<f64>, k_u: Option<f64>) -> NoiseResult {
+        NoiseResult {
+            kind: "noise".into(),
+            duration_s,
+            rate_hz: 100.0,
+            first_index: 0,
+            last_index: 0,
+            samples: 0,
+            lost: 0,
+            tau0_s: 0.01,
+            convention: String::new(),
+            accelerometers: vec![NoiseAccelerometer {
+                index: 1,
+                white_ug_rthz: Some(n),
+                white_ug_rthz_u: None,
+                bias_walk_ug_rts: k,
+                bias_walk_ug_rts_u: k_u,
+                bias_instability_ug: None,
+                bias_instability_ug_u: None,
+                bias_instability_ieee952_ug: None,
+                reduced_chi2: None,
+                allan: Vec::new(),
+            }],
+            gyros: Vec::new(),
+        }
     }
 
     #[test]

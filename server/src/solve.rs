@@ -5,8 +5,7 @@ use calib_solver::geometry::TableGeometry;
 use calib_solver::{ImuLayout, Plan, PositionData, SolveInput, StaticStats};
 
 use crate::AppState;
-use crate::run::StepStats;
-use crate::storage::StepRow;
+use crate::model::{StepRow, StepStats};
 
 /// Solves the lever arms and the error model from a run's steps (every one finished, its statistics in
 /// [`StepRow::stats`]) with the run's noise model and Type B inputs.

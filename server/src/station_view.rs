@@ -216,7 +216,7 @@ impl StationView {
         let mut view = StationView::new(
             devices,
             active,
-            crate::table_geometry::configured(&state.config),
+            state.config.geometry(),
             state.config.park_deg.0,
         );
         view.table.found_moving = state.table_rest.last();

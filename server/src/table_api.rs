@@ -1,5 +1,5 @@
 //! The table outside a run (`service-contract.md` "The table outside a run"): manual
-//! move, rate, stop, home and park over REST, plus `--park-deg`.
+//! move, rate, stop, home and park over REST (`--park-deg` is `config::ParkDeg`).
 //!
 //! Every command goes through the station's one table client task (the same
 //! `TableHandle` runs use), so nothing else talks to the controller meanwhile. Each
@@ -8,9 +8,6 @@
 //! controller accepted every line (progress shows in `GET /api/station`), `409` while a
 //! run is active (stop excepted: it aborts the run), `422` for a bad body or a refusal
 //! (the controller's `!`/`#` text quoted), `503` while the table is disconnected.
-
-use std::fmt;
-use std::str::FromStr;
 
 use axum::Json;
 use axum::extract::State;
@@ -21,51 +18,6 @@ use utoipa::ToSchema;
 
 use crate::AppState;
 use crate::error::{ApiError, ErrorBody, JsonBody};
-
-/// `--park-deg A1,A2,A3`: controller angles of axes 1, 2, 3 where a completed run, and
-/// `POST /api/table/park`, leave the table.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct ParkDeg(pub [f64; 3]);
-
-impl Default for ParkDeg {
-    fn default() -> Self {
-        ParkDeg([0.0; 3])
-    }
-}
-
-impl FromStr for ParkDeg {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        let bad = || format!("{s:?}: expected three angles A1,A2,A3 in degrees, e.g. 0,0,0");
-        let v: Vec<f64> = s
-            .split(',')
-            .map(|x| x.trim().parse::<f64>())
-            .collect::<Result<_, _>>()
-            .map_err(|_| bad())?;
-        match v[..] {
-            [a, b, c] => {
-                for (i, x) in [a, b, c].iter().enumerate() {
-                    if !(x.is_finite() && x.abs() <= 360.0) {
-                        return Err(format!(
-                            "{s:?}: the angle of axis {} must be within ±360°",
-                            i + 1
-                        ));
-                    }
-                }
-                Ok(ParkDeg([a, b, c]))
-            }
-            _ => Err(bad()),
-        }
-    }
-}
-
-impl fmt::Display for ParkDeg {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let [a, b, c] = self.0;
-        write!(f, "{a},{b},{c}")
-    }
-}
 
 // ---------------------------------------------------------------------------------
 // Bodies
@@ -236,9 +188,7 @@ const LIMITED_DEG: f64 = 180.0;
 impl Limits {
     fn of(state: &AppState) -> Limits {
         Limits {
-            continuous: crate::table_geometry::configured(&state.config)
-                .outer
-                .controller_axis,
+            continuous: state.config.geometry().outer.controller_axis,
             max_rate_dps: state.config.max_rate_dps,
         }
     }
@@ -711,21 +661,6 @@ pub struct TableApiDoc;
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn park_deg_parses_three_angles_and_names_the_problem() {
-        assert_eq!("0,0,0".parse::<ParkDeg>(), Ok(ParkDeg([0.0; 3])));
-        assert_eq!(
-            " 90, -45 ,10.5".parse::<ParkDeg>(),
-            Ok(ParkDeg([90.0, -45.0, 10.5]))
-        );
-        assert_eq!(ParkDeg([90.0, -45.0, 10.5]).to_string(), "90,-45,10.5");
-        for bad in ["", "1,2", "1,2,3,4", "a,b,c", "0,0,nan"] {
-            assert!(bad.parse::<ParkDeg>().is_err(), "{bad}");
-        }
-        let e = "0,400,0".parse::<ParkDeg>().unwrap_err();
-        assert!(e.contains("axis 2"), "{e}");
-    }
 
     #[test]
     fn a_stop_body_names_one_axis_or_stops_them_all() {

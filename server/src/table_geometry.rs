@@ -11,8 +11,6 @@ use std::str::FromStr;
 use calib_solver::geometry::{AxisMap, TableGeometry};
 use table_driver::table::{AxisWiring, Wiring};
 
-use crate::Config;
-
 /// A `--table-geometry` file, parsed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GeometryFile {
@@ -45,15 +43,6 @@ pub fn to_solver(w: &Wiring) -> TableGeometry {
         middle: map(w.middle),
         inner: map(w.inner),
     }
-}
-
-/// The geometry in force: `--table-geometry`'s, else the method's default.
-pub fn configured(config: &Config) -> TableGeometry {
-    config
-        .table_geometry
-        .as_ref()
-        .map(|g| to_solver(&g.wiring))
-        .unwrap_or_default()
 }
 
 #[cfg(test)]

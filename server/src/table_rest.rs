@@ -189,7 +189,7 @@ pub async fn bring_to_rest(
             .writer
             .send(Write::Event {
                 run_id: id,
-                kind: "table".into(),
+                kind: crate::model::EventKind::Table,
                 message: message.clone(),
             })
             .await;

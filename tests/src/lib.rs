@@ -1,10 +1,13 @@
 //! Shared helpers for the station's end-to-end tests: start a station (in process on
-//! the built-in simulator, or as a process), talk HTTP to it, wait for run states, and
-//! compare a result with the simulator's truth. [`no_socket`]: the same station without
-//! a socket (requests through its `Router`).
+//! the built-in simulator, or as a process), start the pty simulator, talk HTTP to it,
+//! wait for run and station states, and compare a result with the simulator's truth.
+//! [`no_socket`]: the same station without a socket (requests through its `Router`);
+//! [`raw_http`]: requests written byte for byte; [`disk`]: tmpfs and read-only mounts;
+//! [`browser`]: the headless Chromium of the browser tests.
 
 use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::path::PathBuf;
+use std::process::{Child, ChildStdout, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -13,7 +16,18 @@ use server::{Config, Station};
 use table_driver::sim::{FaultHandle, SimConfig, SimMonitor, SimTruth};
 use tokio::sync::oneshot;
 
+pub mod browser;
+pub mod disk;
 pub mod no_socket;
+pub mod raw_http;
+
+/// Where a test leaves what a person may want to look at afterwards (screenshots,
+/// certificates): `tests/artifacts/<name>`.
+pub fn artifact(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("artifacts")
+        .join(name)
+}
 
 /// Polls run `id`'s body (`fetch`) every 50 ms until `pred` holds; fails naming the last
 /// body once `timeout` has passed. Shared by [`Api`] and [`no_socket::OneShot`].
@@ -46,6 +60,24 @@ pub fn has_ended(v: &Value) -> bool {
         v["state"].as_str(),
         Some("completed" | "failed" | "aborted" | "interrupted")
     )
+}
+
+/// Whether a run body's progress is at step `index` (0-based) or later.
+pub fn reached_step(index: i64) -> impl Fn(&Value) -> bool {
+    move |v| {
+        v["progress"]["step_index"]
+            .as_i64()
+            .is_some_and(|i| i >= index)
+    }
+}
+
+/// Whether a run body's current step is named with `text` (`"rotation"`, `"azimuth"`).
+pub fn in_step(text: &str) -> impl Fn(&Value) -> bool + '_ {
+    move |v| {
+        v["progress"]["step"]
+            .as_str()
+            .is_some_and(|s| s.contains(text))
+    }
 }
 
 /// The short plan of the issue: 3 s dwell, 1 s settle, 12 revolutions at 180 °/s,
@@ -82,8 +114,7 @@ impl InProcess {
 
     pub async fn start_with(extra: &[&str], sim: SimConfig) -> Result<InProcess> {
         let dir = tempfile::tempdir()?;
-        let db = format!("sqlite://{}/station.db", dir.path().display());
-        Self::start_on(&db, extra, sim, dir).await
+        Self::start_on(&sqlite_url(dir.path()), extra, sim, dir).await
     }
 
     /// Starts a station on the database `db` (a URL); `dir` is kept until shutdown.
@@ -231,6 +262,39 @@ impl Api {
     pub async fn wait_end(&self, id: &str, timeout: Duration) -> Result<Value> {
         self.wait_run(id, timeout, has_ended).await
     }
+
+    /// Polls `GET /api/station` (every 100 ms, each answer a 200) until `pred` holds
+    /// for it; panics naming `what` and the last body once `timeout` has passed.
+    pub async fn wait_station(
+        &self,
+        what: &str,
+        timeout: Duration,
+        pred: impl Fn(&Value) -> bool,
+    ) -> Value {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let (status, v) = self.get("/api/station").await.unwrap();
+            assert_eq!(status, 200, "GET /api/station: {v}");
+            if pred(&v) {
+                return v;
+            }
+            assert!(Instant::now() < deadline, "{what}: not reached; last {v}");
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+    }
+
+    /// POSTs `body` to `path` and asserts the refusal: status `status` and an `error`
+    /// that contains `says`. Returns the body (for its `field`).
+    pub async fn post_refused(&self, path: &str, body: &Value, status: u16, says: &str) -> Value {
+        let (got, v) = self.post(path, Some(body)).await.unwrap();
+        assert_eq!(got, status, "POST {path} {body}: {v}");
+        let error = v["error"].as_str().unwrap_or_default();
+        assert!(
+            error.contains(says),
+            "POST {path} {body}: the error does not say {says:?}: {v}"
+        );
+        v
+    }
 }
 
 /// Asserts every component of every accelerometer's ρ0 is within its expanded
@@ -302,6 +366,63 @@ impl Drop for Proc {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
+}
+
+/// The pty simulator (`pty-sim`) as a process: its table address (a pty path, or
+/// `tcp:…`), IMU pty path and truth, as it printed them, and the rest of its standard
+/// output line by line (the Acutrol3000 simulator's `INTERLOCK …` lines). Dropping
+/// `lines` closes the pipe; keep it (or drain it) where the simulator prints more.
+pub struct PtySim {
+    pub proc: Proc,
+    pub table: String,
+    pub imu: String,
+    pub truth: SimTruth,
+    pub lines: std::io::Lines<BufReader<ChildStdout>>,
+}
+
+/// Spawns the pty simulator `exe` with `args` and reads its `TABLE=`, `IMU=` and
+/// `TRUTH=` lines (its ptys, or links to them, exist then).
+pub fn spawn_pty_sim(exe: &str, args: &[&str]) -> Result<PtySim> {
+    let mut child = Command::new(exe)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .with_context(|| format!("spawning {exe}"))?;
+    let out = child.stdout.take().context("stdout")?;
+    let proc = Proc(child);
+    let mut lines = BufReader::new(out).lines();
+    let mut get = |key: &str| -> Result<String> {
+        let l = lines
+            .next()
+            .with_context(|| format!("{exe} ended before printing {key}="))??;
+        l.strip_prefix(&format!("{key}="))
+            .map(str::to_string)
+            .with_context(|| format!("{exe} printed {l:?}, not {key}=…"))
+    };
+    let (table, imu, truth) = (get("TABLE")?, get("IMU")?, get("TRUTH")?);
+    let truth = serde_json::from_str(&truth).with_context(|| format!("TRUTH={truth}"))?;
+    Ok(PtySim {
+        proc,
+        table,
+        imu,
+        truth,
+        lines,
+    })
+}
+
+/// The URL of a fresh SQLite database `station.db` in `dir`.
+pub fn sqlite_url(dir: &std::path::Path) -> String {
+    format!("sqlite://{}/station.db", dir.display())
+}
+
+/// Spawns the station binary on the database `db` (a URL), listening on a free loopback
+/// port, with `extra` flags; as [`spawn_station`].
+pub fn spawn_station_on(exe: &str, db: &str, extra: &[&str]) -> Result<(Proc, String)> {
+    let mut args = vec!["--listen", "127.0.0.1:0", "--db", db];
+    args.extend_from_slice(extra);
+    spawn_station(exe, &args)
 }
 
 /// Spawns the station binary with `args`; waits for its "station ready" log line and

@@ -4,14 +4,14 @@
 //! naming it), a latched controller fault failing the run with the controller's text,
 //! and SIGTERM mid-run leaving every interlock open (the simulator's record).
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use serde_json::{Value, json};
 use station_tests::{
-    Api, InProcess, Proc, assert_within_k_uncertainty, has_ended, short_plan, spawn_station,
+    Api, InProcess, Proc, PtySim, assert_within_k_uncertainty, has_ended, in_step, short_plan,
+    spawn_pty_sim, spawn_station_on, sqlite_url,
 };
 use table_driver::sim::SimConfig;
 use table_driver::sim::table_model::SimDialect;
@@ -37,23 +37,13 @@ fn acl_sim(framing: &str, tcp: bool) -> AclSim {
     if tcp {
         args.extend(["--tcp", "127.0.0.1:0"]);
     }
-    let mut child: Child = Command::new(PTY_SIM)
-        .args(&args)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let out = child.stdout.take().unwrap();
-    let proc = Proc(child);
-    let mut lines = BufReader::new(out).lines();
-    let mut get = |key: &str| {
-        let l = lines.next().unwrap().unwrap();
-        l.strip_prefix(&format!("{key}="))
-            .unwrap_or_else(|| panic!("{l}"))
-            .to_string()
-    };
-    let (table, imu, truth) = (get("TABLE"), get("IMU"), get("TRUTH"));
+    let PtySim {
+        proc,
+        table,
+        imu,
+        truth,
+        lines,
+    } = spawn_pty_sim(PTY_SIM, &args).unwrap();
     let interlocks = Arc::new(Mutex::new(Vec::new()));
     let seen = interlocks.clone();
     std::thread::spawn(move || {
@@ -65,7 +55,7 @@ fn acl_sim(framing: &str, tcp: bool) -> AclSim {
         _proc: proc,
         table,
         imu,
-        truth: serde_json::from_str(&truth).unwrap(),
+        truth,
         interlocks,
     }
 }
@@ -120,20 +110,16 @@ fn all_open(s: &[Option<String>; 3]) -> bool {
 async fn full_run(framing: &str, tcp: bool) {
     let sim = acl_sim(framing, tcp);
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
     let table = if tcp {
         format!("{}?framing={framing}", sim.table)
     } else {
         format!("serial:{}?baud=9600&framing={framing}", sim.table)
     };
     let imu = format!("serial:{}", sim.imu);
-    let (station, base) = spawn_station(
+    let (station, base) = spawn_station_on(
         STATION,
+        &sqlite_url(dir.path()),
         &[
-            "--listen",
-            "127.0.0.1:0",
-            "--db",
-            &db,
             "--table",
             &table,
             "--table-dialect",
@@ -231,54 +217,42 @@ async fn manual_moves_and_the_controllers_limit() {
         !sent[before..].iter().any(|m| m.contains("DEM:POS 2,150")),
         "the refused move was sent: {sent:?}"
     );
-    let (status, v) = api
-        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 900.0})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
-    assert!(
-        v["error"].as_str().unwrap().contains("--max-rate-dps"),
-        "{v}"
-    );
+    api.post_refused(
+        "/api/table/rate",
+        &json!({"axis": 1, "dps": 900.0}),
+        422,
+        "--max-rate-dps",
+    )
+    .await;
     // Within --max-rate-dps (300) but above this controller's 250 °/s.
-    let (status, v) = api
-        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 280.0})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
-    assert!(
-        v["error"].as_str().unwrap().contains("rate limit 250"),
-        "{v}"
-    );
+    api.post_refused(
+        "/api/table/rate",
+        &json!({"axis": 1, "dps": 280.0}),
+        422,
+        "rate limit 250",
+    )
+    .await;
     // A plan beyond the controller's travel or rate is refused before it starts.
     let plan =
         json!({"positions": [{"gamma_deg": 0, "beta_deg": 0}, {"gamma_deg": 90, "beta_deg": 150}]});
-    let (status, v) = api
-        .post("/api/runs", Some(&json!({"plan": plan})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
+    let v = api
+        .post_refused(
+            "/api/runs",
+            &json!({"plan": plan}),
+            422,
+            "high position limit 120° (:LIM:ABS? 2)",
+        )
+        .await;
     assert_eq!(v["field"], "plan.positions[1].beta_deg", "{v}");
-    assert!(
-        v["error"]
-            .as_str()
-            .unwrap()
-            .contains("high position limit 120° (:LIM:ABS? 2)"),
-        "{v}"
-    );
-    let (status, v) = api
-        .post("/api/runs", Some(&json!({"plan": {"rate_dps": 280.0}})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
+    let v = api
+        .post_refused(
+            "/api/runs",
+            &json!({"plan": {"rate_dps": 280.0}}),
+            422,
+            "controller's rate limit 250",
+        )
+        .await;
     assert_eq!(v["field"], "plan.rate_dps", "{v}");
-    assert!(
-        v["error"]
-            .as_str()
-            .unwrap()
-            .contains("controller's rate limit 250"),
-        "{v}"
-    );
     // Park and home work as on the station's protocol.
     let (status, v) = api.post("/api/table/home", Some(&json!({}))).await.unwrap();
     assert_eq!(status, 202, "{v}");
@@ -287,6 +261,67 @@ async fn manual_moves_and_the_controllers_limit() {
             .with_table(|t| t.reported_angle_deg(Axis::Middle).abs() < 1e-3)
     })
     .await;
+    st.shutdown().await;
+}
+
+/// `POST /api/plan/design` for the error model on this controller: its positions and
+/// rate stay within what the controller states (`:LIM:ABS?`), and the designed plan is
+/// one `POST /api/runs` accepts; a travel too short for the model is refused naming it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_design_keeps_within_the_controllers_travel_and_rate() {
+    let design = json!({"time_budget_s": 3600,
+        "noise": {"white_ug_rthz": 100, "bias_walk_ug_rts": 0.1},
+        "estimate": ["lever_arms", "accelerometer_model"]});
+    let mut cfg = acl_config();
+    cfg.table.tilt_limit_deg = 150.0;
+    let st = InProcess::start_with(&[], cfg).await.unwrap();
+    let api = st.api();
+    api.wait_station(
+        "the controller's limits read",
+        Duration::from_secs(30),
+        |v| v["table"]["limits"][1]["high_deg"] == 150.0,
+    )
+    .await;
+    let (s, d) = api.post("/api/plan/design", Some(&design)).await.unwrap();
+    assert_eq!(s, 200, "{d}");
+    let plan = &d["plan"];
+    let betas: Vec<f64> = plan["positions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["beta_deg"].as_f64().unwrap())
+        .collect();
+    // Not the 180° set: the ±135° one, within ±150°.
+    assert!(betas.iter().all(|b| b.abs() <= 150.0), "{betas:?}");
+    assert!(
+        betas.contains(&135.0) || betas.contains(&-135.0),
+        "{betas:?}"
+    );
+    assert!(plan["rate_dps"].as_f64().unwrap() <= 250.0, "{plan}");
+    assert!(d["max_rate_dps"].as_f64().unwrap() <= 250.0, "{d}");
+    // The station takes the designed plan as it is (then the run is aborted).
+    let id = api.start_run(&json!({"plan": plan})).await.unwrap();
+    let (s, v) = api
+        .post(&format!("/api/runs/{id}/abort"), None)
+        .await
+        .unwrap();
+    assert!(s == 200 || s == 202, "{s} {v}");
+    api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
+    st.shutdown().await;
+
+    // ±120°: neither the 180° nor the ±135° positions fit.
+    let st = InProcess::start_with(&[], acl_config()).await.unwrap();
+    let api = st.api();
+    api.wait_station(
+        "the controller's limits read",
+        Duration::from_secs(30),
+        |v| v["table"]["limits"][1]["high_deg"] == 120.0,
+    )
+    .await;
+    let v = api
+        .post_refused("/api/plan/design", &design, 422, "β travel of ±120°")
+        .await;
+    assert_eq!(v["field"], "estimate", "{v}");
     st.shutdown().await;
 }
 
@@ -325,15 +360,11 @@ async fn a_latched_controller_fault_fails_the_run_quoting_the_controller() {
 async fn sigterm_mid_run_leaves_every_interlock_open() {
     let sim = acl_sim("header", true);
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
     let imu = format!("serial:{}", sim.imu);
-    let (mut station, base) = spawn_station(
+    let (mut station, base) = spawn_station_on(
         STATION,
+        &sqlite_url(dir.path()),
         &[
-            "--listen",
-            "127.0.0.1:0",
-            "--db",
-            &db,
             "--table",
             &sim.table,
             "--table-dialect",
@@ -345,13 +376,9 @@ async fn sigterm_mid_run_leaves_every_interlock_open() {
     .unwrap();
     let api = Api::new(base);
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step"]
-            .as_str()
-            .is_some_and(|s| s.contains("rotation"))
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, in_step("rotation"))
+        .await
+        .unwrap();
     assert!(sim.closed_count() >= 3, "the run closed the interlocks");
     assert!(!all_open(&sim.last_states()));
     let pid = station.0.id().to_string();

@@ -6,7 +6,7 @@ use std::collections::HashSet;
 use std::time::Duration;
 
 use serde_json::json;
-use station_tests::{InProcess, csv_rows, short_plan};
+use station_tests::{InProcess, csv_rows, reached_step, short_plan, sqlite_url};
 use table_driver::sim::SimConfig;
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
@@ -14,19 +14,15 @@ const RUN_TIMEOUT: Duration = Duration::from_secs(150);
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_resumed_run_exports_no_repeated_sample_identity() {
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let db = sqlite_url(dir.path());
     let st = InProcess::start_on(&db, &[], SimConfig::default(), tempfile::tempdir().unwrap())
         .await
         .unwrap();
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step_index"]
-            .as_i64()
-            .is_some_and(|i| i >= 11)
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, reached_step(11))
+        .await
+        .unwrap();
     st.shutdown().await;
 
     // A new station (its simulator's sample clock starts at 0 again) resumes the run.

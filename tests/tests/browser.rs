@@ -1,5 +1,5 @@
 //! The technician's page in a real browser: headless Chromium (the system's, driven over
-//! the DevTools protocol by `browser_cdp`) against stations on the built-in simulator.
+//! the DevTools protocol by `station_tests::browser`) against stations on the built-in simulator.
 //!
 //! - A short run started from the form: prediction and duration before starting, the
 //!   single-axis preset accepted with a note of what it observes, a custom blind plan
@@ -16,24 +16,17 @@
 //! the 4xx replies a test provokes on purpose (each forgotten explicitly).
 //! Chromium missing fails the tests with how to install it.
 
-mod browser_cdp;
-
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail, ensure};
-use browser_cdp::Chromium;
 use serde_json::json;
-use station_tests::{Api, InProcess, short_plan, spawn_station};
+use station_tests::browser::{self, Chromium, fail_on_page_errors};
+use station_tests::{
+    Api, InProcess, artifact, reached_step, short_plan, spawn_station, sqlite_url,
+};
 
 const WIDTH: u32 = 1366;
 const HEIGHT: u32 = 900;
-
-fn artifact(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("artifacts")
-        .join(name)
-}
 
 /// What the test reads off the page while the run goes on.
 const PAGE_STATE: &str = r#"(() => {
@@ -52,22 +45,10 @@ const PAGE_STATE: &str = r#"(() => {
   };
 })()"#;
 
-fn fail_on_page_errors(b: &Chromium, when: &str) -> Result<()> {
-    if !b.errors.is_empty() {
-        let list: Vec<String> = b
-            .errors
-            .iter()
-            .map(|e| format!("  {}: {}", e.kind, e.text))
-            .collect();
-        bail!("the page reported errors {when}:\n{}", list.join("\n"));
-    }
-    Ok(())
-}
-
 #[test]
 fn technician_runs_a_short_calibration_from_the_page() -> Result<()> {
     // Fails (not skips) when Chromium is missing, saying how to install it.
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     let station = rt.block_on(InProcess::start(&[]))?;
     let outcome = drive(&station, &rt);
@@ -197,7 +178,7 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
         Duration::from_secs(20),
     )?;
     // Chromium logs the refused request (422) itself; that one was provoked on purpose.
-    let refused_predict = |e: &browser_cdp::PageError| {
+    let refused_predict = |e: &browser::PageError| {
         e.kind == "browser log error"
             && e.text.contains("422")
             && e.text.contains("/api/plan/predict")
@@ -446,7 +427,7 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
 
 #[test]
 fn technician_with_a_token_is_refused_a_second_run_and_aborts_with_confirmation() -> Result<()> {
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     // Real time, so the run is still going while the page is driven; changes need a token.
     let station = rt.block_on(InProcess::start(&[
@@ -615,10 +596,10 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
 
 #[test]
 fn technician_resumes_an_interrupted_run_from_the_page() -> Result<()> {
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     let dir = tempfile::tempdir()?;
-    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let db = sqlite_url(dir.path());
     let args = ["--listen", "127.0.0.1:0", "--db", &db];
     let station = env!("CARGO_BIN_EXE_station");
 
@@ -629,10 +610,8 @@ fn technician_resumes_an_interrupted_run_from_the_page() -> Result<()> {
         let id = api
             .start_run(&json!({"label": "resumed", "plan": short_plan()}))
             .await?;
-        api.wait_run(&id, Duration::from_secs(120), |v| {
-            v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 2)
-        })
-        .await?;
+        api.wait_run(&id, Duration::from_secs(120), reached_step(2))
+            .await?;
         anyhow::Ok(id)
     })?;
     first.0.kill()?;

@@ -1,29 +1,18 @@
 //! "Design for this unit" in a real browser (headless Chromium over the DevTools
-//! protocol, `browser_cdp`), on a station whose simulated IMU drifts like the issue's
+//! protocol, `station_tests::browser`), on a station whose simulated IMU drifts like the issue's
 //! tactical MEMS: the technician enters a serial that has no noise run, records one from
 //! the page, sees its Allan plot and figures, designs for a budget, sees the designed
 //! worst U beside the default plan's and why, and one click puts the plan in the form,
 //! whose prediction then uses (and names) the same noise model, the unit's noise run.
 
-#[path = "browser_cdp/mod.rs"]
-#[allow(dead_code)]
-mod browser_cdp;
-
-use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Result, bail, ensure};
-use browser_cdp::Chromium;
-use station_tests::InProcess;
+use station_tests::browser::{self, Chromium, fail_on_page_errors};
+use station_tests::{InProcess, artifact};
 use table_driver::sim::SimConfig;
 
 const WAIT: Duration = Duration::from_secs(30);
-
-fn artifact(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("artifacts")
-        .join(name)
-}
 
 fn mems_sim() -> SimConfig {
     let mut cfg = SimConfig::default();
@@ -36,7 +25,7 @@ fn mems_sim() -> SimConfig {
 
 #[test]
 fn technician_records_noise_and_uses_the_designed_plan() -> Result<()> {
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     let station = rt.block_on(InProcess::start_with(
         &["--max-rate-dps", "200"],
@@ -185,13 +174,5 @@ fn drive(b: &mut Chromium, station: &InProcess) -> Result<()> {
     b.screenshot(&artifact("browser-design.png"))?;
     // The look-ups made while the unit had no noise run answer 404 on purpose.
     b.forget_errors(|e| e.text.contains("404") && e.text.contains("/api/units/SN-B12/noise"));
-    if !b.errors.is_empty() {
-        let list: Vec<String> = b
-            .errors
-            .iter()
-            .map(|e| format!("  {}: {}", e.kind, e.text))
-            .collect();
-        bail!("the page reported errors:\n{}", list.join("\n"));
-    }
-    Ok(())
+    fail_on_page_errors(b, "while recording noise and designing the plan")
 }

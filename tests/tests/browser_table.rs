@@ -12,40 +12,18 @@
 //! the Abort confirmation (aborting the run). The axes show live (the angle changes
 //! several times a second while spinning) with a header banner while anything moves.
 
-#[allow(dead_code)] // the shared CDP client has more than this test uses
-mod browser_cdp;
-
-use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail, ensure};
-use browser_cdp::Chromium;
 use serde_json::json;
-use station_tests::{InProcess, short_plan};
+use station_tests::browser::{self, Chromium, fail_on_page_errors};
+use station_tests::{InProcess, artifact, short_plan};
 
 const T: Duration = Duration::from_secs(30);
 
-fn artifact(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("artifacts")
-        .join(name)
-}
-
-fn fail_on_page_errors(b: &Chromium, when: &str) -> Result<()> {
-    if !b.errors.is_empty() {
-        let list: Vec<String> = b
-            .errors
-            .iter()
-            .map(|e| format!("  {}: {}", e.kind, e.text))
-            .collect();
-        bail!("the page reported errors {when}:\n{}", list.join("\n"));
-    }
-    Ok(())
-}
-
 #[test]
 fn technician_moves_spins_stops_and_parks_the_table_from_the_page() -> Result<()> {
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let dir = tempfile::tempdir()?;
     let geo = dir.path().join("geometry.toml");
     std::fs::write(
@@ -289,7 +267,7 @@ fn spin_over_api(st: &InProcess, rt: &tokio::runtime::Runtime, axis: u8, dps: f6
 
 #[test]
 fn stop_and_esc_get_through_the_spin_and_abort_dialogs() -> Result<()> {
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     let station = rt.block_on(InProcess::start(&[]))?;
     let outcome = (|| {
@@ -391,7 +369,7 @@ fn stop_through_dialogs(
 
 #[test]
 fn axes_show_live_with_a_header_banner_while_anything_moves() -> Result<()> {
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     let station = rt.block_on(InProcess::start(&[]))?;
     let outcome = (|| {

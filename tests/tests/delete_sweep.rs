@@ -66,16 +66,31 @@ async fn rows_a_crash_left_of_a_deleted_run_are_swept_at_start_up_and_the_file_s
     // What a kill -9 in the middle of deleting run 4242 leaves: its row gone, its samples
     // not (and, written without foreign keys, a step, an event and a result of it).
     let p = pool(&db, false).await;
-    sqlx::query(
-        "WITH RECURSIVE c(i) AS (SELECT 1 UNION ALL SELECT i + 1 FROM c WHERE i < ?) \
-         INSERT INTO samples (run_id, step, idx, ax, ay, az, gx, gy, gz, temp_c, attempt) \
-         SELECT 4242, i / 1000, i, random() / 1e18, random() / 1e18, 9.8, random() / 1e20, \
-         random() / 1e20, random() / 1e20, 25.0, 1 FROM c",
-    )
-    .bind(ORPHAN_SAMPLES)
-    .execute(&p)
-    .await
-    .unwrap();
+    {
+        // Noisy values (no float32 words to find): chunks of f64s, over 10 MB.
+        let mut x: u64 = 0x2545_f491_4f6c_dd1d;
+        let mut noise = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let rows: Vec<(i64, Option<i64>, table_driver::imu::Sample)> = (0..ORPHAN_SAMPLES)
+            .map(|i| {
+                let sample = table_driver::imu::Sample {
+                    index: i as u64,
+                    accel_mps2: [noise(), noise(), 9.8],
+                    gyro_radps: [noise() * 1e-2, noise() * 1e-2, noise() * 1e-2],
+                    temperature_c: 25.0,
+                };
+                (4242, Some(i / 1000), sample)
+            })
+            .collect();
+        let store = server::storage::Store::open(&url).await.unwrap();
+        for chunk in rows.chunks(20_000) {
+            store.insert_samples_direct(chunk).await.unwrap();
+        }
+    }
     sqlx::query(
         "INSERT INTO steps (run_id, idx, position, gamma_deg, beta_deg, kind, state) \
          VALUES (4242, 0, 0, 0, 0, 'static', 'done')",
@@ -109,14 +124,15 @@ async fn rows_a_crash_left_of_a_deleted_run_are_swept_at_start_up_and_the_file_s
     .unwrap();
     let p = pool(&db, true).await;
     let deadline = Instant::now() + Duration::from_secs(120);
-    let orphans = "SELECT (SELECT COUNT(*) FROM samples WHERE run_id NOT IN (SELECT id FROM runs)) \
+    let orphans = "SELECT (SELECT COALESCE(SUM(samples), 0) FROM sample_chunks \
+                   WHERE run_id NOT IN (SELECT id FROM runs)) \
                    + (SELECT COUNT(*) FROM steps WHERE run_id NOT IN (SELECT id FROM runs)) \
                    + (SELECT COUNT(*) FROM events WHERE run_id NOT IN (SELECT id FROM runs)) \
                    + (SELECT COUNT(*) FROM results WHERE run_id NOT IN (SELECT id FROM runs))";
     loop {
         let left = count(&p, orphans).await;
         let size = on_disk(&db);
-        // 300 000 rows are well over 10 MB.
+        // 300 000 noisy f64 samples are well over 10 MB.
         if left == 0 && size + 10_000_000 < before {
             eprintln!("swept: {size} bytes");
             break;
@@ -130,7 +146,7 @@ async fn rows_a_crash_left_of_a_deleted_run_are_swept_at_start_up_and_the_file_s
     // The run that exists keeps every sample.
     let n = count(
         &p,
-        &format!("SELECT COUNT(*) FROM samples WHERE run_id = {id}"),
+        &format!("SELECT SUM(samples) FROM sample_chunks WHERE run_id = {id}"),
     )
     .await;
     assert_eq!(n, kept, "the kept run's samples");

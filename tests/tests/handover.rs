@@ -15,7 +15,9 @@
 //!   unknown, 204 then gone);
 //! - `samples.csv`: units comment, sample-clock time and step columns, gzip on request,
 //!   attachment name; dropping a completed run's raw samples shrinks the database file
-//!   and keeps the result and certificate.
+//!   and keeps the result and certificate;
+//! - a stored result this version cannot read: the run still lists (no verdict), and its
+//!   result, certificate and calibration file name the run and the member that failed.
 
 use std::io::Read;
 use std::path::Path;
@@ -23,7 +25,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use serde_json::{Value, json};
-use station_tests::{Api, InProcess, ideal_imu_sim};
+use station_tests::{Api, InProcess, artifact, ideal_imu_sim};
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(400);
 
@@ -358,8 +360,9 @@ async fn check_certificate(
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("certificate.pdf");
     std::fs::write(&file, &pdf).unwrap();
-    std::fs::create_dir_all(artifacts()).unwrap();
-    let _ = std::fs::write(artifacts().join("certificate.pdf"), &pdf);
+    let out = artifact("certificate.pdf");
+    std::fs::create_dir_all(out.parent().unwrap()).unwrap();
+    let _ = std::fs::write(out, &pdf);
     let path = file.to_str().unwrap();
     let text = pdf_tool("pdftotext", &["-layout", "-enc", "UTF-8", path, "-"]);
 
@@ -505,10 +508,6 @@ fn find(hay: &[u8], needle: &[u8]) -> Option<usize> {
     hay.windows(needle.len()).position(|w| w == needle)
 }
 
-fn artifacts() -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("artifacts")
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_database() {
     let st = InProcess::start_with(&[], ideal_imu_sim()).await.unwrap();
@@ -646,4 +645,86 @@ async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_datab
         "{audit}"
     );
     st.shutdown().await;
+}
+
+/// A stored result this version cannot read (a member's type changed, as a later version
+/// might write it): the run still lists, without a verdict, `GET /api/runs/{id}` still
+/// answers, and what the result feeds (the result, the certificate, the calibration file)
+/// answers an error naming the run and the member that does not decode. Nothing is lost.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_result_that_does_not_decode_keeps_the_run_listed_and_names_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("station.db");
+    let url = format!("sqlite://{}", db.display());
+    let st = InProcess::start_on(&url, &[], ideal_imu_sim(), tempfile::tempdir().unwrap())
+        .await
+        .unwrap();
+    let truth = st.truth.rho0_mm();
+    let (id, _) = completed_run(
+        &st.api(),
+        json!({"label": "unreadable later", "plan": quick_plan(),
+               "unit": {"model": "M", "serial": "SN-U"},
+               "acceptance": {"nominal_rho_mm": truth, "tolerance_mm": 1.0}}),
+    )
+    .await;
+    let (_, listed) = st.api().get("/api/runs").await.unwrap();
+    assert_eq!(listed[0]["verdict"], "pass", "{listed}");
+    st.shutdown().await;
+
+    let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
+    sqlx::query(
+        "UPDATE results SET result_json = json_set(result_json, '$.accelerometers', 'three') \
+         WHERE run_id = ?",
+    )
+    .bind(id.parse::<i64>().unwrap())
+    .execute(&pool)
+    .await
+    .unwrap();
+    pool.close().await;
+
+    let st = InProcess::start_on(&url, &[], ideal_imu_sim(), tempfile::tempdir().unwrap())
+        .await
+        .unwrap();
+    let api = st.api();
+    let (status, listed) = api.get("/api/runs").await.unwrap();
+    assert_eq!(status, 200, "{listed}");
+    let run = &listed.as_array().unwrap()[0];
+    assert_eq!(run["id"], id.as_str(), "{listed}");
+    assert_eq!(run["label"], "unreadable later");
+    assert_eq!(run["state"], "completed");
+    assert!(
+        run["verdict"].is_null(),
+        "no verdict without a readable result: {run}"
+    );
+    let (status, _) = api.get("/api/runs?serial=SN-U").await.unwrap();
+    assert_eq!(status, 200);
+    let (status, view) = api.get(&format!("/api/runs/{id}")).await.unwrap();
+    assert_eq!(status, 200, "{view}");
+    assert_eq!(view["state"], "completed");
+    for path in ["result", "certificate.pdf", "calibration.json"] {
+        let (status, body) = api.get(&format!("/api/runs/{id}/{path}")).await.unwrap();
+        assert_eq!(status, 500, "{path}: {body}");
+        let words = body["error"].as_str().unwrap_or_default();
+        assert!(
+            words.starts_with(&format!(
+                "run {id}: the stored lever-arm result does not decode at `accelerometers`"
+            )),
+            "{path}: {body}"
+        );
+    }
+    st.shutdown().await;
+
+    // The stored result is as it was left: nothing rewrote or dropped it.
+    let pool = sqlx::SqlitePool::connect(&url).await.unwrap();
+    let after: (String,) = sqlx::query_as("SELECT result_json FROM results WHERE run_id = ?")
+        .bind(id.parse::<i64>().unwrap())
+        .fetch_one(&pool)
+        .await
+        .unwrap();
+    assert!(
+        after.0.contains("\"accelerometers\":\"three\""),
+        "{}",
+        after.0
+    );
+    pool.close().await;
 }

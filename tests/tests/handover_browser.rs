@@ -1,5 +1,5 @@
 //! What a run hands over, on the page, in a real browser (headless Chromium over the
-//! DevTools protocol, `browser_cdp`): the unit / operator / acceptance fields of the New
+//! DevTools protocol, `station_tests::browser`): the unit / operator / acceptance fields of the New
 //! run form (a criterion with the wrong number of rows refused next to it), the run's
 //! unit line, the verdict and goodness-of-fit words, the certificate and calibration
 //! file links, the print stylesheet (print media shows the result, not the UI), one
@@ -11,40 +11,17 @@
 //! the 422 it provokes on purpose. Screenshots go to `tests/artifacts/`.
 
 // Shared with browser.rs; this test does not use every helper.
-#[path = "browser_cdp/mod.rs"]
-#[allow(dead_code)]
-mod browser_cdp;
-
-use std::path::PathBuf;
 use std::time::Duration;
 
-use anyhow::{Result, bail, ensure};
-use browser_cdp::Chromium;
+use anyhow::{Result, ensure};
 use serde_json::{Value, json};
-use station_tests::{InProcess, ideal_imu_sim};
-
-fn artifact(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("artifacts")
-        .join(name)
-}
-
-fn fail_on_page_errors(b: &Chromium, when: &str) -> Result<()> {
-    if !b.errors.is_empty() {
-        let list: Vec<String> = b
-            .errors
-            .iter()
-            .map(|e| format!("  {}: {}", e.kind, e.text))
-            .collect();
-        bail!("the page reported errors {when}:\n{}", list.join("\n"));
-    }
-    Ok(())
-}
+use station_tests::browser::{self, Chromium, fail_on_page_errors};
+use station_tests::{InProcess, artifact, ideal_imu_sim};
 
 #[test]
 fn technician_gives_unit_and_criterion_sees_verdict_prints_result_and_compares_runs() -> Result<()>
 {
-    browser_cdp::chromium_path()?;
+    browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     let station = rt.block_on(InProcess::start_with(&[], ideal_imu_sim()))?;
     let mut b = Chromium::launch(1366, 900)?;
@@ -148,6 +125,9 @@ fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) ->
       fit_items: [...document.querySelectorAll('#fit-list li')].map(li => li.textContent),
       cert: { href: document.querySelector('#download-certificate').getAttribute('href'), hidden: document.querySelector('#download-certificate').hidden },
       cal: { href: document.querySelector('#download-calibration').getAttribute('href'), hidden: document.querySelector('#download-calibration').hidden },
+      model: [...document.querySelectorAll('#model-table tbody tr')].map(r => ({
+        sensor: r.dataset.sensor, index: Number(r.dataset.index), figure: r.dataset.figure,
+        value: r.querySelector('.model-value').textContent, u: r.querySelector('.model-u').textContent })),
     }))()"#,
     )?;
     ensure!(
@@ -184,6 +164,55 @@ fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) ->
         page["cal"] == json!({"href": format!("/api/runs/{id}/calibration.json"), "hidden": false}),
         "{page}"
     );
+    // The model's table: every figure of the three accelerometers and three gyros, each
+    // value and U as the result states them (n/o where it is null).
+    let rows = page["model"].as_array().cloned().unwrap_or_default();
+    ensure!(rows.len() == 18, "model rows: {page}");
+    for r in &rows {
+        let kind = if r["sensor"] == "gyro" {
+            "gyros"
+        } else {
+            "accelerometers"
+        };
+        let i = r["index"].as_u64().unwrap_or(0) as usize;
+        let m = &result["model"][kind][i.saturating_sub(1)];
+        let figure = r["figure"].as_str().unwrap_or_default();
+        let (value, u, decimals) = if figure.starts_with("bias") {
+            let key = if kind == "gyros" { "dph" } else { "mps2" };
+            (
+                &m[format!("bias_{key}")],
+                &m[format!("bias_expanded_{key}")],
+                if kind == "gyros" { 3 } else { 6 },
+            )
+        } else if figure.starts_with("scale") {
+            (&m["scale_factor_ppm"], &m["scale_factor_expanded_ppm"], 1)
+        } else {
+            (&m["axis_cone95_mrad"], &m["axis_cone95_mrad"], 3)
+        };
+        // As the page's fmt: a real minus sign, no "−0".
+        let shown = |v: &Value| {
+            v.as_f64().map_or("n/o".to_string(), |v| {
+                let s = format!("{v:.decimals$}");
+                match s.strip_prefix('-') {
+                    Some(rest) if rest.chars().any(|c| c.is_ascii_digit() && c != '0') => {
+                        format!("−{rest}")
+                    }
+                    Some(rest) => rest.to_string(),
+                    None => s,
+                }
+            })
+        };
+        ensure!(
+            r["u"] == json!(shown(u)),
+            "{figure} of {kind} {i}: {r} vs {m}"
+        );
+        if !figure.starts_with("axis") {
+            ensure!(
+                r["value"] == json!(shown(value)),
+                "{figure} of {kind} {i}: {r} vs {m}"
+            );
+        }
+    }
     // The links fetch what they name.
     let got = b.eval(&format!(
         "Promise.all([fetch('/api/runs/{id}/certificate.pdf').then(r => [r.status, r.headers.get('content-type')]), \

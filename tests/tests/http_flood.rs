@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use futures::StreamExt;
 use serde_json::{Value, json};
-use station_tests::{Api, InProcess, spawn_station_cmd};
+use station_tests::{Api, InProcess, spawn_station_cmd, sqlite_url};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -58,7 +58,7 @@ async fn an_idle_http2_flood_under_1024_open_files_leaves_stop_answering_within_
         FLOOD + 200
     );
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let db = sqlite_url(dir.path());
     let mut cmd = Command::new(STATION);
     cmd.args(["--listen", "127.0.0.1:0", "--db", &db]);
     // The common limit, soft and hard: the station cannot raise it.
@@ -78,15 +78,10 @@ async fn an_idle_http2_flood_under_1024_open_files_leaves_stop_answering_within_
         .await
         .unwrap();
     assert_eq!(status, 202, "{v}");
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let (_, v) = api.get("/api/station").await.unwrap();
-        if rate_of_axis1(&v).abs() > 30.0 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the table never spun up: {v}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    api.wait_station("the table spins up", Duration::from_secs(60), |v| {
+        rate_of_axis1(v).abs() > 30.0
+    })
+    .await;
 
     // The flood: idle HTTP/2 connections, preface + empty SETTINGS, then silence.
     let t0 = Instant::now();
@@ -138,15 +133,10 @@ async fn an_idle_http2_flood_under_1024_open_files_leaves_stop_answering_within_
     drop(flood);
 
     // The table came to rest.
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let (_, v) = api.get("/api/station").await.unwrap();
-        if rate_of_axis1(&v) == 0.0 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "the table still spins: {v}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    api.wait_station("the table comes to rest", Duration::from_secs(60), |v| {
+        rate_of_axis1(v) == 0.0
+    })
+    .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

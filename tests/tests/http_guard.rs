@@ -6,40 +6,9 @@ use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
 use station_tests::InProcess;
+use station_tests::raw_http::{RawReply, header, raw_request};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
-
-/// One raw HTTP/1.1 request (`Connection: close`): status, lower-cased headers, body.
-async fn raw(base: &str, request: &str) -> (u16, Vec<(String, String)>, String) {
-    let addr = base.trim_start_matches("http://");
-    let mut s = TcpStream::connect(addr).await.unwrap();
-    s.write_all(request.as_bytes()).await.unwrap();
-    let mut buf = Vec::new();
-    tokio::time::timeout(Duration::from_secs(30), s.read_to_end(&mut buf))
-        .await
-        .expect("the station answers")
-        .unwrap();
-    let text = String::from_utf8_lossy(&buf).to_string();
-    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
-    let mut lines = head.lines();
-    let status = lines
-        .next()
-        .and_then(|l| l.split_whitespace().nth(1))
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    let headers = lines
-        .filter_map(|l| l.split_once(':'))
-        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))
-        .collect();
-    (status, headers, body.to_string())
-}
-
-fn header<'a>(headers: &'a [(String, String)], name: &str) -> Option<&'a str> {
-    headers
-        .iter()
-        .find(|(k, _)| k == name)
-        .map(|(_, v)| v.as_str())
-}
 
 fn host_of(base: &str) -> String {
     base.trim_start_matches("http://").to_string()
@@ -74,7 +43,11 @@ async fn foreign_pages_cannot_start_a_run_and_scripts_still_can() {
 
     // A foreign Origin, even with a JSON body (a CORS preflight would be skipped by a
     // text/plain one, tried next).
-    let (status, headers, b) = raw(
+    let RawReply {
+        status,
+        headers,
+        body: b,
+    } = raw_request(
         &st.base,
         &post("Origin: http://evil.example\r\n", json_ct, body),
     )
@@ -83,7 +56,9 @@ async fn foreign_pages_cannot_start_a_run_and_scripts_still_can() {
     assert_error_body(&b);
     assert_eq!(header(&headers, "x-content-type-options"), Some("nosniff"));
     // The "simple" request a page can send without preflight: text/plain.
-    let (status, _, b) = raw(
+    let RawReply {
+        status, body: b, ..
+    } = raw_request(
         &st.base,
         &post(
             "Origin: http://evil.example\r\n",
@@ -94,11 +69,15 @@ async fn foreign_pages_cannot_start_a_run_and_scripts_still_can() {
     .await;
     assert_eq!(status, 403, "{b}");
     // Same, without Origin (an old browser, a form): not JSON → 415.
-    let (status, _, b) = raw(&st.base, &post("", "Content-Type: text/plain\r\n", body)).await;
+    let RawReply {
+        status, body: b, ..
+    } = raw_request(&st.base, &post("", "Content-Type: text/plain\r\n", body)).await;
     assert_eq!(status, 415, "{b}");
     assert_error_body(&b);
     // An empty <form method=post>.
-    let (status, _, b) = raw(
+    let RawReply {
+        status, body: b, ..
+    } = raw_request(
         &st.base,
         &post(
             "",
@@ -109,17 +88,18 @@ async fn foreign_pages_cannot_start_a_run_and_scripts_still_can() {
     .await;
     assert_eq!(status, 415, "{b}");
     // A body without any Content-Type.
-    let (status, _, _) = raw(&st.base, &post("", "", body)).await;
+    let RawReply { status, .. } = raw_request(&st.base, &post("", "", body)).await;
     assert_eq!(status, 415);
     // Fetch metadata: a cross-site request whatever its Origin says.
-    let (status, _, _) = raw(
+    let RawReply { status, .. } = raw_request(
         &st.base,
         &post("Sec-Fetch-Site: cross-site\r\n", json_ct, body),
     )
     .await;
     assert_eq!(status, 403);
     // `null` (a sandboxed frame, a file: page).
-    let (status, _, _) = raw(&st.base, &post("Origin: null\r\n", json_ct, body)).await;
+    let RawReply { status, .. } =
+        raw_request(&st.base, &post("Origin: null\r\n", json_ct, body)).await;
     assert_eq!(status, 403);
     assert_eq!(run_count(&st).await, 0, "no refused request created a run");
     let moved = st.monitor.gimbal_state().rate_rads;
@@ -131,14 +111,18 @@ async fn foreign_pages_cannot_start_a_run_and_scripts_still_can() {
     // The station's own page (its Origin is the address it was loaded from) and a
     // script (no Origin) do.
     let own = format!("Origin: http://{host}\r\nSec-Fetch-Site: same-origin\r\n");
-    let (status, _, b) = raw(&st.base, &post(&own, json_ct, body)).await;
+    let RawReply {
+        status, body: b, ..
+    } = raw_request(&st.base, &post(&own, json_ct, body)).await;
     assert_eq!(status, 201, "{b}");
     let id = serde_json::from_str::<Value>(&b).unwrap()["id"]
         .as_str()
         .unwrap()
         .to_string();
     // `curl -X POST …/abort`: no body, no Content-Type.
-    let (status, _, b) = raw(
+    let RawReply {
+        status, body: b, ..
+    } = raw_request(
         &st.base,
         &format!("POST /api/runs/{id}/abort HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n"),
     )
@@ -176,7 +160,11 @@ async fn rebound_host_names_are_refused_and_allowed_ones_served() {
     };
     // DNS rebinding: the attacker's name now resolves to 127.0.0.1.
     for path in ["/api/station", "/", "/api/runs"] {
-        let (status, headers, b) = raw(&st.base, &get(&format!("evil.example:{port}"), path)).await;
+        let RawReply {
+            status,
+            headers,
+            body: b,
+        } = raw_request(&st.base, &get(&format!("evil.example:{port}"), path)).await;
         assert_eq!(status, 403, "{path}: {b}");
         assert_error_body(&b);
         assert_eq!(header(&headers, "x-frame-options"), Some("DENY"));
@@ -188,7 +176,9 @@ async fn rebound_host_names_are_refused_and_allowed_ones_served() {
         "localhost".to_string(),
         format!("lab-pc.local:{port}"),
     ] {
-        let (status, _, b) = raw(&st.base, &get(&host, "/api/station")).await;
+        let RawReply {
+            status, body: b, ..
+        } = raw_request(&st.base, &get(&host, "/api/station")).await;
         assert_eq!(status, 200, "{host}: {b}");
     }
     // An origin named by --allow-origin may post; another page may not.
@@ -198,12 +188,17 @@ async fn rebound_host_names_are_refused_and_allowed_ones_served() {
              Content-Type: application/json\r\nContent-Length: 2\r\nConnection: close\r\n\r\n{{}}"
         )
     };
-    let (status, _, b) = raw(&st.base, &predict("https://lims.lab.example")).await;
+    let RawReply {
+        status, body: b, ..
+    } = raw_request(&st.base, &predict("https://lims.lab.example")).await;
     assert_eq!(status, 200, "{b}");
-    let (status, _, _) = raw(&st.base, &predict("https://other.lab.example")).await;
+    let RawReply { status, .. } =
+        raw_request(&st.base, &predict("https://other.lab.example")).await;
     assert_eq!(status, 403);
     // The station's page under a loopback name other than the one addressed.
-    let (status, _, b) = raw(&st.base, &predict(&format!("http://127.0.0.1:{port}"))).await;
+    let RawReply {
+        status, body: b, ..
+    } = raw_request(&st.base, &predict(&format!("http://127.0.0.1:{port}"))).await;
     assert_eq!(status, 200, "{b}");
     st.shutdown().await;
 }

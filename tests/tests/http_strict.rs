@@ -3,41 +3,18 @@
 //! text fields carry no control characters; storage errors are named (never a bare
 //! 500); the SSE `end` event carries the run's `finished_at` (issue 19).
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use axum::body::Bytes;
 use futures::StreamExt;
 use serde_json::{Value, json};
-use station_tests::{InProcess, short_plan};
+use station_tests::disk::{Mount, fill};
+use station_tests::raw_http::raw;
+use station_tests::{InProcess, reached_step, short_plan, sqlite_url};
 use table_driver::sim::SimConfig;
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(240);
-
-/// One raw HTTP/1.1 request (`Connection: close`): status and body.
-async fn raw(base: &str, request: &str) -> (u16, String) {
-    let mut s = TcpStream::connect(base.trim_start_matches("http://"))
-        .await
-        .unwrap();
-    s.write_all(request.as_bytes()).await.unwrap();
-    let mut buf = Vec::new();
-    tokio::time::timeout(Duration::from_secs(30), s.read_to_end(&mut buf))
-        .await
-        .expect("the station answers")
-        .unwrap();
-    let text = String::from_utf8_lossy(&buf).to_string();
-    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
-    let status = head
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    (status, body.to_string())
-}
 
 /// One HTTP/2 (prior knowledge) request to `addr` whose `:authority` is that of `url`.
 async fn h2_request(addr: &str, method: &str, url: &str, body: Option<&str>) -> (u16, String) {
@@ -248,11 +225,9 @@ async fn the_sse_end_event_carries_finished_at() {
     let st = InProcess::start(&[]).await.unwrap();
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 1)
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, reached_step(1))
+        .await
+        .unwrap();
     let sse = st
         .http
         .get(format!("{}/api/runs/{id}/events", st.base))
@@ -297,52 +272,14 @@ async fn the_sse_end_event_carries_finished_at() {
     st.shutdown().await;
 }
 
-/// A mounted tmpfs, unmounted when dropped.
-struct Tmpfs(PathBuf);
-
-impl Tmpfs {
-    fn mount(at: &Path, size: &str) -> Option<Tmpfs> {
-        std::fs::create_dir_all(at).unwrap();
-        let out = Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
-            .arg(at)
-            .output();
-        match out {
-            Ok(o) if o.status.success() => Some(Tmpfs(at.to_path_buf())),
-            _ => {
-                eprintln!(
-                    "SKIPPED: cannot mount a tmpfs at {}; this test needs root",
-                    at.display()
-                );
-                None
-            }
-        }
-    }
-}
-
-impl Drop for Tmpfs {
-    fn drop(&mut self) {
-        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
-    }
-}
-
-/// Writes `path` until the file system is full.
-fn fill(path: &Path) {
-    let mut f = std::fs::File::create(path).unwrap();
-    let chunk = vec![0xA5u8; 1 << 16];
-    while matches!(f.write(&chunk), Ok(n) if n > 0) {}
-    while matches!(f.write(&[0u8; 64]), Ok(n) if n > 0) {}
-    let _ = f.sync_all();
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_full_disk_answers_a_named_storage_error_not_a_bare_500() {
     let dir = tempfile::tempdir().unwrap();
     let mnt = dir.path().join("disk");
-    let Some(mount) = Tmpfs::mount(&mnt, "64m") else {
+    let Some(mount) = Mount::tmpfs(&mnt, "64m") else {
         return;
     };
-    let db = format!("sqlite://{}/station.db", mnt.display());
+    let db = sqlite_url(&mnt);
     let st = InProcess::start_on(&db, &[], SimConfig::default(), tempfile::tempdir().unwrap())
         .await
         .unwrap();

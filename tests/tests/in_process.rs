@@ -8,7 +8,7 @@ use futures::StreamExt;
 use serde_json::{Value, json};
 use station_tests::{
     InProcess, assert_within_k_uncertainty, assert_within_uncertainty, csv_rows, ideal_imu_sim,
-    short_plan,
+    in_step, reached_step, short_plan,
 };
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
@@ -142,13 +142,9 @@ async fn abort_mid_rotation_stops_the_table_and_keeps_samples() {
     let st = InProcess::start(&[]).await.unwrap();
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step"]
-            .as_str()
-            .is_some_and(|s| s.contains("rotation"))
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, in_step("rotation"))
+        .await
+        .unwrap();
     let (status, body) = api
         .post(&format!("/api/runs/{id}/abort"), None)
         .await
@@ -201,11 +197,9 @@ async fn table_link_dropped_mid_run_fails_keeps_samples_and_tries_to_stop() {
     let st = InProcess::start(&[]).await.unwrap();
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 2)
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, reached_step(2))
+        .await
+        .unwrap();
     st.faults.drop_table_link();
     let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
     assert_eq!(run["state"], "failed", "{run}");
@@ -478,11 +472,9 @@ async fn imu_silence_mid_run_fails_the_run() {
     let st = InProcess::start(&["--imu-timeout-s", "1"]).await.unwrap();
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 1)
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, reached_step(1))
+        .await
+        .unwrap();
     st.faults.stop_imu(true);
     let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
     assert_eq!(run["state"], "failed", "{run}");
@@ -515,11 +507,9 @@ async fn table_fault_mid_run_fails_the_run_naming_the_fault() {
     let st = InProcess::start(&[]).await.unwrap();
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 1)
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, reached_step(1))
+        .await
+        .unwrap();
     st.faults
         .latch_fault(table_driver::table::ErrorCode::FollowingError);
     let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
@@ -793,8 +783,8 @@ async fn station_predict_and_design_bodies_keep_their_shape() {
         })
     };
     let noise = json!({
-        "bias_walk_ug_rts": "number", "run": "null", "source": "string",
-        "white_ug_rthz": "number"
+        "bias_walk_ug_rts": "number", "gyro_arw_deg_rth": "number", "run": "null",
+        "source": "string", "white_ug_rthz": "number"
     });
     let prediction = |accelerometers: Vec<Value>, blind: usize| {
         let spot = json!({"accelerometer": "number", "direction": n3, "rank": "number"});
@@ -924,7 +914,13 @@ async fn station_predict_and_design_bodies_keep_their_shape() {
     );
     assert_eq!(
         keys(&design["noise"]),
-        sorted(&["white_ug_rthz", "bias_walk_ug_rts", "source", "run"]),
+        sorted(&[
+            "white_ug_rthz",
+            "bias_walk_ug_rts",
+            "gyro_arw_deg_rth",
+            "source",
+            "run"
+        ]),
     );
     st.shutdown().await;
 }

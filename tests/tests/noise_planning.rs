@@ -181,6 +181,69 @@ async fn predict_and_design_take_the_noise_model_from_the_request() {
     .await;
     let (s, v) = api.get("/api/units/SN-NONE/noise").await.unwrap();
     assert_eq!(s, 404, "{v}");
+    // `estimate`: the accelerometer model is predicted with the result's member names;
+    // the gyro model without --site-latitude-deg is refused naming the gyro biases.
+    let (s, p) = api
+        .post(
+            "/api/plan/predict",
+            Some(&json!({"noise": noise, "estimate": ["lever_arms", "accelerometer_model"]})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(s, 200, "{p}");
+    let a = &p["model"]["accelerometers"];
+    assert_eq!(a.as_array().unwrap().len(), 3, "{p}");
+    assert!(a[1]["bias_expanded_mps2"].as_f64().unwrap() > 0.0, "{p}");
+    assert!(
+        a[1]["scale_factor_expanded_ppm"].as_f64().unwrap() > 0.0,
+        "{p}"
+    );
+    let (s, e) = api
+        .post(
+            "/api/plan/predict",
+            Some(&json!({"noise": noise, "estimate": ["gyro_model"]})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(s, 422, "{e}");
+    assert_eq!(e["field"], "estimate", "{e}");
+    let msg = e["error"].as_str().unwrap();
+    assert!(
+        msg.contains("gyro 1 bias_dph") && msg.contains("latitude"),
+        "{e}"
+    );
+    // The designer adds β = ±90° and 180° for the accelerometer model, within budget.
+    let (s, d) = api
+        .post(
+            "/api/plan/design",
+            Some(&json!({"time_budget_s": 1800, "noise": noise,
+                "estimate": ["lever_arms", "accelerometer_model"]})),
+        )
+        .await
+        .unwrap();
+    assert_eq!(s, 200, "{d}");
+    let betas: Vec<f64> = d["plan"]["positions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["beta_deg"].as_f64().unwrap())
+        .collect();
+    for b in [90.0, -90.0, 180.0] {
+        assert!(betas.contains(&b), "{betas:?}");
+    }
+    assert!(
+        d["predicted"]["duration_s"].as_f64().unwrap() <= 1800.0,
+        "{d}"
+    );
+    // Y's bias with ±g is better than the default plan's +g-only prediction.
+    let y_designed = d["predicted"]["model"]["accelerometers"][1]["bias_std_mps2"]
+        .as_f64()
+        .unwrap();
+    let y_default = a[1]["bias_std_mps2"].as_f64().unwrap();
+    assert!(
+        y_designed < y_default,
+        "{y_designed} vs default {y_default}"
+    );
     st.shutdown().await;
 }
 
@@ -350,5 +413,110 @@ async fn noise_run_then_design_then_the_designed_run_lands_within_u() {
     eprintln!(
         "designed run: worst |ρ0 − truth| = {worst_err:.4} mm, predicted worst U {predicted:.4} mm"
     );
+    three_outputs_agree(&api, &run, &result, &id, &r).await;
     st.shutdown().await;
+}
+
+/// `result.model`, `calibration.json` and `kalibr-imu.yaml` of one run say the same, and
+/// the YAML parses with Kalibr's keys and units (its noise from noise run `noise`).
+async fn three_outputs_agree(
+    api: &station_tests::Api,
+    run: &str,
+    result: &Value,
+    noise_id: &str,
+    noise: &Value,
+) {
+    let model = &result["model"];
+    let (s, file) = api
+        .get(&format!("/api/runs/{run}/calibration.json"))
+        .await
+        .unwrap();
+    assert_eq!(s, 200, "{file}");
+    let (s, yaml) = api
+        .get_text(&format!("/api/runs/{run}/kalibr-imu.yaml"))
+        .await
+        .unwrap();
+    assert_eq!(s, 200, "{yaml}");
+    let y: serde_norway::Value = serde_norway::from_str(&yaml).expect("kalibr-imu.yaml parses");
+    let f = |k: &str| y[k].as_f64().unwrap_or_else(|| panic!("{k} in {yaml}"));
+    assert_eq!(y["rostopic"].as_str(), Some("/imu0"));
+    assert_eq!(f("update_rate"), noise["rate_hz"].as_f64().unwrap());
+    assert_eq!(y["model"].as_str(), Some("scale-misalignment-size-effect"));
+    let g = 9.80665;
+    let largest = |list: &Value, k: &str| {
+        list.as_array()
+            .unwrap()
+            .iter()
+            .map(|a| a[k].as_f64().unwrap())
+            .fold(f64::MIN, f64::max)
+    };
+    let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * b.abs().max(1e-30);
+    let n = largest(&noise["accelerometers"], "white_ug_rthz") * 1e-6 * g;
+    assert!(close(f("accelerometer_noise_density"), n), "{yaml}");
+    let k = largest(&noise["accelerometers"], "bias_walk_ug_rts") * 1e-6 * g;
+    assert!(close(f("accelerometer_random_walk"), k), "{yaml}");
+    let arw = largest(&noise["gyros"], "arw_deg_rth").to_radians() / 60.0;
+    assert!(close(f("gyroscope_noise_density"), arw), "{yaml}");
+    assert!(f("gyroscope_random_walk") > 0.0, "{yaml}");
+    // M·Q rebuilds the model's sensitive vectors: rows of M are those vectors in frame i,
+    // so |row i of M| = 1 + scale factor of sensor i, and M is lower-triangular.
+    for (kind, yk, fk) in [
+        ("accelerometers", "accelerometers", "accelerometers"),
+        ("gyros", "gyroscopes", "gyros"),
+    ] {
+        let m = &y[yk]["M"];
+        for i in 0..3 {
+            let row: Vec<f64> = (0..3).map(|c| m[i][c].as_f64().unwrap()).collect();
+            for (c, v) in row.iter().enumerate() {
+                if c > i {
+                    assert_eq!(*v, 0.0, "{kind} M not lower-triangular: {yaml}");
+                }
+            }
+            let norm = row.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let sf = model[kind][i]["scale_factor_ppm"].as_f64().unwrap();
+            assert!(
+                (norm - (1.0 + sf * 1e-6)).abs() < 1e-9,
+                "{kind} {i}: {norm} vs {sf} ppm"
+            );
+            // calibration.json's dimensionless scale factor is the same figure.
+            let s = file["model"][fk][i]["scale_factor"].as_f64().unwrap();
+            assert!((s - (1.0 + sf * 1e-6)).abs() < 1e-12, "{file}");
+            assert_eq!(file["model"][fk][i]["axis"], model[kind][i]["axis"]);
+        }
+    }
+    // The size effect: |ry_i| is |ρ_y − ρ_x| from the result, m.
+    let rho = |i: usize| -> Vec<f64> {
+        (0..3)
+            .map(|c| result["accelerometers"][i]["rho_mm"][c].as_f64().unwrap())
+            .collect()
+    };
+    let d: f64 = (0..3)
+        .map(|c| (rho(1)[c] - rho(0)[c]).powi(2))
+        .sum::<f64>()
+        .sqrt()
+        * 1e-3;
+    let ry: f64 = (0..3)
+        .map(|c| y["accelerometers"]["ry_i"][c].as_f64().unwrap().powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!((ry - d).abs() < 1e-9, "ry_i {ry} vs {d}");
+    // Biases: calibration.json in SI, the result in its units.
+    for i in 0..3 {
+        assert_eq!(
+            file["model"]["accelerometers"][i]["bias_mps2"],
+            model["accelerometers"][i]["bias_mps2"]
+        );
+    }
+    // Clear refusals: no such run; a noise run has no Kalibr file.
+    let (s, _) = api
+        .get_text("/api/runs/999999/kalibr-imu.yaml")
+        .await
+        .unwrap();
+    assert_eq!(s, 404);
+    let (s, body) = api
+        .get_text(&format!("/api/runs/{noise_id}/kalibr-imu.yaml"))
+        .await
+        .unwrap();
+    assert_eq!(s, 409, "{body}");
+    assert!(body.contains("noise run"), "{body}");
 }

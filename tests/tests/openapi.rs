@@ -644,7 +644,12 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     .await;
     assert_eq!(s, 404);
     let csv = "/api/runs/{id}/samples.csv";
-    for (path, tail) in [(csv, "/samples.csv"), (certificate, "/certificate.pdf")] {
+    let parquet = "/api/runs/{id}/samples.parquet";
+    for (path, tail) in [
+        (csv, "/samples.csv"),
+        (parquet, "/samples.parquet"),
+        (certificate, "/certificate.pdf"),
+    ] {
         let (s, ctype, body) = raw(&st, "get", &format!("{url}{tail}"), None, None, &[]).await;
         assert_eq!(s, 200, "{path}: {body}");
         assert!(!body.is_empty(), "{path}");
@@ -731,6 +736,7 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
         ("get", "/api/runs/{id}/events", "/events"),
         ("get", result, "/result"),
         ("get", csv, "/samples.csv"),
+        ("get", parquet, "/samples.parquet"),
         ("get", calibration, "/calibration.json"),
         ("get", certificate, "/certificate.pdf"),
         ("post", abort, "/abort"),

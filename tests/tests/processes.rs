@@ -1,12 +1,14 @@
 //! End to end with the station as a process: over real pseudo-terminals to a simulator
 //! process, and killed (SIGKILL) mid-run then restarted and resumed.
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::Command;
+use std::time::Duration;
 
 use serde_json::json;
-use station_tests::{Api, Proc, assert_within_k_uncertainty, csv_rows, short_plan, spawn_station};
+use station_tests::{
+    Api, assert_within_k_uncertainty, csv_rows, in_step, reached_step, short_plan, spawn_pty_sim,
+    spawn_station_on, sqlite_url,
+};
 
 const STATION: &str = env!("CARGO_BIN_EXE_station");
 const PTY_SIM: &str = env!("CARGO_BIN_EXE_pty-sim");
@@ -15,47 +17,16 @@ const RUN_TIMEOUT: Duration = Duration::from_secs(150);
 /// under a second of simulated time; the rest is a loaded machine's slack).
 const REST_TIMEOUT: Duration = Duration::from_secs(60);
 
-/// The pty simulator as a process: it, and its table and IMU pty paths and truth.
-fn spawn_pty_sim() -> (Proc, String, String, table_driver::sim::SimTruth) {
-    let mut sim = Command::new(PTY_SIM)
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let out = sim.stdout.take().unwrap();
-    let sim = Proc(sim);
-    let mut lines = BufReader::new(out).lines();
-    let mut get = |key: &str| {
-        let l = lines.next().unwrap().unwrap();
-        l.strip_prefix(&format!("{key}="))
-            .unwrap_or_else(|| panic!("{l}"))
-            .to_string()
-    };
-    let (table, imu, truth) = (get("TABLE"), get("IMU"), get("TRUTH"));
-    let truth = serde_json::from_str(&truth).unwrap();
-    (sim, table, imu, truth)
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn short_plan_over_real_ptys_completes_within_2u() {
-    let (sim, table, imu, truth) = spawn_pty_sim();
+    let sim = spawn_pty_sim(PTY_SIM, &[]).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
-    let table = format!("serial:{table}?baud=115200");
-    let imu = format!("serial:{imu}");
-    let (station, base) = spawn_station(
+    let table = format!("serial:{}?baud=115200", sim.table);
+    let imu = format!("serial:{}", sim.imu);
+    let (station, base) = spawn_station_on(
         STATION,
-        &[
-            "--listen",
-            "127.0.0.1:0",
-            "--db",
-            &db,
-            "--table",
-            &table,
-            "--imu",
-            &imu,
-        ],
+        &sqlite_url(dir.path()),
+        &["--table", &table, "--imu", &imu],
     )
     .unwrap();
     let api = Api::new(base);
@@ -67,7 +38,7 @@ async fn short_plan_over_real_ptys_completes_within_2u() {
     assert_eq!(run["state"], "completed", "{run}");
     let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
     assert_eq!(status, 200);
-    assert_within_k_uncertainty(&result, &truth.rho0_mm(), 2.0);
+    assert_within_k_uncertainty(&result, &sim.truth.rho0_mm(), 2.0);
     let (_, csv) = api
         .get_text(&format!("/api/runs/{id}/samples.csv"))
         .await
@@ -80,24 +51,19 @@ async fn short_plan_over_real_ptys_completes_within_2u() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion() {
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
-    let args = ["--listen", "127.0.0.1:0", "--db", &db];
-    let (mut station, base) = spawn_station(STATION, &args).unwrap();
+    let db = sqlite_url(dir.path());
+    let (mut station, base) = spawn_station_on(STATION, &db, &[]).unwrap();
     let api = Api::new(base);
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
     // Into the second position: the first position's nine steps are done.
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step_index"]
-            .as_i64()
-            .is_some_and(|i| i >= 11)
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, reached_step(11))
+        .await
+        .unwrap();
     station.0.kill().unwrap(); // SIGKILL: no chance to clean up
     station.0.wait().unwrap();
     drop(station);
 
-    let (station, base) = spawn_station(STATION, &args).unwrap();
+    let (station, base) = spawn_station_on(STATION, &db, &[]).unwrap();
     let api = Api::new(base);
     let run = api.run(&id).await.unwrap();
     assert_eq!(run["state"], "interrupted", "{run}");
@@ -172,18 +138,13 @@ async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
-    let args = ["--listen", "127.0.0.1:0", "--db", &db];
-    let (mut station, base) = spawn_station(STATION, &args).unwrap();
+    let db = sqlite_url(dir.path());
+    let (mut station, base) = spawn_station_on(STATION, &db, &[]).unwrap();
     let api = Api::new(base);
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step"]
-            .as_str()
-            .is_some_and(|s| s.contains("rotation"))
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, in_step("rotation"))
+        .await
+        .unwrap();
     let pid = station.0.id().to_string();
     let term = Command::new("kill").args(["-TERM", &pid]).status().unwrap();
     assert!(term.success());
@@ -191,7 +152,7 @@ async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
     assert!(status.success(), "clean exit on SIGTERM: {status}");
     drop(station);
 
-    let (station, base) = spawn_station(STATION, &args).unwrap();
+    let (station, base) = spawn_station_on(STATION, &db, &[]).unwrap();
     let api = Api::new(base);
     let run = api.run(&id).await.unwrap();
     assert_eq!(run["state"], "interrupted", "{run}");
@@ -210,65 +171,44 @@ async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
 /// interrupted run's log and in `GET /api/station`, and the table comes to rest.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_station_restarted_after_sigkill_mid_spin_brings_the_table_to_rest() {
-    let (sim, table, imu, _) = spawn_pty_sim();
+    let sim = spawn_pty_sim(PTY_SIM, &[]).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
-    let table = format!("serial:{table}?baud=115200");
-    let imu = format!("serial:{imu}");
-    let args = [
-        "--listen",
-        "127.0.0.1:0",
-        "--db",
-        &db,
-        "--table",
-        &table,
-        "--imu",
-        &imu,
-    ];
-    let (mut station, base) = spawn_station(STATION, &args).unwrap();
+    let db = sqlite_url(dir.path());
+    let table = format!("serial:{}?baud=115200", sim.table);
+    let imu = format!("serial:{}", sim.imu);
+    let args = ["--table", table.as_str(), "--imu", imu.as_str()];
+    let (mut station, base) = spawn_station_on(STATION, &db, &args).unwrap();
     let api = Api::new(base);
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step"]
-            .as_str()
-            .is_some_and(|s| s.contains("rotation"))
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, in_step("rotation"))
+        .await
+        .unwrap();
     // At rate: the controller itself says 180 °/s on axis 1.
-    let deadline = Instant::now() + RUN_TIMEOUT;
-    loop {
-        let (_, st) = api.get("/api/station").await.unwrap();
+    api.wait_station("axis 1 at 180 °/s", RUN_TIMEOUT, |st| {
         let rate = st["table"]["axes"][0]["rate_dps"].as_f64().unwrap_or(0.0);
-        if (rate - 180.0).abs() < 0.01 {
-            break;
-        }
-        assert!(Instant::now() < deadline, "never at 180 °/s: {st}");
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+        (rate - 180.0).abs() < 0.01
+    })
+    .await;
     station.0.kill().unwrap(); // SIGKILL mid-spin
     station.0.wait().unwrap();
     drop(station);
 
-    let (station, base) = spawn_station(STATION, &args).unwrap();
+    let (station, base) = spawn_station_on(STATION, &db, &args).unwrap();
     let api = Api::new(base);
     // The table comes to rest (read from the controller: VEL? and STAT? of every axis).
-    let deadline = Instant::now() + REST_TIMEOUT;
-    let st = loop {
-        let (_, st) = api.get("/api/station").await.unwrap();
-        let axes = st["table"]["axes"].as_array().unwrap();
-        if axes
-            .iter()
-            .all(|a| a["rate_dps"].as_f64() == Some(0.0) && a["moving"] == false)
-        {
-            break st;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "the restarted station left the table moving: {st}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let st = api
+        .wait_station(
+            "the restarted station brings the table to rest",
+            REST_TIMEOUT,
+            |st| {
+                st["table"]["axes"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .all(|a| a["rate_dps"].as_f64() == Some(0.0) && a["moving"] == false)
+            },
+        )
+        .await;
     let found = &st["table"]["found_moving"];
     assert_eq!(found["axes"], json!([1]), "shown in /api/station: {st}");
     assert_eq!(found["stopped"], true, "{st}");

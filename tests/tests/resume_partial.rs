@@ -35,11 +35,20 @@ fn plan() -> Value {
 /// (index, stats_json, finished_at) of every step, from the station's database: what a
 /// resume must leave alone for the reused steps.
 async fn stored_steps(st: &OneShot, id: &str) -> Vec<(i64, Option<String>, Option<String>)> {
-    sqlx::query_as("SELECT idx, stats_json, finished_at FROM steps WHERE run_id = ? ORDER BY idx")
-        .bind(id.parse::<i64>().unwrap())
-        .fetch_all(&st.state().pool)
+    let pool = sqlx::sqlite::SqlitePoolOptions::new()
+        .max_connections(1)
+        .connect(&st.state().config.db)
         .await
-        .unwrap()
+        .unwrap();
+    let rows = sqlx::query_as(
+        "SELECT idx, stats_json, finished_at FROM steps WHERE run_id = ? ORDER BY idx",
+    )
+    .bind(id.parse::<i64>().unwrap())
+    .fetch_all(&pool)
+    .await
+    .unwrap();
+    pool.close().await;
+    rows
 }
 
 async fn steps(st: &OneShot, id: &str) -> Vec<Value> {

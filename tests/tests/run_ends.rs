@@ -5,20 +5,16 @@
 use std::time::{Duration, Instant};
 
 use serde_json::json;
-use station_tests::{InProcess, short_plan};
+use station_tests::{InProcess, in_step, short_plan};
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
 
 async fn started(st: &InProcess) -> String {
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step"]
-            .as_str()
-            .is_some_and(|s| s.contains("azimuth"))
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, in_step("azimuth"))
+        .await
+        .unwrap();
     id
 }
 
@@ -48,18 +44,11 @@ async fn a_frozen_table_and_imu_fail_the_run_within_the_imu_timeout_plus_1_s() {
     // The run task may still be trying to stop the frozen table; it then lets go.
     st.faults.stall_replies(false);
     st.faults.stop_imu(false);
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let (_, station) = st.api().get("/api/station").await.unwrap();
-        if station["active_run"].is_null() {
-            break;
-        }
-        assert!(
-            Instant::now() < deadline,
-            "no phantom active run: {station}"
-        );
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    st.api()
+        .wait_station("no phantom active run", Duration::from_secs(20), |v| {
+            v["active_run"].is_null()
+        })
+        .await;
     eprintln!(
         "station right after the failure: active_run {}",
         station["active_run"]

@@ -5,32 +5,10 @@
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
-use station_tests::{InProcess, short_plan};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpStream;
+use station_tests::raw_http::raw;
+use station_tests::{InProcess, in_step, short_plan};
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(240);
-
-/// One raw HTTP/1.1 request (`Connection: close`): status and body.
-async fn raw(base: &str, request: &[u8]) -> (u16, String) {
-    let mut s = TcpStream::connect(base.trim_start_matches("http://"))
-        .await
-        .unwrap();
-    s.write_all(request).await.unwrap();
-    let mut buf = Vec::new();
-    tokio::time::timeout(Duration::from_secs(30), s.read_to_end(&mut buf))
-        .await
-        .expect("the station answers")
-        .unwrap();
-    let text = String::from_utf8_lossy(&buf).to_string();
-    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
-    let status = head
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    (status, body.to_string())
-}
 
 /// A STOP request with `headers` (each ending in CRLF) and `body`.
 fn stop_request(host: &str, headers: &str, body: &[u8]) -> Vec<u8> {
@@ -48,13 +26,9 @@ fn stop_request(host: &str, headers: &str, body: &[u8]) -> Vec<u8> {
 async fn spinning_run(st: &InProcess) -> String {
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step"]
-            .as_str()
-            .is_some_and(|s| s.contains("rotation, 12 revolutions"))
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, in_step("rotation, 12 revolutions"))
+        .await
+        .unwrap();
     let deadline = Instant::now() + RUN_TIMEOUT;
     while st.monitor.gimbal_state().rate_rads[0].abs() < 1.0 {
         assert!(Instant::now() < deadline, "the table never spun up");

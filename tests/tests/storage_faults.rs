@@ -4,103 +4,14 @@
 //! database on a read-only mount. Mounting needs root (CI runs as root); where the
 //! mount is refused the test says so and skips.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
-use station_tests::{InProcess, csv_rows, short_plan};
+use station_tests::disk::{Mount, fill};
+use station_tests::{InProcess, csv_rows, reached_step, short_plan, sqlite_url};
 use table_driver::sim::SimConfig;
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
-
-/// A mounted file system, unmounted when dropped.
-struct Mount {
-    path: PathBuf,
-}
-
-impl Mount {
-    fn tmpfs(at: &Path, size: &str) -> Option<Mount> {
-        std::fs::create_dir_all(at).unwrap();
-        let out = Command::new("mount")
-            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
-            .arg(at)
-            .output();
-        match out {
-            Ok(o) if o.status.success() => Some(Mount {
-                path: at.to_path_buf(),
-            }),
-            Ok(o) => {
-                eprintln!(
-                    "SKIPPED: cannot mount a tmpfs at {} ({}); this test needs root",
-                    at.display(),
-                    String::from_utf8_lossy(&o.stderr).trim()
-                );
-                None
-            }
-            Err(e) => {
-                eprintln!("SKIPPED: cannot run mount ({e}); this test needs root");
-                None
-            }
-        }
-    }
-
-    /// A read-only bind mount of `src` at `at`.
-    fn read_only_bind(src: &Path, at: &Path) -> Option<Mount> {
-        std::fs::create_dir_all(at).unwrap();
-        let ok = |args: &[&str]| {
-            Command::new("mount")
-                .args(args)
-                .output()
-                .map(|o| o.status.success())
-                .unwrap_or(false)
-        };
-        let (s, a) = (src.to_str().unwrap(), at.to_str().unwrap());
-        if !ok(&["--bind", s, a]) {
-            eprintln!("SKIPPED: cannot bind-mount {s}; this test needs root");
-            return None;
-        }
-        let m = Mount {
-            path: at.to_path_buf(),
-        };
-        if !ok(&["-o", "remount,bind,ro", a]) {
-            eprintln!("SKIPPED: cannot remount {a} read-only");
-            return None;
-        }
-        Some(m)
-    }
-}
-
-impl Drop for Mount {
-    fn drop(&mut self) {
-        let _ = Command::new("umount").arg("-l").arg(&self.path).status();
-    }
-}
-
-/// Writes `path` until the file system is full; returns the bytes written.
-fn fill(path: &Path) -> u64 {
-    let mut f = std::fs::File::create(path).unwrap();
-    let chunk = vec![0xA5u8; 1 << 20];
-    let mut written = 0u64;
-    loop {
-        match f.write(&chunk) {
-            Ok(0) => break,
-            Ok(n) => written += n as u64,
-            Err(_) => break,
-        }
-    }
-    // Whatever is left below a MiB.
-    let small = [0u8; 512];
-    while let Ok(n) = f.write(&small) {
-        if n == 0 {
-            break;
-        }
-        written += n as u64;
-    }
-    let _ = f.sync_all();
-    written
-}
 
 /// A plan that completes quickly.
 fn tiny_plan() -> Value {
@@ -125,15 +36,11 @@ async fn on_disk(db: &str, id: &str) -> (String, Option<String>) {
 }
 
 async fn wait_no_active_run(st: &InProcess) {
-    let deadline = Instant::now() + Duration::from_secs(15);
-    loop {
-        let (_, station) = st.api().get("/api/station").await.unwrap();
-        if station["active_run"].is_null() {
-            return;
-        }
-        assert!(Instant::now() < deadline, "a phantom active run: {station}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
+    st.api()
+        .wait_station("no phantom active run", Duration::from_secs(15), |v| {
+            v["active_run"].is_null()
+        })
+        .await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -143,17 +50,15 @@ async fn a_full_disk_fails_the_run_naming_storage_and_the_next_run_completes() {
     let Some(mount) = Mount::tmpfs(&mnt, "256m") else {
         return;
     };
-    let db = format!("sqlite://{}/station.db", mnt.display());
+    let db = sqlite_url(&mnt);
     let st = InProcess::start_on(&db, &[], SimConfig::default(), tempfile::tempdir().unwrap())
         .await
         .unwrap();
     let api = st.api();
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step_index"].as_i64().is_some_and(|i| i >= 1)
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, reached_step(1))
+        .await
+        .unwrap();
     let filler = mnt.join("filler");
     let filled = fill(&filler);
     eprintln!("filled the disk with {} MiB", filled >> 20);
@@ -217,7 +122,7 @@ async fn a_full_disk_fails_the_run_naming_storage_and_the_next_run_completes() {
 async fn removing_the_database_directory_mid_run_fails_the_run_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     let sub = dir.path().join("data");
-    let db = format!("sqlite://{}/station.db", sub.display());
+    let db = sqlite_url(&sub);
     let st = InProcess::start_on(&db, &[], SimConfig::default(), tempfile::tempdir().unwrap())
         .await
         .unwrap();
@@ -256,7 +161,7 @@ async fn removing_the_database_directory_mid_run_fails_the_run_naming_it() {
 async fn a_database_on_a_read_only_mount_is_refused_at_start_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("src");
-    let db_src = format!("sqlite://{}/station.db", src.display());
+    let db_src = sqlite_url(&src);
     let st = InProcess::start_on(
         &db_src,
         &[],
@@ -278,7 +183,7 @@ async fn a_database_on_a_read_only_mount_is_refused_at_start_naming_it() {
     let Some(mount) = Mount::read_only_bind(&src, &ro) else {
         return;
     };
-    let db = format!("sqlite://{}/station.db", ro.display());
+    let db = sqlite_url(&ro);
     let e = match InProcess::start_on(&db, &[], SimConfig::default(), tempfile::tempdir().unwrap())
         .await
     {

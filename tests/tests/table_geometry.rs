@@ -5,13 +5,13 @@
 //! station naming the key; the geometry in force shows in `GET /api/station` and in the
 //! run's stored station description.
 
-use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use serde_json::json;
 use station_tests::{
-    Api, InProcess, Proc, assert_within_uncertainty, ideal_imu_sim, short_plan, spawn_station,
+    Api, InProcess, assert_within_uncertainty, ideal_imu_sim, short_plan, spawn_pty_sim,
+    spawn_station_on, sqlite_url,
 };
 use table_driver::table::Wiring;
 
@@ -98,41 +98,17 @@ async fn without_the_file_the_rewired_table_does_not_pass_as_calibrated() {
 async fn a_rewired_pty_simulator_calibrates_within_u_with_the_same_file() {
     let dir = tempfile::tempdir().unwrap();
     let file = write_geometry(dir.path());
-    let mut sim = Command::new(PTY_SIM)
-        .args(["--table-geometry", &file, "--ideal-imu"])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
-    let out = sim.stdout.take().unwrap();
-    let _sim = Proc(sim);
-    let mut lines = BufReader::new(out).lines();
-    let mut get = |key: &str| {
-        let l = lines.next().unwrap().unwrap();
-        l.strip_prefix(&format!("{key}="))
-            .unwrap_or_else(|| panic!("{l}"))
-            .to_string()
-    };
-    let (table, imu, truth) = (get("TABLE"), get("IMU"), get("TRUTH"));
-    let truth: table_driver::sim::SimTruth = serde_json::from_str(&truth).unwrap();
+    let sim = spawn_pty_sim(PTY_SIM, &["--table-geometry", &file, "--ideal-imu"]).unwrap();
+    let truth = &sim.truth;
     assert_eq!(truth.table.wiring, Wiring::from_toml(REWIRED).unwrap());
-    let db = format!("sqlite://{}/station.db", dir.path().display());
-    let (table, imu) = (format!("serial:{table}"), format!("serial:{imu}"));
-    let (_station, base) = spawn_station(
+    let (table, imu) = (
+        format!("serial:{}", sim.table),
+        format!("serial:{}", sim.imu),
+    );
+    let (_station, base) = spawn_station_on(
         STATION,
-        &[
-            "--listen",
-            "127.0.0.1:0",
-            "--db",
-            &db,
-            "--table",
-            &table,
-            "--imu",
-            &imu,
-            "--table-geometry",
-            &file,
-        ],
+        &sqlite_url(dir.path()),
+        &["--table", &table, "--imu", &imu, "--table-geometry", &file],
     )
     .unwrap();
     let api = Api::new(base);
@@ -146,7 +122,7 @@ async fn a_rewired_pty_simulator_calibrates_within_u_with_the_same_file() {
 #[test]
 fn a_bad_geometry_file_stops_the_station_naming_the_key() {
     let dir = tempfile::tempdir().unwrap();
-    let db = format!("sqlite://{}/station.db", dir.path().display());
+    let db = sqlite_url(dir.path());
     for (text, words) in [
         ("[middle]\nsign = 2\n", "middle.sign must be +1 or -1"),
         (

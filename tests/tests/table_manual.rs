@@ -2,27 +2,13 @@
 //! "The table outside a run"): move, rate, stop, home, park; 202 / 409 / 422 / 503;
 //! the token; stop aborting a run; a completed run leaving the table parked.
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serde_json::{Value, json};
-use station_tests::{Api, InProcess, short_plan};
+use station_tests::{Api, InProcess, in_step, short_plan};
 
 const WAIT: Duration = Duration::from_secs(60);
 const RUN_TIMEOUT: Duration = Duration::from_secs(240);
-
-/// Polls `GET /api/station` until `pred` holds for it.
-async fn wait_station(api: &Api, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
-    let deadline = Instant::now() + WAIT;
-    loop {
-        let (status, v) = api.get("/api/station").await.unwrap();
-        assert_eq!(status, 200, "{v}");
-        if pred(&v) {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "{what}: not reached; last {v}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    }
-}
 
 fn axis(v: &Value, n: usize) -> &Value {
     &v["table"]["axes"][n - 1]
@@ -59,39 +45,34 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
         cmds.contains("MODE 2 POS") && cmds.contains("MOVEABS 2"),
         "{v}"
     );
-    let v = wait_station(&api, "axis 2 at 30°", |v| {
-        near(angle(v, 2), 30.0, 0.01) && axis(v, 2)["in_position"] == true
-    })
-    .await;
+    let v = api
+        .wait_station("axis 2 at 30°", WAIT, |v| {
+            near(angle(v, 2), 30.0, 0.01) && axis(v, 2)["in_position"] == true
+        })
+        .await;
     assert_eq!(axis(&v, 2)["mode"], "POS", "{v}");
     // The simulator's real middle gimbal went there too.
     let beta = st.monitor.gimbal_state().angle_rad[1].to_degrees();
     assert!((beta - 30.0).abs() < 0.05, "true β {beta}");
 
     // Beyond the protocol's travel of a limited axis: 422 naming the limit.
-    let (status, v) = api
-        .post("/api/table/move", Some(&json!({"axis": 2, "deg": 300.0})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
+    let v = api
+        .post_refused(
+            "/api/table/move",
+            &json!({"axis": 2, "deg": 300.0}),
+            422,
+            "travel limits of axis 2",
+        )
+        .await;
     assert_eq!(v["field"], "deg", "{v}");
-    assert!(
-        v["error"]
-            .as_str()
-            .unwrap()
-            .contains("travel limits of axis 2"),
-        "{v}"
-    );
     // Within it but beyond the controller's own (the simulator's ±170°): its text quoted.
-    let (status, v) = api
-        .post("/api/table/move", Some(&json!({"axis": 2, "deg": 175.0})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
-    assert!(
-        v["error"].as_str().unwrap().contains("!3,OUT OF RANGE"),
-        "{v}"
-    );
+    api.post_refused(
+        "/api/table/move",
+        &json!({"axis": 2, "deg": 175.0}),
+        422,
+        "!3,OUT OF RANGE",
+    )
+    .await;
 
     // Rate: rate mode + RATE; at rate shows.
     let (status, v) = api
@@ -103,20 +84,18 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
         .unwrap();
     assert_eq!(status, 202, "{v}");
     assert!(v["commands"].to_string().contains("RATE 1 20"), "{v}");
-    wait_station(&api, "axis 1 at 20 °/s", |v| {
+    api.wait_station("axis 1 at 20 °/s", WAIT, |v| {
         axis(v, 1)["at_rate"] == true
             && (axis(v, 1)["rate_dps"].as_f64().unwrap_or(0.0) - 20.0).abs() < 0.01
     })
     .await;
-    let (status, v) = api
-        .post("/api/table/rate", Some(&json!({"axis": 1, "dps": 9000.0})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
-    assert!(
-        v["error"].as_str().unwrap().contains("--max-rate-dps"),
-        "{v}"
-    );
+    api.post_refused(
+        "/api/table/rate",
+        &json!({"axis": 1, "dps": 9000.0}),
+        422,
+        "--max-rate-dps",
+    )
+    .await;
 
     // Stop one axis: a controlled stop, the axis comes to rest.
     let (status, v) = api
@@ -125,7 +104,7 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
         .unwrap();
     assert_eq!(status, 202, "{v}");
     assert_eq!(v["aborted_run"], Value::Null, "{v}");
-    wait_station(&api, "axis 1 at rest", |v| {
+    api.wait_station("axis 1 at rest", WAIT, |v| {
         axis(v, 1)["rate_dps"].as_f64() == Some(0.0) && axis(v, 1)["moving"] == false
     })
     .await;
@@ -136,7 +115,7 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
         .await
         .unwrap();
     assert_eq!(status, 202, "{v}");
-    wait_station(&api, "axis 2 homed at 0", |v| {
+    api.wait_station("axis 2 homed at 0", WAIT, |v| {
         near(angle(v, 2), 0.0, 0.01) && axis(v, 2)["in_position"] == true
     })
     .await;
@@ -144,13 +123,14 @@ async fn manual_move_rate_stop_home_and_park_over_rest() {
     // Park: every axis to --park-deg (controller angles).
     let (status, v) = api.post("/api/table/park", Some(&json!({}))).await.unwrap();
     assert_eq!(status, 202, "{v}");
-    let v = wait_station(&api, "parked", |v| {
-        near(angle(v, 1), 120.0, 0.01)
-            && near(angle(v, 2), -10.0, 0.01)
-            && near(angle(v, 3), 15.0, 0.01)
-            && (1..=3).all(|n| axis(v, n)["in_position"] == true)
-    })
-    .await;
+    let v = api
+        .wait_station("parked", WAIT, |v| {
+            near(angle(v, 1), 120.0, 0.01)
+                && near(angle(v, 2), -10.0, 0.01)
+                && near(angle(v, 3), 15.0, 0.01)
+                && (1..=3).all(|n| axis(v, n)["in_position"] == true)
+        })
+        .await;
     assert_eq!(v["table"]["park_deg"], json!([120.0, -10.0, 15.0]), "{v}");
     // Stop of every axis with an empty body.
     let (status, v) = api.post("/api/table/stop", None).await.unwrap();
@@ -211,13 +191,9 @@ async fn manual_commands_need_the_token_conflict_with_a_run_and_stop_aborts_it()
 
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
     // Into the first rotation (its step says how many revolutions it turns).
-    api.wait_run(&id, RUN_TIMEOUT, |v| {
-        v["progress"]["step"]
-            .as_str()
-            .is_some_and(|s| s.contains("rotation, 12 revolutions"))
-    })
-    .await
-    .unwrap();
+    api.wait_run(&id, RUN_TIMEOUT, in_step("rotation, 12 revolutions"))
+        .await
+        .unwrap();
     for (path, body) in [
         ("/api/table/move", json!({"axis": 2, "deg": 10.0})),
         ("/api/table/rate", json!({"axis": 1, "dps": 10.0})),
@@ -234,7 +210,7 @@ async fn manual_commands_need_the_token_conflict_with_a_run_and_stop_aborts_it()
     assert_eq!(v["aborted_run"], json!(id), "{v}");
     let run = api.wait_end(&id, RUN_TIMEOUT).await.unwrap();
     assert_eq!(run["state"], "aborted", "{run}");
-    wait_station(&api, "table at rest", |v| {
+    api.wait_station("table at rest", WAIT, |v| {
         (1..=3).all(|n| axis(v, n)["rate_dps"].as_f64() == Some(0.0))
     })
     .await;
@@ -247,7 +223,7 @@ async fn manual_commands_need_the_token_conflict_with_a_run_and_stop_aborts_it()
 
     // Disconnected: 503 for manual commands and for a run, naming the table.
     st.faults.drop_table_link();
-    wait_station(&api, "table disconnected", |v| {
+    api.wait_station("table disconnected", WAIT, |v| {
         v["table"]["connected"] == false
     })
     .await;
@@ -266,12 +242,8 @@ async fn manual_commands_need_the_token_conflict_with_a_run_and_stop_aborts_it()
         let (status, v) = api.post(path, Some(&body)).await.unwrap();
         assert_eq!(status, 503, "{path}: {v}");
     }
-    let (status, v) = api
-        .post("/api/runs", Some(&json!({"plan": short_plan()})))
-        .await
-        .unwrap();
-    assert_eq!(status, 503, "{v}");
-    assert!(v["error"].as_str().unwrap().contains("table"), "{v}");
+    api.post_refused("/api/runs", &json!({"plan": short_plan()}), 503, "table")
+        .await;
     st.shutdown().await;
 }
 
@@ -341,15 +313,13 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
     assert_eq!(status, 422, "{v}");
     assert_eq!(v["field"], "vel_dps", "{v}");
     // A rate on a limited axis would run into its travel limits.
-    let (status, v) = api
-        .post("/api/table/rate", Some(&json!({"axis": 2, "dps": 5.0})))
-        .await
-        .unwrap();
-    assert_eq!(status, 422, "{v}");
-    assert!(
-        v["error"].as_str().unwrap().contains("travel limits"),
-        "{v}"
-    );
+    api.post_refused(
+        "/api/table/rate",
+        &json!({"axis": 2, "dps": 5.0}),
+        422,
+        "travel limits",
+    )
+    .await;
     assert_eq!(mode(2), table_driver::table::Mode::Pos);
 
     // Within the station's limit, above the controller's: refused by it (!3), and the
@@ -372,7 +342,8 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
     assert!(st.monitor.with_table(|t| t.at_rest()), "nothing moves");
     // (Switching the mode back brakes the axis at rest for a moment: the controller
     // says "moving" until its next cycle.)
-    wait_station(&api, "axis 1 settled", |v| axis(v, 1)["moving"] == false).await;
+    api.wait_station("axis 1 settled", WAIT, |v| axis(v, 1)["moving"] == false)
+        .await;
 
     // Spinning, then stopped in rate mode: "at rate" is not lit at 0 °/s.
     let (status, v) = api
@@ -380,21 +351,23 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
         .await
         .unwrap();
     assert_eq!(status, 202, "{v}");
-    wait_station(&api, "axis 1 at rate", |v| axis(v, 1)["at_rate"] == true).await;
+    api.wait_station("axis 1 at rate", WAIT, |v| axis(v, 1)["at_rate"] == true)
+        .await;
     let (status, v) = api
         .post("/api/table/stop", Some(&json!({"axis": 1})))
         .await
         .unwrap();
     assert_eq!(status, 202, "{v}");
-    wait_station(&api, "axis 1 at rest", |v| {
+    api.wait_station("axis 1 at rest", WAIT, |v| {
         axis(v, 1)["rate_dps"].as_f64() == Some(0.0)
     })
     .await;
     let t0 = st.monitor.time_s();
-    let v = wait_station(&api, "a second of simulated time at rest", |_| {
-        st.monitor.time_s() > t0 + 1.0
-    })
-    .await;
+    let v = api
+        .wait_station("a second of simulated time at rest", WAIT, |_| {
+            st.monitor.time_s() > t0 + 1.0
+        })
+        .await;
     assert_eq!(axis(&v, 1)["mode"], "RATE", "{v}");
     assert_eq!(axis(&v, 1)["at_rate"], false, "not at rate at 0 °/s: {v}");
 
@@ -407,10 +380,11 @@ async fn refused_manual_commands_change_nothing_on_the_table() {
         .await
         .unwrap();
     assert_eq!(status, 202, "{v}");
-    let v = wait_station(&api, "axis 1 at 359.9996°", |v| {
-        axis(v, 1)["in_position"] == true
-    })
-    .await;
+    let v = api
+        .wait_station("axis 1 at 359.9996°", WAIT, |v| {
+            axis(v, 1)["in_position"] == true
+        })
+        .await;
     assert_eq!(axis(&v, 1)["angle_deg"], json!(0.0), "{v}");
     st.shutdown().await;
 }

@@ -3,11 +3,13 @@
 // links, the verdict and goodness-of-fit words under the result, and one unit's view
 // (#/units/{serial}: GET /api/units/{serial}/repeatability, its runs side by side with
 // their verdicts, a trend plot of each ρ component ± U across the runs, and the unit's
-// runs from GET /api/runs?serial=, noise runs among them).
+// runs from GET /api/runs?serial=, noise runs among them). The result's error model is
+// drawn by model.js; its Kalibr file is linked beside the calibration file.
 
 import { get } from "./api.js";
 import { $, el, fill, fmt, isNum, stateBadge, when } from "./dom.js";
 import { showError } from "./errors.js";
+import { modelSection } from "./model.js";
 import { COLORS, draw } from "./plot.js";
 
 const COMP = ["x", "y", "z"];
@@ -83,6 +85,11 @@ export function renderHandoverRun(run) {
   cal.setAttribute("download", `run-${run.id}-calibration.json`);
   cert.hidden = !done;
   cal.hidden = !done;
+  // Kalibr's IMU file takes its noise from the unit's latest noise run.
+  const kalibr = $("#download-kalibr");
+  kalibr.href = `/api/runs/${id}/kalibr-imu.yaml`;
+  kalibr.setAttribute("download", `run-${run.id}-kalibr-imu.yaml`);
+  kalibr.hidden = !(done && run.kind !== "noise" && u.serial);
 }
 
 function verdictBadge(v) {
@@ -137,6 +144,7 @@ export function handoverResultSection(result) {
       ),
     );
   }
+  out.push(modelSection(result));
   return el("div", { id: "handover-result" }, ...out);
 }
 

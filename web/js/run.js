@@ -84,6 +84,9 @@ function renderRun(run) {
   const samples = $("#download-samples");
   samples.href = `/api/runs/${encodeURIComponent(run.id)}/samples.csv`;
   samples.setAttribute("download", `run-${run.id}-samples.csv`);
+  const parquet = $("#download-samples-parquet");
+  parquet.href = `/api/runs/${encodeURIComponent(run.id)}/samples.parquet`;
+  parquet.setAttribute("download", `run-${run.id}-samples.parquet`);
   $("#live-panel").hidden = !active && !c.live.length;
 }
 

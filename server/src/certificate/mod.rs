@@ -34,20 +34,21 @@
 //! so in a note naming them (and the log).
 
 mod layout;
+pub mod model_section;
 pub mod noise_report;
 pub mod plot;
 pub mod record;
 
+use calib_solver::{ImuLayout, Plan};
 use serde_json::Value;
 
-use crate::handover::RunMetadata;
-use crate::run::StationRecord;
+use crate::model::result::{CalibrationResult, NoiseResult, RunResult};
+use crate::model::{EventKind, RunMetadata, StationRecord};
 use crate::storage::{EventRow, RunRow};
 use layout::{BLACK, CONTENT_W, Doc, GREY, MARGIN_X, Op, PAGE_H, PAGE_W};
 use plot::{SERIES_COLORS, Series};
 
-/// Where the fallback fonts are looked for unless `--font-dir` says otherwise.
-pub const DEFAULT_FONT_DIR: &str = "/usr/share/fonts";
+pub use crate::config::DEFAULT_FONT_DIR;
 
 /// The software as it names itself on the certificate.
 pub fn software() -> String {
@@ -73,12 +74,14 @@ pub struct CertificateInput {
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
-    pub plan: Value,
-    pub imu: Value,
+    /// A lever-arm run's plan (`None` for a noise run's, or one that does not read).
+    pub plan: Option<Plan>,
+    pub imu: Option<ImuLayout>,
     pub station: StationRecord,
     pub warmup_s: f64,
     pub meta: RunMetadata,
-    pub result: Value,
+    /// The result as served (a lever-arm run's with its verdict and goodness of fit).
+    pub result: RunResult,
     /// Notes from the run's log worth stating (raw samples dropped, resumes).
     pub notes: Vec<String>,
     pub software: String,
@@ -98,17 +101,16 @@ pub struct CertificateInput {
 }
 
 impl CertificateInput {
-    pub fn new(row: &RunRow, meta: &RunMetadata, result: &Value, events: &[EventRow]) -> Self {
-        let parse = |s: &str| serde_json::from_str(s).unwrap_or(Value::Null);
+    pub fn new(row: &RunRow, meta: &RunMetadata, result: &RunResult, events: &[EventRow]) -> Self {
         let notes = events
             .iter()
             .filter(|e| {
                 // Dropping raw samples later is the audit log's, not the certificate's.
-                matches!(e.kind.as_str(), "resume" | "unobservable")
+                matches!(e.kind, EventKind::Resume | EventKind::Unobservable)
             })
             .map(|e| format!("{} — {}", e.at, e.message))
             .collect();
-        let station = StationRecord::parse(&row.station_json);
+        let station = row.station.clone();
         CertificateInput {
             simulated: record::is_simulated(&station),
             issue: None,
@@ -122,8 +124,8 @@ impl CertificateInput {
             created_at: row.created_at.clone(),
             started_at: row.started_at.clone(),
             finished_at: row.finished_at.clone(),
-            plan: parse(&row.plan_json),
-            imu: parse(&row.imu_json),
+            plan: row.plan.as_ref().and_then(|p| p.lever_arm()).cloned(),
+            imu: row.imu.clone(),
             station,
             warmup_s: row.warmup_s,
             meta: meta.clone(),
@@ -143,10 +145,34 @@ pub fn mm(v: Option<f64>) -> String {
     }
 }
 
-fn num(v: &Value, decimals: usize) -> String {
-    v.as_f64()
+impl CertificateInput {
+    /// The lever-arm result (`None` for a noise run's).
+    pub fn calibration(&self) -> Option<&CalibrationResult> {
+        self.result.lever_arm()
+    }
+
+    /// A noise run's result (`None` for a lever-arm run's).
+    pub fn noise(&self) -> Option<&NoiseResult> {
+        self.result.noise()
+    }
+}
+
+/// A number to `decimals` places, "—" when it is not finite (null in the result).
+fn num(v: f64, decimals: usize) -> String {
+    onum(Some(v), decimals)
+}
+
+/// As [`num`], "—" for a figure not stated.
+fn onum(v: Option<f64>, decimals: usize) -> String {
+    v.filter(|x| x.is_finite())
         .map(|x| format!("{x:.decimals$}"))
         .unwrap_or_else(|| "—".into())
+}
+
+/// A number exactly as the result's JSON writes it (shortest round-trip form; null for
+/// a figure not stated).
+fn json_num(v: Option<f64>) -> String {
+    serde_json::Value::from(v).to_string()
 }
 
 pub(crate) fn or_dash(s: Option<&str>) -> String {
@@ -164,6 +190,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     budget_section(&mut d, c);
     checks_section(&mut d, c);
     plots_section(&mut d, c);
+    model_section::model_section(&mut d, c);
     signature_section(&mut d, c);
     exact_values_section(&mut d, c);
     let fonts = fonts_for(&mut d, c)?;
@@ -330,62 +357,61 @@ fn identification(d: &mut Doc, c: &CertificateInput) {
 
 fn plan_section(d: &mut Doc, c: &CertificateInput) {
     d.heading("2. Plan and instrument layout");
-    let p = &c.plan;
-    d.field(
-        "Timing",
-        &format!(
-            "{} static azimuths × {} s dwell, settle {} s, rotation {} °/s × {} revolutions, warm-up {} s",
-            num(&p["azimuths"], 0),
-            num(&p["static_dwell_s"], 1),
-            num(&p["settle_s"], 1),
-            num(&p["rate_dps"], 1),
-            num(&p["revolutions"], 0),
-            c.warmup_s
-        ),
-    );
-    let positions: Vec<String> = p["positions"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
-        .iter()
-        .enumerate()
-        .map(|(k, pos)| {
-            format!(
-                "{}: γ = {}°, β = {}°",
-                k + 1,
-                num(&pos["gamma_deg"], 1),
-                num(&pos["beta_deg"], 1)
-            )
-        })
-        .collect();
-    d.field("Positions", &positions.join("; "));
-    let off = &c.imu["reference_offset_mm"];
-    d.field(
-        "ПО (П → O), mm",
-        &format!(
-            "({}, {}, {})",
-            num(&off[0], 3),
-            num(&off[1], 3),
-            num(&off[2], 3)
-        ),
-    );
-    let axes: Vec<String> = c.imu["accelerometers"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
-        .iter()
-        .enumerate()
-        .map(|(i, a)| {
-            format!(
-                "{}: ({}, {}, {})",
-                i + 1,
-                num(&a["axis"][0], 3),
-                num(&a["axis"][1], 3),
-                num(&a["axis"][2], 3)
-            )
-        })
-        .collect();
-    d.field("Sensitive axes", &axes.join("; "));
+    if let Some(p) = &c.plan {
+        d.field(
+            "Timing",
+            &format!(
+                "{} static azimuths × {} s dwell, settle {} s, rotation {} °/s × {} revolutions, warm-up {} s",
+                p.azimuths,
+                num(p.static_dwell_s, 1),
+                num(p.settle_s, 1),
+                num(p.rate_dps, 1),
+                p.revolutions,
+                c.warmup_s
+            ),
+        );
+        let positions: Vec<String> = p
+            .positions
+            .iter()
+            .enumerate()
+            .map(|(k, pos)| {
+                format!(
+                    "{}: γ = {}°, β = {}°",
+                    k + 1,
+                    num(pos.gamma_deg, 1),
+                    num(pos.beta_deg, 1)
+                )
+            })
+            .collect();
+        d.field("Positions", &positions.join("; "));
+    }
+    if let Some(imu) = &c.imu {
+        let off = imu.reference_offset_mm;
+        d.field(
+            "ПО (П → O), mm",
+            &format!(
+                "({}, {}, {})",
+                num(off[0], 3),
+                num(off[1], 3),
+                num(off[2], 3)
+            ),
+        );
+        let axes: Vec<String> = imu
+            .accelerometers
+            .iter()
+            .enumerate()
+            .map(|(i, a)| {
+                format!(
+                    "{}: ({}, {}, {})",
+                    i + 1,
+                    num(a.axis[0], 3),
+                    num(a.axis[1], 3),
+                    num(a.axis[2], 3)
+                )
+            })
+            .collect();
+        d.field("Sensitive axes", &axes.join("; "));
+    }
     if c.station.allow_unobservable == Some(true) {
         d.field(
             "Note",
@@ -413,22 +439,21 @@ fn results_section(d: &mut Doc, c: &CertificateInput) {
         &["Accel.", "Comp.", "ρ, mm", "ρ0, mm", "u, mm", "U, mm", "k"].map(String::from),
         true,
     );
-    for a in c.result["accelerometers"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
-    {
-        let k = a["coverage_factor"].as_f64().unwrap_or(2.0);
+    let accelerometers = c
+        .calibration()
+        .map(|r| r.calibration.accelerometers.as_slice());
+    for a in accelerometers.unwrap_or_default() {
+        let k = a.coverage_factor;
         for (j, comp) in COMP.iter().enumerate() {
             d.row(
                 &cols,
                 &[
-                    num(&a["index"], 0),
+                    a.index.to_string(),
                     comp.to_string(),
-                    mm(a["rho_mm"][j].as_f64()),
-                    mm(a["rho0_mm"][j].as_f64()),
-                    mm(a["std_mm"][j].as_f64()),
-                    mm(a["expanded_mm"][j].as_f64()),
+                    mm(Some(a.rho_mm[j])),
+                    mm(Some(a.rho0_mm[j])),
+                    mm(a.std_mm[j]),
+                    mm(a.expanded_mm[j]),
                     format!("{k:.2}"),
                 ],
                 false,
@@ -440,8 +465,7 @@ fn results_section(d: &mut Doc, c: &CertificateInput) {
 
 fn acceptance_section(d: &mut Doc, c: &CertificateInput) {
     d.heading("4. Acceptance");
-    let a = &c.result["acceptance"];
-    if a.is_null() {
+    let Some(a) = c.calibration().and_then(|r| r.acceptance.as_ref()) else {
         d.paragraph(
             "No acceptance criterion (nominal ρ and tolerance) was given with this run: no \
              verdict is stated.",
@@ -449,8 +473,8 @@ fn acceptance_section(d: &mut Doc, c: &CertificateInput) {
             false,
         );
         return;
-    }
-    let verdict = a["verdict"].as_str().unwrap_or("—");
+    };
+    let verdict = a.verdict.as_str();
     d.need(20.0);
     d.text_at(
         MARGIN_X,
@@ -461,16 +485,9 @@ fn acceptance_section(d: &mut Doc, c: &CertificateInput) {
         &format!("Verdict: {}", verdict.to_uppercase()),
     );
     d.y += 18.0;
+    d.paragraph(&format!("Rule: {}.", a.rule), 8.5, false);
     d.paragraph(
-        &format!("Rule: {}.", a["rule"].as_str().unwrap_or("")),
-        8.5,
-        false,
-    );
-    d.paragraph(
-        &format!(
-            "Tolerance: ±{} mm per component.",
-            mm(a["tolerance_mm"].as_f64())
-        ),
+        &format!("Tolerance: ±{} mm per component.", mm(Some(a.tolerance_mm))),
         8.5,
         false,
     );
@@ -490,21 +507,17 @@ fn acceptance_section(d: &mut Doc, c: &CertificateInput) {
         .map(String::from),
         true,
     );
-    for comp in a["components"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
-    {
+    for comp in &a.components {
         d.row(
             &cols,
             &[
-                num(&comp["accelerometer"], 0),
-                comp["component"].as_str().unwrap_or("").to_string(),
-                mm(comp["nominal_mm"].as_f64()),
-                mm(comp["measured_mm"].as_f64()),
-                mm(comp["deviation_mm"].as_f64()),
-                mm(comp["expanded_mm"].as_f64()),
-                comp["verdict"].as_str().unwrap_or("").to_string(),
+                comp.accelerometer.to_string(),
+                comp.component.clone(),
+                mm(Some(comp.nominal_mm)),
+                mm(Some(comp.measured_mm)),
+                mm(Some(comp.deviation_mm)),
+                mm(comp.expanded_mm),
+                comp.verdict.as_str().to_string(),
             ],
             false,
         );
@@ -522,15 +535,12 @@ fn budget_section(d: &mut Doc, c: &CertificateInput) {
     );
     d.gap(4.0);
     let cols = [0.0, 40.0, 250.0, 285.0, 335.0, 385.0, 435.0];
-    for b in c.result["budget"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
-    {
+    let budget = c.calibration().map(|r| r.calibration.budget.as_slice());
+    for b in budget.unwrap_or_default() {
         d.row(
             &cols,
             &[
-                format!("Accel. {}", num(&b["index"], 0)),
+                format!("Accel. {}", b.index),
                 "term".into(),
                 "type".into(),
                 "u_x".into(),
@@ -540,29 +550,27 @@ fn budget_section(d: &mut Doc, c: &CertificateInput) {
             ],
             true,
         );
-        let mut terms: Vec<&Value> = b["terms"]
-            .as_array()
-            .map(|t| t.iter().collect())
-            .unwrap_or_default();
-        let size = |t: &Value| -> f64 {
-            (0..3)
-                .map(|j| t["std_mm"][j].as_f64().unwrap_or(0.0).powi(2))
+        let mut terms: Vec<&calib_solver::solve::BudgetTerm> = b.terms.iter().collect();
+        // A non-finite figure (null in the JSON) counts as none.
+        let size = |t: &calib_solver::solve::BudgetTerm| -> f64 {
+            t.std_mm
+                .iter()
+                .map(|u| if u.is_finite() { u * u } else { 0.0 })
                 .sum::<f64>()
         };
         terms.sort_by(|x, y| size(y).total_cmp(&size(x)));
         for t in terms.iter().take(6) {
-            let name: String = t["name"].as_str().unwrap_or("").chars().take(40).collect();
+            let name: String = t.name.chars().take(40).collect();
             d.row(
                 &cols,
                 &[
                     String::new(),
                     name,
-                    t["type"].as_str().unwrap_or("").to_string(),
-                    num(&t["std_mm"][0], 4),
-                    num(&t["std_mm"][1], 4),
-                    num(&t["std_mm"][2], 4),
-                    t["dof"]
-                        .as_f64()
+                    t.kind.clone(),
+                    num(t.std_mm[0], 4),
+                    num(t.std_mm[1], 4),
+                    num(t.std_mm[2], 4),
+                    t.dof
                         .map(|v| format!("{v:.0}"))
                         .unwrap_or_else(|| "∞".into()),
                 ],
@@ -587,45 +595,37 @@ fn budget_section(d: &mut Doc, c: &CertificateInput) {
 
 fn checks_section(d: &mut Doc, c: &CertificateInput) {
     d.heading("6. Checks");
-    let g = &c.result["goodness_of_fit"];
+    let g = c.calibration().and_then(|r| r.goodness_of_fit.as_ref());
     d.paragraph(
         "Goodness of fit: χ² of the residuals Â − Â0 − (W, ρ0) over the positions, each \
          divided by its stated standard uncertainty; p = P(χ²_ν ≥ χ²).",
         8.5,
         false,
     );
-    for a in g["accelerometers"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
-    {
-        d.paragraph(
-            &format!("• {}", a["words"].as_str().unwrap_or("")),
-            8.5,
-            false,
-        );
+    for a in g.map(|g| g.accelerometers.as_slice()).unwrap_or_default() {
+        d.paragraph(&format!("• {}", a.words), 8.5, false);
     }
-    if let Some(s) = g["summary"].as_str() {
-        d.paragraph(s, 8.5, true);
+    if let Some(g) = g {
+        d.paragraph(&g.summary, 8.5, true);
     }
     d.gap(4.0);
-    let t = &c.result["tilt"];
-    if t.is_null() {
+    let tilt = c.calibration().and_then(|r| r.calibration.tilt.as_ref());
+    if let Some(t) = tilt {
         d.paragraph(
-            "Tilt of the outer axis: not estimated (too few static azimuths).",
+            &format!(
+                "Tilt of the outer axis from the azimuth fits: {} ± {} arcsec (1σ) toward {}° ± {}°; \
+                 the static averages over whole azimuth sets cancel it to first order.",
+                num(t.tilt_arcsec, 1),
+                num(t.tilt_std_arcsec, 1),
+                num(t.direction_deg, 1),
+                num(t.direction_std_deg, 1)
+            ),
             8.5,
             false,
         );
     } else {
         d.paragraph(
-            &format!(
-                "Tilt of the outer axis from the azimuth fits: {} ± {} arcsec (1σ) toward {}° ± {}°; \
-                 the static averages over whole azimuth sets cancel it to first order.",
-                num(&t["tilt_arcsec"], 1),
-                num(&t["tilt_std_arcsec"], 1),
-                num(&t["direction_deg"], 1),
-                num(&t["direction_std_deg"], 1)
-            ),
+            "Tilt of the outer axis: not estimated (too few static azimuths).",
             8.5,
             false,
         );
@@ -647,30 +647,27 @@ fn plots_section(d: &mut Doc, c: &CertificateInput) {
     );
     d.gap(6.0);
     let (w, h) = (CONTENT_W / 2.0 - 8.0, 150.0);
-    let per_rev = c.result["per_revolution"]
-        .as_array()
-        .cloned()
-        .unwrap_or_default();
-    let fits = c.result["static_fit"]
-        .as_array()
-        .cloned()
-        .unwrap_or_default();
+    let (per_rev, fits) = match c.calibration() {
+        Some(r) => (
+            r.calibration.per_revolution.as_slice(),
+            r.calibration.static_fit.as_slice(),
+        ),
+        None => (&[][..], &[][..]),
+    };
     let n = per_rev.len().max(fits.len());
     for k in 0..n {
         d.need(h + 8.0);
         let y = d.y;
         if let Some(p) = per_rev.get(k) {
-            let revs = p["revolutions"].as_array().cloned().unwrap_or_default();
-            let accs = revs
-                .first()
-                .and_then(|r| r["projection_mm"].as_array().map(|a| a.len()))
-                .unwrap_or(0);
+            let revs = &p.revolutions;
+            let accs = revs.first().map_or(0, |r| r.projection_mm.len());
             let series: Vec<Series> = (0..accs)
                 .map(|i| {
                     let vals: Vec<(f64, f64)> = revs
                         .iter()
                         .filter_map(|r| {
-                            Some((r["revolution"].as_f64()?, r["projection_mm"][i].as_f64()?))
+                            let v = r.projection_mm.get(i).copied().flatten()?;
+                            Some((r.revolution as f64, v))
                         })
                         .collect();
                     let mean = vals.iter().map(|v| v.1).sum::<f64>() / vals.len().max(1) as f64;
@@ -683,38 +680,27 @@ fn plots_section(d: &mut Doc, c: &CertificateInput) {
                     }
                 })
                 .collect();
-            let title = format!("Position {}: per revolution", num(&p["position"], 0));
+            let title = format!("Position {}: per revolution", p.position);
             for op in plot::plot(MARGIN_X, y, w, h, &title, "revolution", "mm", &series) {
                 d.push(op);
             }
         }
         if let Some(f) = fits.get(k) {
             let mut series = Vec::new();
-            for (i, a) in f["accelerometers"]
-                .as_array()
-                .map(|a| a.as_slice())
-                .unwrap_or_default()
-                .iter()
-                .enumerate()
-            {
-                let c0 = a["constant_mps2"].as_f64().unwrap_or(0.0);
-                let ca = a["cos_mps2"].as_f64().unwrap_or(0.0);
-                let sb = a["sin_mps2"].as_f64().unwrap_or(0.0);
-                let az: Vec<f64> = a["azimuth_deg"]
-                    .as_array()
-                    .map(|v| v.iter().filter_map(Value::as_f64).collect())
-                    .unwrap_or_default();
-                let means: Vec<f64> = a["azimuth_means_mps2"]
-                    .as_array()
-                    .map(|v| v.iter().filter_map(Value::as_f64).collect())
-                    .unwrap_or_default();
+            for (i, a) in f.accelerometers.iter().enumerate() {
+                let finite = |v: f64| if v.is_finite() { v } else { 0.0 };
+                let c0 = finite(a.constant_mps2);
+                let ca = finite(a.cos_mps2);
+                let sb = finite(a.sin_mps2);
                 let color = SERIES_COLORS[i % 3];
                 series.push(Series {
                     name: format!("accel. {}", i + 1),
                     color,
-                    points: az
+                    points: a
+                        .azimuth_deg
                         .iter()
-                        .zip(&means)
+                        .zip(&a.azimuth_means_mps2)
+                        .filter(|(x, m)| x.is_finite() && m.is_finite())
                         .map(|(&x, &m)| (x, (m - c0) * 1000.0))
                         .collect(),
                     markers: true,
@@ -734,7 +720,7 @@ fn plots_section(d: &mut Doc, c: &CertificateInput) {
                     dashed: true,
                 });
             }
-            let title = format!("Position {}: azimuth fit", num(&f["position"], 0));
+            let title = format!("Position {}: azimuth fit", f.position);
             for op in plot::plot(
                 MARGIN_X + w + 16.0,
                 y,
@@ -756,41 +742,40 @@ fn plots_section(d: &mut Doc, c: &CertificateInput) {
 /// a reader can match the certificate against the result digit for digit.
 fn exact_values_section(d: &mut Doc, c: &CertificateInput) {
     d.heading("Annex: the values as in the result (full precision, mm)");
-    let list = |v: &Value| -> String {
-        (0..3)
-            .map(|j| match &v[j] {
-                Value::Null => "n/o".to_string(),
-                x => x.to_string(),
+    let list = |v: [Option<f64>; 3]| -> String {
+        v.iter()
+            .map(|x| match x {
+                Some(x) if x.is_finite() => json_num(Some(*x)),
+                _ => "n/o".to_string(),
             })
             .collect::<Vec<_>>()
             .join("; ")
     };
-    for a in c.result["accelerometers"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
-    {
-        let i = num(&a["index"], 0);
+    let accelerometers = c
+        .calibration()
+        .map(|r| r.calibration.accelerometers.as_slice());
+    for a in accelerometers.unwrap_or_default() {
+        let i = a.index;
         d.paragraph(
-            &format!("Accelerometer {i}: ρ = {}", list(&a["rho_mm"])),
+            &format!("Accelerometer {i}: ρ = {}", list(a.rho_mm.map(Some))),
             8.0,
             false,
         );
         d.paragraph(
-            &format!("Accelerometer {i}: ρ0 = {}", list(&a["rho0_mm"])),
+            &format!("Accelerometer {i}: ρ0 = {}", list(a.rho0_mm.map(Some))),
             8.0,
             false,
         );
         d.paragraph(
-            &format!("Accelerometer {i}: u = {}", list(&a["std_mm"])),
+            &format!("Accelerometer {i}: u = {}", list(a.std_mm)),
             8.0,
             false,
         );
         d.paragraph(
             &format!(
                 "Accelerometer {i}: U = {}; k = {}",
-                list(&a["expanded_mm"]),
-                a["coverage_factor"]
+                list(a.expanded_mm),
+                json_num(Some(a.coverage_factor))
             ),
             8.0,
             false,

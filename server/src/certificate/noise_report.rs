@@ -3,14 +3,12 @@
 //! their uncertainties (IEEE Std 952 convention), and the Allan deviation plots — never
 //! lever arms (a noise run measures none). Issued and kept like a certificate.
 
-use serde_json::Value;
-
 use super::layout::{BLACK, CONTENT_W, Doc, MARGIN_X};
 use super::plot::{SERIES_COLORS, Series};
 use super::{CertificateInput, decorator, layout, or_dash, plot, record};
 
-fn fig(v: &Value, u: &Value, decimals: usize) -> String {
-    match (v.as_f64(), u.as_f64()) {
+fn fig(v: Option<f64>, u: Option<f64>, decimals: usize) -> String {
+    match (v, u) {
         (Some(v), Some(u)) => format!("{v:.decimals$} ± {u:.decimals$}"),
         (Some(v), None) => format!("{v:.decimals$}"),
         _ => "not resolved".into(),
@@ -18,6 +16,9 @@ fn fig(v: &Value, u: &Value, decimals: usize) -> String {
 }
 
 pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
+    let Some(r) = c.noise() else {
+        anyhow::bail!("run {}: a noise report needs a noise run's result", c.id);
+    };
     let mut d = Doc::new();
     let heading = match c.issue.as_ref().and_then(|i| i.amendment.as_ref()) {
         Some((n, replaces, _)) => format!("Noise report — amendment {n} of {replaces}"),
@@ -45,16 +46,19 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     d.field("Operator", &or_dash(c.meta.operator.as_deref()));
     d.field("Started (UTC)", &or_dash(c.started_at.as_deref()));
     d.field("Finished (UTC)", &or_dash(c.finished_at.as_deref()));
-    let r = &c.result;
     d.field(
         "Recording",
         &format!(
             "{} s of sample clock at {} Hz, {} samples, {} lost; τ0 = {} s",
-            super::num(&r["duration_s"], 0),
-            super::num(&r["rate_hz"], 0),
-            super::num(&r["samples"], 0),
-            super::num(&r["lost"], 0),
-            r["tau0_s"].as_f64().map_or("—".into(), |t| t.to_string())
+            super::num(r.duration_s, 0),
+            super::num(r.rate_hz, 0),
+            r.samples,
+            r.lost,
+            if r.tau0_s.is_finite() {
+                r.tau0_s.to_string()
+            } else {
+                "—".into()
+            }
         ),
     );
     d.field(
@@ -72,9 +76,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
         &format!(
             "Convention: {}. Figures with their standard uncertainty; \"not resolved\": the \
              recording is too short or too quiet to fit the term.",
-            r["convention"]
-                .as_str()
-                .unwrap_or("IEEE Std 952 Allan variance")
+            r.convention
         ),
         8.5,
         false,
@@ -92,15 +94,14 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
         .map(String::from),
         true,
     );
-    let accs = r["accelerometers"].as_array().cloned().unwrap_or_default();
-    for a in &accs {
+    for a in &r.accelerometers {
         d.row(
             &cols,
             &[
-                super::num(&a["index"], 0),
-                fig(&a["white_ug_rthz"], &a["white_ug_rthz_u"], 3),
-                fig(&a["bias_walk_ug_rts"], &a["bias_walk_ug_rts_u"], 4),
-                fig(&a["bias_instability_ug"], &a["bias_instability_ug_u"], 3),
+                a.index.to_string(),
+                fig(a.white_ug_rthz, a.white_ug_rthz_u, 3),
+                fig(a.bias_walk_ug_rts, a.bias_walk_ug_rts_u, 4),
+                fig(a.bias_instability_ug, a.bias_instability_ug_u, 3),
             ],
             false,
         );
@@ -118,21 +119,16 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
         .map(String::from),
         true,
     );
-    let gyros = r["gyros"].as_array().cloned().unwrap_or_default();
-    for g in &gyros {
+    for g in &r.gyros {
         d.row(
             &cols,
             &[
-                super::num(&g["index"], 0),
-                fig(&g["arw_deg_rth"], &g["arw_deg_rth_u"], 4),
+                g.index.to_string(),
+                fig(g.arw_deg_rth, g.arw_deg_rth_u, 4),
+                fig(g.bias_instability_deg_h, g.bias_instability_deg_h_u, 4),
                 fig(
-                    &g["bias_instability_deg_h"],
-                    &g["bias_instability_deg_h_u"],
-                    4,
-                ),
-                fig(
-                    &g["rate_random_walk_deg_h_rth"],
-                    &g["rate_random_walk_deg_h_rth_u"],
+                    g.rate_random_walk_deg_h_rth,
+                    g.rate_random_walk_deg_h_rth_u,
                     4,
                 ),
             ],
@@ -149,28 +145,46 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
     );
     d.gap(6.0);
     let (w, h) = (CONTENT_W / 2.0 - 8.0, 170.0);
-    let series = |list: &[Value], key: &str| -> Vec<Series> {
-        list.iter()
+    // Per sensor: its index and its Allan points (τ, ADEV).
+    type Points = Vec<(f64, Option<f64>)>;
+    let series = |list: Vec<(usize, Points)>| -> Vec<Series> {
+        list.into_iter()
             .enumerate()
-            .map(|(i, s)| Series {
-                name: super::num(&s["index"], 0),
+            .map(|(i, (index, points))| Series {
+                name: index.to_string(),
                 color: SERIES_COLORS[i % 3],
-                points: s["allan"]
-                    .as_array()
-                    .map(|pts| {
-                        pts.iter()
-                            .filter_map(|p| {
-                                let (t, a) = (p["tau_s"].as_f64()?, p[key].as_f64()?);
-                                (t > 0.0 && a > 0.0).then(|| (t.log10(), a.log10()))
-                            })
-                            .collect()
+                points: points
+                    .into_iter()
+                    .filter_map(|(t, a)| {
+                        let a = a?;
+                        (t > 0.0 && a > 0.0).then(|| (t.log10(), a.log10()))
                     })
-                    .unwrap_or_default(),
+                    .collect(),
                 markers: true,
                 dashed: false,
             })
             .collect()
     };
+    let accs = r
+        .accelerometers
+        .iter()
+        .map(|a| {
+            (
+                a.index,
+                a.allan.iter().map(|p| (p.tau_s, p.adev_ug)).collect(),
+            )
+        })
+        .collect();
+    let gyros = r
+        .gyros
+        .iter()
+        .map(|g| {
+            (
+                g.index,
+                g.allan.iter().map(|p| (p.tau_s, p.adev_deg_h)).collect(),
+            )
+        })
+        .collect();
     d.need(h + 8.0);
     let y = d.y;
     for op in plot::plot(
@@ -181,7 +195,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
         "Accelerometers",
         "log10 τ, s",
         "log10 ADEV, µg",
-        &series(&accs, "adev_ug"),
+        &series(accs),
     ) {
         d.push(op);
     }
@@ -193,7 +207,7 @@ pub fn render(c: &CertificateInput) -> anyhow::Result<Vec<u8>> {
         "Gyros",
         "log10 τ, s",
         "log10 ADEV, °/h",
-        &series(&gyros, "adev_deg_h"),
+        &series(gyros),
     ) {
         d.push(op);
     }

@@ -6,7 +6,7 @@
 
 use super::layout::{Color, Doc, MARGIN_X, Op, PAGE_H, PAGE_W, text_width};
 use super::{CertificateInput, or_dash};
-use crate::run::StationRecord;
+use crate::model::StationRecord;
 use table_driver::transport::DeviceSpec;
 
 /// The red of the SIMULATED marking.

@@ -3,67 +3,19 @@
 //! words added to its result, `calibration.json`, the unit's history
 //! (`?serial=`, repeatability) and deleting a run or its raw samples.
 //!
-//! The certificate PDF is [`crate::certificate`]. This module's SQL lives in
-//! [`store`] (beside `storage.rs`, which owns the rest) so the two evolve apart.
+//! The certificate PDF is [`crate::certificate`]. The metadata's SQL is storage's
+//! (`storage::Store::metadata`, stored with the run by `Store::create_run`).
 
+pub mod kalibr;
 pub mod routes;
-pub mod store;
 
+use calib_solver::Calibration;
 use calib_solver::acceptance::{self, Criterion, Measured};
-use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
-use utoipa::ToSchema;
 
-use crate::error::ApiError;
+use crate::model::FieldError;
+use crate::model::result::{CalibrationResult, GoodnessOfFit, RunResult, StoredResult};
 
-/// The unit under test (`POST /api/runs` `unit`); both fields optional.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct Unit {
-    pub model: Option<String>,
-    pub serial: Option<String>,
-}
-
-impl Unit {
-    fn is_empty(&self) -> bool {
-        self.model.is_none() && self.serial.is_none()
-    }
-}
-
-/// Longest unit model, serial or operator name accepted, in characters.
-pub const MAX_TEXT: usize = 200;
-
-/// The run's handover metadata, as validated (and as `GET /api/runs/{id}` shows it).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct RunMetadata {
-    /// The unit under test (null when none was given).
-    pub unit: Option<Unit>,
-    pub operator: Option<String>,
-    /// The acceptance criterion: `{"nominal_rho_mm": [[x, y, z] per accelerometer],
-    /// "tolerance_mm": t}` (null when none was given).
-    pub acceptance: Option<Criterion>,
-}
-
-pub(crate) fn clean_text(field: &str, v: &Option<String>) -> Result<Option<String>, ApiError> {
-    let Some(s) = v else { return Ok(None) };
-    let s = s.trim();
-    if s.is_empty() {
-        return Ok(None);
-    }
-    if s.chars().count() > MAX_TEXT {
-        return Err(ApiError::invalid(
-            field,
-            format!("{field} must be at most {MAX_TEXT} characters"),
-        ));
-    }
-    if s.chars().any(char::is_control) {
-        return Err(ApiError::invalid(
-            field,
-            format!("{field} must not contain control characters (line breaks, tabs…)"),
-        ));
-    }
-    Ok(Some(s.to_string()))
-}
+pub use crate::model::handover::{MAX_TEXT, RunMetadata, Unit, clean_text};
 
 impl RunMetadata {
     /// Validates the request's fields for an IMU of `accelerometers` accelerometers
@@ -73,7 +25,7 @@ impl RunMetadata {
         operator: Option<&String>,
         acceptance: Option<&Criterion>,
         accelerometers: usize,
-    ) -> Result<RunMetadata, ApiError> {
+    ) -> Result<RunMetadata, FieldError> {
         let unit = match unit {
             Some(u) => {
                 let u = Unit {
@@ -87,7 +39,7 @@ impl RunMetadata {
         let operator = clean_text("operator", &operator.cloned())?;
         if let Some(a) = acceptance {
             a.validate(accelerometers)
-                .map_err(|e| ApiError::invalid(e.field, e.message))?;
+                .map_err(|e| FieldError::new(e.field, e.message))?;
         }
         Ok(RunMetadata {
             unit,
@@ -95,88 +47,72 @@ impl RunMetadata {
             acceptance: acceptance.cloned(),
         })
     }
+}
 
-    pub fn serial(&self) -> Option<&str> {
-        self.unit.as_ref().and_then(|u| u.serial.as_deref())
+/// A lever-arm result as served: `goodness_of_fit` when the fit has χ² figures, and
+/// `acceptance` (the verdict) when the run has a criterion with one nominal per
+/// accelerometer.
+pub fn augment(calibration: Calibration, meta: &RunMetadata) -> CalibrationResult {
+    let checks: Vec<acceptance::FitCheck> = calibration
+        .chi2
+        .accelerometers
+        .iter()
+        .map(|c| acceptance::fit_check(c.index, c.chi2, c.dof))
+        .collect();
+    let goodness_of_fit = (!checks.is_empty()).then(|| GoodnessOfFit {
+        summary: acceptance::fit_summary(&checks),
+        p_low: acceptance::P_LOW,
+        p_high: acceptance::P_HIGH,
+        accelerometers: checks,
+    });
+    let acceptance = evaluate(&calibration, meta);
+    CalibrationResult {
+        calibration,
+        acceptance,
+        goodness_of_fit,
     }
 }
 
-/// The result body with the handover additions: `goodness_of_fit` always, and
-/// `acceptance` (the verdict) when the run has a criterion.
-pub fn augment_result(result: &mut Value, meta: &RunMetadata) {
-    let checks: Vec<acceptance::FitCheck> = result["chi2"]["accelerometers"]
-        .as_array()
-        .map(|a| {
-            a.iter()
-                .filter_map(|c| {
-                    Some(acceptance::fit_check(
-                        c["index"].as_u64()? as usize,
-                        c["chi2"].as_f64()?,
-                        c["dof"].as_u64()? as usize,
-                    ))
-                })
-                .collect()
-        })
-        .unwrap_or_default();
-    if !checks.is_empty() {
-        result["goodness_of_fit"] = json!({
-            "summary": acceptance::fit_summary(&checks),
-            "p_low": acceptance::P_LOW,
-            "p_high": acceptance::P_HIGH,
-            "accelerometers": checks,
-        });
+/// The result `GET /api/runs/{id}/result` serves for a stored one.
+pub fn served_result(stored: StoredResult, meta: &RunMetadata) -> RunResult {
+    match stored {
+        StoredResult::LeverArm(c) => RunResult::LeverArm(Box::new(augment(*c, meta))),
+        StoredResult::Noise(n) => RunResult::Noise(n),
     }
-    if let Some(criterion) = &meta.acceptance {
-        let measured = measured(result);
-        if measured.len() == criterion.nominal_rho_mm.len() {
-            result["acceptance"] = serde_json::to_value(acceptance::evaluate(criterion, &measured))
-                .unwrap_or(Value::Null);
-        }
-    }
+}
+
+/// The verdict against the run's criterion: `None` without one, or when the result
+/// does not have one ρ per nominal.
+fn evaluate(calibration: &Calibration, meta: &RunMetadata) -> Option<acceptance::Acceptance> {
+    let criterion = meta.acceptance.as_ref()?;
+    let measured = measured(calibration);
+    (measured.len() == criterion.nominal_rho_mm.len())
+        .then(|| acceptance::evaluate(criterion, &measured))
 }
 
 /// The run's overall verdict against its acceptance criterion (as its result's
 /// `acceptance.verdict`): `None` without a criterion, or when the result does not have
 /// one ρ per nominal.
-pub fn verdict(result: &Value, meta: &RunMetadata) -> Option<acceptance::Verdict> {
-    let criterion = meta.acceptance.as_ref()?;
-    let measured = measured(result);
-    (measured.len() == criterion.nominal_rho_mm.len())
-        .then(|| acceptance::evaluate(criterion, &measured).verdict)
+pub fn verdict(calibration: &Calibration, meta: &RunMetadata) -> Option<acceptance::Verdict> {
+    evaluate(calibration, meta).map(|a| a.verdict)
 }
 
 /// ρ, U and k per accelerometer as the result states them.
-pub fn measured(result: &Value) -> Vec<Measured> {
-    let f3 = |v: &Value| -> [f64; 3] { [0, 1, 2].map(|c| v[c].as_f64().unwrap_or(f64::NAN)) };
-    result["accelerometers"]
-        .as_array()
-        .map(|accs| {
-            accs.iter()
-                .map(|a| Measured {
-                    rho_mm: f3(&a["rho_mm"]),
-                    expanded_mm: [0, 1, 2].map(|c| a["expanded_mm"][c].as_f64()),
-                    coverage_factor: a["coverage_factor"].as_f64().unwrap_or(2.0),
-                })
-                .collect()
+pub fn measured(calibration: &Calibration) -> Vec<Measured> {
+    calibration
+        .accelerometers
+        .iter()
+        .map(|a| Measured {
+            rho_mm: a.rho_mm,
+            expanded_mm: a.expanded_mm,
+            coverage_factor: a.coverage_factor,
         })
-        .unwrap_or_default()
-}
-
-/// The stored result JSON of run `id` with [`augment_result`]'s additions.
-pub async fn augmented_result_json(
-    pool: &sqlx::SqlitePool,
-    id: i64,
-    json: &str,
-) -> Result<String, ApiError> {
-    let mut v: Value = serde_json::from_str(json).map_err(anyhow::Error::from)?;
-    let meta = store::metadata(pool, id).await?;
-    augment_result(&mut v, &meta);
-    Ok(v.to_string())
+        .collect()
 }
 
 /// What `samples.csv` adds to each row from the run's steps: `step_kind, position,
 /// azimuth_deg` by step index (empty cells during warm-up, before any step).
-pub fn step_columns(steps: &[crate::storage::StepRow]) -> std::collections::HashMap<i64, String> {
+pub fn step_columns(steps: &[crate::model::StepRow]) -> std::collections::HashMap<i64, String> {
     steps
         .iter()
         .map(|s| {

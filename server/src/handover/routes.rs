@@ -5,25 +5,36 @@ use axum::Json;
 use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::{delete, get};
+use axum::routing::{delete, get, post};
 use serde::{Deserialize, Serialize};
-use serde_json::{Value, json};
 use utoipa::ToSchema;
 
-use super::{RunMetadata, store};
+use super::RunMetadata;
 use crate::AppState;
-use crate::error::{ApiError, ErrorBody};
-use crate::run::RunState;
-use crate::storage::{self, RunRow};
+use crate::error::{ApiError, ErrorBody, JsonBody, parse_id};
+use crate::model::RunState;
+use crate::model::result::RunResult;
+use crate::storage::RunRow;
+use calib_solver::Calibration;
 
-/// The handover routes (merged into the API router, under its token check).
-pub fn routes() -> axum::Router<AppState> {
+/// The handover's reads (merged into the API's reads, `api::Access::Read`).
+pub fn reads() -> axum::Router<AppState> {
+    axum::Router::new()
+        .route("/api/runs/{id}/calibration.json", get(calibration_json))
+        .route(
+            "/api/runs/{id}/kalibr-imu.yaml",
+            get(super::kalibr::kalibr_imu_yaml),
+        )
+        .route("/api/runs/{id}/certificate.pdf", get(certificate_pdf))
+        .route("/api/units/{serial}/repeatability", get(repeatability))
+}
+
+/// The handover's writes (merged into the API's writes, `api::Access::Write`).
+pub fn writes() -> axum::Router<AppState> {
     axum::Router::new()
         .route("/api/runs/{id}", delete(delete_run))
         .route("/api/runs/{id}/samples", delete(drop_samples))
-        .route("/api/runs/{id}/calibration.json", get(calibration_json))
-        .route("/api/runs/{id}/certificate.pdf", get(certificate_pdf))
-        .route("/api/units/{serial}/repeatability", get(repeatability))
+        .route("/api/runs/{id}/amendments", post(create_amendment))
 }
 
 /// `GET /api/runs?serial=SN`.
@@ -31,11 +42,6 @@ pub fn routes() -> axum::Router<AppState> {
 pub struct ListQuery {
     /// Only the runs of the unit with this serial number.
     pub serial: Option<String>,
-}
-
-/// The run routes' one id rule (canonical decimals: `01` and `+1` are not run 1).
-fn parse_id(id: &str) -> Result<i64, ApiError> {
-    crate::api::parse_id(id)
 }
 
 /// The run's state as the API reports it (live while it is the active run).
@@ -50,9 +56,11 @@ pub async fn effective_state(state: &AppState, row: &RunRow) -> RunState {
 pub async fn completed(
     state: &AppState,
     id: &str,
-) -> Result<(RunRow, RunMetadata, Value), ApiError> {
+) -> Result<(RunRow, RunMetadata, RunResult), ApiError> {
     let id = parse_id(id)?;
-    let row = storage::run(&state.pool, id)
+    let row = state
+        .store
+        .run(id)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{id}\"")))?;
     let run_state = effective_state(state, &row).await;
@@ -61,14 +69,11 @@ pub async fn completed(
             "run {id} is {run_state}; what it hands over exists once it is completed"
         )));
     }
-    let json = storage::result_json(&state.pool, id)
-        .await?
-        .ok_or_else(|| {
-            ApiError::Internal(anyhow::anyhow!("run {id} completed without a result"))
-        })?;
-    let mut result: Value = serde_json::from_str(&json).map_err(anyhow::Error::from)?;
-    let meta = store::metadata(&state.pool, id).await?;
-    super::augment_result(&mut result, &meta);
+    let stored = state.store.result(id).await?.ok_or_else(|| {
+        ApiError::Internal(anyhow::anyhow!("run {id} completed without a result"))
+    })?;
+    let meta = state.store.metadata(id).await?;
+    let result = super::served_result(stored, &meta);
     Ok((row, meta, result))
 }
 
@@ -136,20 +141,17 @@ pub struct CalibrationAccelerometer {
     pub coverage_factor: f64,
 }
 
-/// The calibration file of a completed run's result.
-pub fn calibration_file(row: &RunRow, meta: &RunMetadata, result: &Value) -> CalibrationFile {
-    let f = |v: &Value, c: usize| v[c].as_f64();
-    let accelerometers = result["accelerometers"]
-        .as_array()
-        .map(|a| a.as_slice())
-        .unwrap_or_default()
+/// The calibration file of a completed lever-arm run's result.
+pub fn calibration_file(row: &RunRow, meta: &RunMetadata, result: &Calibration) -> CalibrationFile {
+    let accelerometers = result
+        .accelerometers
         .iter()
         .map(|a| CalibrationAccelerometer {
-            index: a["index"].as_u64().unwrap_or(0),
-            axis: [0, 1, 2].map(|c| f(&a["axis"], c).unwrap_or(f64::NAN)),
-            rho_m: [0, 1, 2].map(|c| f(&a["rho_mm"], c).unwrap_or(f64::NAN) / 1000.0),
-            expanded_m: [0, 1, 2].map(|c| f(&a["expanded_mm"], c).map(|u| u / 1000.0)),
-            coverage_factor: a["coverage_factor"].as_f64().unwrap_or(2.0),
+            index: a.index as u64,
+            axis: a.axis,
+            rho_m: a.rho_mm.map(|v| v / 1000.0),
+            expanded_m: a.expanded_mm.map(|u| u.map(|u| u / 1000.0)),
+            coverage_factor: a.coverage_factor,
         })
         .collect();
     CalibrationFile {
@@ -159,52 +161,51 @@ pub fn calibration_file(row: &RunRow, meta: &RunMetadata, result: &Value) -> Cal
         date: row.finished_at.clone(),
         frame: "instrument".into(),
         accelerometers,
-        model: calibration_model(&result["model"]),
+        model: result.model.as_ref().map(calibration_model),
     }
 }
 
 /// `result.model` in the calibration file's SI members.
-fn calibration_model(m: &Value) -> Option<CalibrationModel> {
-    let sensors = |list: &Value, gyro: bool| -> Vec<CalibrationSensor> {
-        let dph = std::f64::consts::PI / 648_000.0;
-        list.as_array()
-            .map(|a| a.as_slice())
-            .unwrap_or_default()
+fn calibration_model(m: &calib_solver::model::ErrorModel) -> CalibrationModel {
+    let rps = |v: Option<f64>| v.map(|v| v * std::f64::consts::PI / 648_000.0);
+    CalibrationModel {
+        accelerometers: m
+            .accelerometers
             .iter()
-            .map(|s| {
-                let (bias, bias_u) = if gyro {
-                    (
-                        s["bias_dph"].as_f64().map(|v| v * dph),
-                        s["bias_expanded_dph"].as_f64().map(|v| v * dph),
-                    )
-                } else {
-                    (s["bias_mps2"].as_f64(), s["bias_expanded_mps2"].as_f64())
-                };
-                let axis = s["axis"]
-                    .as_array()
-                    .filter(|a| a.len() == 3)
-                    .map(|a| [0, 1, 2].map(|c| a[c].as_f64().unwrap_or(f64::NAN)));
-                CalibrationSensor {
-                    index: s["index"].as_u64().unwrap_or(0),
-                    bias_mps2: (!gyro).then_some(bias),
-                    bias_expanded_mps2: (!gyro).then_some(bias_u),
-                    bias_rps: gyro.then_some(bias),
-                    bias_expanded_rps: gyro.then_some(bias_u),
-                    scale_factor: s["scale_factor_ppm"].as_f64().map(|v| 1.0 + v * 1e-6),
-                    scale_factor_expanded: s["scale_factor_expanded_ppm"]
-                        .as_f64()
-                        .map(|v| v * 1e-6),
-                    axis,
-                    axis_cone95_rad: s["axis_cone95_mrad"].as_f64().map(|v| v * 1e-3),
-                    coverage_factor: s["coverage_factor"].as_f64().unwrap_or(2.0),
-                }
+            .map(|s| CalibrationSensor {
+                bias_mps2: Some(s.bias.bias_mps2),
+                bias_expanded_mps2: Some(s.bias.bias_expanded_mps2),
+                ..calibration_sensor(s)
             })
-            .collect()
-    };
-    m.is_object().then(|| CalibrationModel {
-        accelerometers: sensors(&m["accelerometers"], false),
-        gyros: sensors(&m["gyros"], true),
-    })
+            .collect(),
+        gyros: m
+            .gyros
+            .iter()
+            .map(|s| CalibrationSensor {
+                bias_rps: Some(rps(s.bias.bias_dph)),
+                bias_expanded_rps: Some(rps(s.bias.bias_expanded_dph)),
+                ..calibration_sensor(s)
+            })
+            .collect(),
+    }
+}
+
+/// The members an accelerometer and a gyro share in the file (SI); the bias members,
+/// which differ by kind, left out (`None`) for the caller to set.
+fn calibration_sensor<B>(s: &calib_solver::model::SensorModel<B>) -> CalibrationSensor {
+    let ppm = |v: Option<f64>| v.map(|v| v * 1e-6);
+    CalibrationSensor {
+        index: s.index as u64,
+        bias_mps2: None,
+        bias_expanded_mps2: None,
+        bias_rps: None,
+        bias_expanded_rps: None,
+        scale_factor: ppm(s.scale_factor_ppm).map(|v| 1.0 + v),
+        scale_factor_expanded: ppm(s.scale_factor_expanded_ppm),
+        axis: s.axis,
+        axis_cone95_rad: s.axis_cone95_mrad.map(|v| v * 1e-3),
+        coverage_factor: s.coverage_factor,
+    }
 }
 
 #[utoipa::path(get, path = "/api/runs/{id}/calibration.json", params(("id" = String, Path)),
@@ -215,14 +216,14 @@ pub async fn calibration_json(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let (row, meta, result) = completed(&state, &id).await?;
-    if crate::run_meta::kind(&state.pool, row.id).await? == crate::run::RunKind::Noise {
+    let Some(calibration) = result.lever_arm() else {
         return Err(ApiError::Conflict(
             "a noise run has no calibration file: it measures the IMU's noise, not its lever \
              arms (its noise report is certificate.pdf, its figures the result JSON)"
                 .into(),
         ));
-    }
-    let file = calibration_file(&row, &meta, &result);
+    };
+    let file = calibration_file(&row, &meta, &calibration.calibration);
     let body = serde_json::to_string_pretty(&file).map_err(anyhow::Error::from)?;
     Ok((
         [
@@ -248,10 +249,8 @@ pub async fn certificate_pdf(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let (row, meta, result) = completed(&state, &id).await?;
-    let kind = crate::run_meta::kind(&state.pool, row.id).await?;
-    if crate::ledger::store::pdf(&state.pool, row.id, 0)
-        .await?
-        .is_none()
+    let kind = row.kind;
+    if state.store.pdf(row.id, 0).await?.is_none()
         && let Some(why) = crate::ledger::unavailable(kind, &meta)
     {
         return Err(ApiError::Conflict(why));
@@ -276,10 +275,10 @@ pub async fn certificate_pdf(
         .into_response())
 }
 
-fn doc_kind(kind: crate::run::RunKind) -> &'static str {
+fn doc_kind(kind: crate::model::RunKind) -> &'static str {
     match kind {
-        crate::run::RunKind::Noise => "noise_report",
-        crate::run::RunKind::LeverArm => "certificate",
+        crate::model::RunKind::Noise => "noise_report",
+        crate::model::RunKind::LeverArm => "certificate",
     }
 }
 
@@ -288,16 +287,16 @@ async fn document_input(
     state: &AppState,
     row: &RunRow,
     meta: &RunMetadata,
-    result: &Value,
-    kind: crate::run::RunKind,
+    result: &RunResult,
+    kind: crate::model::RunKind,
 ) -> Result<crate::certificate::CertificateInput, ApiError> {
-    let events = storage::events(&state.pool, row.id).await?;
-    let fields = crate::ledger::store::run_fields(&state.pool, row.id).await?;
+    let events = state.store.events(row.id).await?;
+    let fields = state.store.run_fields(row.id).await?;
     let mut input = crate::certificate::CertificateInput::new(row, meta, result, &events);
     input.lab = state.config.lab_config.as_ref().map(|l| l.config.clone());
     input.ambient_c = fields.ambient_c;
     input.approver = fields.approver;
-    input.kind_is_lever_arm = kind == crate::run::RunKind::LeverArm;
+    input.kind_is_lever_arm = kind == crate::model::RunKind::LeverArm;
     input.font_dir = state.config.font_dir.clone();
     Ok(input)
 }
@@ -317,6 +316,41 @@ fn draw(
     }
 }
 
+/// `POST /api/runs/{id}/amendments` (the record's, `crate::ledger`; here beside the
+/// document it amends).
+#[utoipa::path(post, path = "/api/runs/{id}/amendments", params(("id" = String, Path)),
+    request_body = crate::ledger::routes::AmendmentRequest, security(("bearer" = [])),
+    responses((status = 201, description = "the amendment issued: a new numbered document stating the one it replaces and why", body = crate::ledger::AmendmentView),
+        (status = 400, body = ErrorBody), (status = 401, body = ErrorBody), (status = 404, body = ErrorBody),
+        (status = 409, description = "no certificate issued yet, or the run is not completed", body = ErrorBody),
+        (status = 422, description = "no reason given, or a bad approver", body = ErrorBody)))]
+pub async fn create_amendment(
+    State(state): State<AppState>,
+    Path(id): Path<String>,
+    JsonBody(req): JsonBody<crate::ledger::routes::AmendmentRequest>,
+) -> Result<Response, ApiError> {
+    let reason = crate::ledger::routes::check_reason(&req.reason)?;
+    let approver = super::clean_text("approver", &req.approver)?;
+    let num = parse_id(&id)?;
+    let index = amend(&state, &id, &reason, approver).await?;
+    let issued = state.store.issued(num).await?;
+    let view = crate::ledger::view(num, &issued)
+        .and_then(|c| c.amendments.into_iter().find(|a| a.amendment == index))
+        .ok_or_else(|| ApiError::Internal(anyhow::anyhow!("amendment {index} not stored")))?;
+    let detail = format!(
+        "amendment {} issued, replacing {}",
+        view.number, view.amends
+    );
+    Ok(crate::ledger::routes::with_note(
+        (StatusCode::CREATED, Json(view)).into_response(),
+        crate::ledger::audit::AuditNote {
+            run: Some(num),
+            reason: Some(reason),
+            detail: Some(detail),
+        },
+    ))
+}
+
 /// Issues the next amendment of run `id`'s document: drawn from the run as it is now,
 /// stating the document it replaces and `reason`. Returns the amendment's index.
 pub async fn amend(
@@ -326,7 +360,7 @@ pub async fn amend(
     approver: Option<String>,
 ) -> Result<i64, ApiError> {
     let (row, meta, result) = completed(state, id).await?;
-    let kind = crate::run_meta::kind(&state.pool, row.id).await?;
+    let kind = row.kind;
     if let Some(why) = crate::ledger::unavailable(kind, &meta) {
         return Err(ApiError::Conflict(why));
     }
@@ -368,14 +402,11 @@ pub struct RepeatabilityRun {
     pub label: Option<String>,
     pub finished_at: Option<String>,
     /// `{index, rho_mm, expanded_mm}` per accelerometer, as the run's result states them.
-    #[schema(value_type = Vec<RepeatabilityRunAccelerometer>)]
-    pub accelerometers: Value,
+    pub accelerometers: Vec<RepeatabilityRunAccelerometer>,
 }
 
-/// One accelerometer of one run in [`Repeatability::per_run`] (schema only: built as
-/// JSON from the stored result).
-#[derive(ToSchema)]
-#[allow(dead_code)]
+/// One accelerometer of one run in [`Repeatability::per_run`].
+#[derive(Debug, Clone, Serialize, ToSchema)]
 pub struct RepeatabilityRunAccelerometer {
     pub index: u64,
     /// ρ from П, mm.
@@ -408,36 +439,28 @@ pub async fn repeatability(
     State(state): State<AppState>,
     Path(serial): Path<String>,
 ) -> Result<Json<Repeatability>, ApiError> {
-    if !store::unit_known(&state.pool, &serial).await? {
+    if !state.store.unit_known(&serial).await? {
         return Err(ApiError::NotFound(format!("unit with serial {serial:?}")));
     }
-    let rows = store::unit_results(&state.pool, &serial).await?;
+    let rows = state.store.unit_results(&serial).await?;
     let mut by_index: std::collections::BTreeMap<u64, Vec<[f64; 3]>> = Default::default();
     let mut per_run = Vec::with_capacity(rows.len());
     for r in &rows {
-        let result: Value = serde_json::from_str(&r.result_json).map_err(anyhow::Error::from)?;
         let mut accs = Vec::new();
-        for a in result["accelerometers"]
-            .as_array()
-            .map(|a| a.as_slice())
-            .unwrap_or_default()
-        {
-            let Some(index) = a["index"].as_u64() else {
-                continue;
-            };
-            let rho = [0, 1, 2].map(|c| a["rho_mm"][c].as_f64().unwrap_or(f64::NAN));
-            by_index.entry(index).or_default().push(rho);
-            accs.push(json!({
-                "index": index,
-                "rho_mm": a["rho_mm"],
-                "expanded_mm": a["expanded_mm"],
-            }));
+        for a in &r.result.accelerometers {
+            let index = a.index as u64;
+            by_index.entry(index).or_default().push(a.rho_mm);
+            accs.push(RepeatabilityRunAccelerometer {
+                index,
+                rho_mm: a.rho_mm,
+                expanded_mm: a.expanded_mm,
+            });
         }
         per_run.push(RepeatabilityRun {
             id: r.id.to_string(),
             label: r.label.clone(),
             finished_at: r.finished_at.clone(),
-            accelerometers: Value::Array(accs),
+            accelerometers: accs,
         });
     }
     let accelerometers = by_index
@@ -466,7 +489,7 @@ pub async fn repeatability(
 /// Gives the freed space back to the disk; the deletion itself is done and stays done
 /// when this fails (logged: the pages are reused by later runs instead).
 async fn reclaim(state: &AppState, id: i64) {
-    match store::reclaim(&state.pool).await {
+    match state.store.reclaim_space().await {
         Ok(pages) => tracing::info!(run = id, freed_pages = pages, "space given back"),
         Err(e) => tracing::warn!(run = id, error = %e, "deleted, but the space was not given back"),
     }
@@ -482,11 +505,11 @@ pub async fn delete_run(
     Path(id): Path<String>,
 ) -> Result<StatusCode, ApiError> {
     let id = parse_id(&id)?;
-    if storage::run(&state.pool, id).await?.is_none() {
+    if state.store.run(id).await?.is_none() {
         return Err(ApiError::NotFound(format!("run \"{id}\"")));
     }
     // The record: an issued certificate, or a noise run one cites, is kept (retire it).
-    if let Some(first) = crate::ledger::store::issued(&state.pool, id).await?.first() {
+    if let Some(first) = state.store.issued(id).await?.first() {
         return Err(ApiError::Conflict(format!(
             "run {id} has an issued {} {}: an issued document is kept for ever; retire the \
              run instead (POST /api/runs/{id}/retire with a reason)",
@@ -494,7 +517,7 @@ pub async fn delete_run(
             first.number
         )));
     }
-    let citing = crate::ledger::store::citing(&state.pool, id).await?;
+    let citing = state.store.citing(id).await?;
     if !citing.is_empty() {
         let list = citing
             .iter()
@@ -510,7 +533,7 @@ pub async fn delete_run(
     // start the run in between. Its samples go afterwards (no run shows them any more).
     let deleted = state
         .runs
-        .when_not_active(id, store::delete_run_row(&state.pool, id))
+        .when_not_active(id, state.store.delete_run(id))
         .await
         .map_err(|id| {
             ApiError::Conflict(format!(
@@ -520,7 +543,7 @@ pub async fn delete_run(
     if !deleted {
         return Err(ApiError::NotFound(format!("run \"{id}\"")));
     }
-    store::delete_samples(&state.pool, id).await?;
+    state.store.delete_samples(id).await?;
     reclaim(&state, id).await;
     tracing::info!(run = id, "run deleted");
     Ok(StatusCode::NO_CONTENT)
@@ -536,7 +559,9 @@ pub async fn drop_samples(
     Path(id): Path<String>,
 ) -> Result<Response, ApiError> {
     let num = parse_id(&id)?;
-    let row = storage::run(&state.pool, num)
+    let row = state
+        .store
+        .run(num)
         .await?
         .ok_or_else(|| ApiError::NotFound(format!("run \"{num}\"")))?;
     let run_state = effective_state(&state, &row).await;
@@ -546,7 +571,7 @@ pub async fn drop_samples(
              (its result must exist first)"
         )));
     }
-    let n = store::delete_samples(&state.pool, num).await?;
+    let n = state.store.delete_samples(num).await?;
     reclaim(&state, num).await;
     tracing::info!(run = num, samples = n, "raw samples dropped");
     // An audit event, outside the run's log (which an issued certificate never reads

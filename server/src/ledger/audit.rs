@@ -15,8 +15,8 @@ use axum::http::{HeaderMap, Method, header};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Response};
 
-use super::store::{self, NewAudit};
 use crate::AppState;
+use crate::storage::{NewAudit, Store};
 
 /// What a handler tells the audit log about the request it answered.
 #[derive(Debug, Clone, Default)]
@@ -74,7 +74,7 @@ pub fn who(state: &AppState, headers: &HeaderMap) -> &'static str {
 fn run_of(path: &str) -> Option<i64> {
     let rest = path.strip_prefix("/api/runs/")?;
     let id = rest.split('/').next()?;
-    crate::api::parse_id(id).ok()
+    crate::error::parse_id(id).ok()
 }
 
 fn clip(s: &str, max: usize) -> String {
@@ -97,7 +97,7 @@ pub async fn layer(State(state): State<AppState>, req: Request, next: Next) -> R
     let at = super::utc_now();
     let who = who(&state, req.headers()).to_string();
     let method = req.method().to_string();
-    let pool = state.pool.clone();
+    let store = state.store.clone();
     let task = tokio::spawn(async move {
         let response = next.run(req).await;
         let note = response
@@ -115,7 +115,7 @@ pub async fn layer(State(state): State<AppState>, req: Request, next: Next) -> R
             reason: note.reason,
             detail: note.detail,
         };
-        write(&pool, entry).await;
+        write(&store, entry).await;
         response
     });
     match task.await {
@@ -129,7 +129,7 @@ pub async fn layer(State(state): State<AppState>, req: Request, next: Next) -> R
 }
 
 /// Writes `entry` (after any the database refused before).
-async fn write(pool: &sqlx::SqlitePool, entry: NewAudit) {
+async fn write(store: &Store, entry: NewAudit) {
     let mut queue = std::mem::take(&mut *PENDING.lock().unwrap_or_else(|p| p.into_inner()));
     queue.push(entry);
     let mut left = Vec::new();
@@ -138,7 +138,7 @@ async fn write(pool: &sqlx::SqlitePool, entry: NewAudit) {
             left.push(e);
             continue;
         }
-        if let Err(err) = store::insert_audit(pool, &e).await {
+        if let Err(err) = store.insert_audit(&e).await {
             tracing::error!(error = %err, entry = ?e, "audit entry not written yet (kept, retried with the next)");
             left.push(e);
         }

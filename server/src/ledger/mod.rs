@@ -12,12 +12,11 @@
 //!   from listings and keeps it whole.
 //! - [`audit`]: every mutating request is written to the audit log (`GET /api/audit`).
 //!
-//! SQL in [`store`]; routes in [`routes`].
+//! The SQL is storage's (`storage::Store`'s record methods); routes in [`routes`].
 
 pub mod audit;
 pub mod lab;
 pub mod routes;
-pub mod store;
 
 use serde::Serialize;
 use sha2::{Digest, Sha256};
@@ -26,10 +25,8 @@ use utoipa::ToSchema;
 
 use crate::AppState;
 use crate::error::ApiError;
-use crate::handover::RunMetadata;
-use crate::run::RunKind;
-use crate::storage::RunRow;
-use store::IssuedRow;
+use crate::model::{RunKind, RunMetadata};
+use crate::storage::{IssuedRow, NewIssued, RunFields, RunRow};
 
 /// One station issues one document at a time (the sequence is read, the document
 /// drawn with its number, then stored): two first fetches of a run's certificate get
@@ -88,7 +85,7 @@ pub struct RunLedger {
     pub approver: Option<String>,
 }
 
-fn view(run_id: i64, rows: &[IssuedRow]) -> Option<CertificateView> {
+pub(crate) fn view(run_id: i64, rows: &[IssuedRow]) -> Option<CertificateView> {
     let first = rows.iter().find(|r| r.amendment == 0)?;
     Some(CertificateView {
         number: first.number.clone(),
@@ -148,17 +145,17 @@ pub fn missing_fields(meta: &RunMetadata) -> Vec<&'static str> {
     missing
 }
 
-/// The record's part of run `id`'s body.
-pub async fn run_ledger(
-    state: &AppState,
+/// The record's part of run `id`'s body, from its stored record fields and issued
+/// documents.
+pub fn run_ledger(
     id: i64,
     kind: RunKind,
     meta: &RunMetadata,
-) -> Result<RunLedger, ApiError> {
-    let fields = store::run_fields(&state.pool, id).await?;
-    let issued = store::issued(&state.pool, id).await?;
-    let certificate = view(id, &issued);
-    Ok(RunLedger {
+    fields: RunFields,
+    issued: &[IssuedRow],
+) -> RunLedger {
+    let certificate = view(id, issued);
+    RunLedger {
         certificate_unavailable: if certificate.is_some() {
             None
         } else {
@@ -171,7 +168,7 @@ pub async fn run_ledger(
         }),
         ambient_c: fields.ambient_c,
         approver: fields.approver,
-    })
+    }
 }
 
 /// The station's id (`--station-id`, else the host name).
@@ -232,11 +229,11 @@ pub async fn issue_or_get(
     draw: impl FnOnce(Issue) -> anyhow::Result<Vec<u8>> + Send + 'static,
 ) -> Result<Vec<u8>, ApiError> {
     let _g = ISSUING.lock().await;
-    if let Some(pdf) = store::pdf(&state.pool, row.id, 0).await? {
+    if let Some(pdf) = state.store.pdf(row.id, 0).await? {
         return Ok(pdf);
     }
     let station = station_id(state);
-    let sequence = store::next_sequence(&state.pool, &station).await?;
+    let sequence = state.store.next_sequence(&station).await?;
     let issue = Issue {
         number: format!("{station}-{sequence}"),
         issued_at: utc_now(),
@@ -249,9 +246,9 @@ pub async fn issue_or_get(
         .map_err(anyhow::Error::from)?
         .map_err(ApiError::Internal)?;
     let sha = sha256_hex(&pdf);
-    store::insert_issued(
-        &state.pool,
-        &store::NewIssued {
+    state
+        .store
+        .insert_issued(&NewIssued {
             run_id: row.id,
             station: &station,
             sequence,
@@ -264,9 +261,8 @@ pub async fn issue_or_get(
             sha256: &sha,
             pdf: &pdf,
             issued_at: &stored.issued_at,
-        },
-    )
-    .await?;
+        })
+        .await?;
     tracing::info!(run = row.id, number = %stored.number, sha256 = %sha, "{kind} issued");
     Ok(pdf)
 }
@@ -281,7 +277,7 @@ pub async fn amend(
     draw: impl FnOnce(Issue) -> anyhow::Result<Vec<u8>> + Send + 'static,
 ) -> Result<i64, ApiError> {
     let _g = ISSUING.lock().await;
-    let issued = store::issued(&state.pool, row.id).await?;
+    let issued = state.store.issued(row.id).await?;
     let Some(last) = issued.last() else {
         return Err(ApiError::Conflict(format!(
             "run {} has no issued certificate to amend: GET /api/runs/{}/certificate.pdf \
@@ -293,7 +289,7 @@ pub async fn amend(
     let index = last.amendment + 1;
     let replaces = last.number.clone();
     let station = station_id(state);
-    let sequence = store::next_sequence(&state.pool, &station).await?;
+    let sequence = state.store.next_sequence(&station).await?;
     let issue = Issue {
         number: format!("{station}-{sequence}"),
         issued_at: utc_now(),
@@ -306,9 +302,9 @@ pub async fn amend(
         .map_err(anyhow::Error::from)?
         .map_err(ApiError::Internal)?;
     let sha = sha256_hex(&pdf);
-    store::insert_issued(
-        &state.pool,
-        &store::NewIssued {
+    state
+        .store
+        .insert_issued(&NewIssued {
             run_id: row.id,
             station: &station,
             sequence,
@@ -321,9 +317,8 @@ pub async fn amend(
             sha256: &sha,
             pdf: &pdf,
             issued_at: &stored.issued_at,
-        },
-    )
-    .await?;
+        })
+        .await?;
     tracing::info!(run = row.id, number = %stored.number, amends = %replaces, "amendment issued");
     Ok(index)
 }

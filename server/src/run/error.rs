@@ -1,8 +1,8 @@
-//! What starting, resuming or aborting a run can refuse, in the run's own words; the
-//! HTTP layer maps each to its status (`impl From<RunError> for ApiError` in
-//! `crate::error`).
+//! What starting, resuming or aborting a run (or checking a plan) can refuse, in the
+//! run's own words; the HTTP edge maps each to its status (`impl From<RunError> for
+//! ApiError` in `crate::api`).
 
-use crate::error::ApiError;
+use crate::model::FieldError;
 use crate::storage::StorageError;
 
 #[derive(Debug, thiserror::Error)]
@@ -37,18 +37,13 @@ impl RunError {
     }
 }
 
-/// The handover's and planning's validators answer in the API's terms: kept as they
-/// are (a refusal stays a refusal, with its field and words).
-impl From<ApiError> for RunError {
-    fn from(e: ApiError) -> Self {
-        match e {
-            ApiError::Invalid { field, message } => RunError::Invalid { field, message },
-            ApiError::Conflict(m) => RunError::Conflict(m),
-            ApiError::NotFound(m) => RunError::NotFound(m),
-            ApiError::Unavailable(m) => RunError::Unavailable(m),
-            ApiError::Storage(m) => RunError::Storage(crate::storage::StorageError::Fault(m)),
-            ApiError::Internal(e) => RunError::Internal(e),
-            other => RunError::Internal(anyhow::anyhow!("{other}")),
+/// A validator's refusal (the handover's text fields and criterion), field and words
+/// kept.
+impl From<FieldError> for RunError {
+    fn from(e: FieldError) -> Self {
+        RunError::Invalid {
+            field: e.field,
+            message: e.message,
         }
     }
 }

@@ -12,13 +12,12 @@ use tokio::sync::{Mutex, MutexGuard, mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 use super::progress::RunProgress;
-use super::record::StationRecord;
 use super::request::CreateRun;
-use super::{
-    RunContext, RunEnv, RunError, RunKind, RunState, StepState, geometry, noise, procedure, request,
+use super::{RunContext, RunDeps, RunEnv, RunError, geometry, noise, procedure, request};
+use crate::model::{
+    EventKind, NoisePlan, RunKind, RunPlan, RunState, StationRecord, StepRow, StepState,
 };
-use crate::AppState;
-use crate::storage::{self, NewRun, StepRow, Write};
+use crate::storage::{NewRun, Write};
 
 /// Longest wait of a new run for the previous one to finish stopping the table.
 const ENDING_GRACE: Duration = Duration::from_secs(10);
@@ -166,7 +165,7 @@ impl RunManager {
     /// What every new run (lever-arm or noise) needs of the station: a database file still
     /// the one opened, the previous run done stopping the table, both devices connected
     /// (503 naming the one that is not).
-    async fn admit(&self, state: &AppState) -> Result<(), RunError> {
+    async fn admit(&self, state: &RunDeps) -> Result<(), RunError> {
         check_storage(state)?;
         self.wait_ended_task(ENDING_GRACE).await;
         state
@@ -179,14 +178,14 @@ impl RunManager {
     // Starting
 
     /// `POST /api/runs`: validates, records the run and starts its task.
-    pub async fn start(&self, state: &AppState, req: CreateRun) -> Result<i64, RunError> {
-        match request::kind(req.kind.as_deref(), req.duration_s)? {
+    pub async fn start(&self, state: &RunDeps, req: CreateRun) -> Result<i64, RunError> {
+        match request::kind(req.kind, req.duration_s)? {
             RunKind::LeverArm => self.start_lever_arm(state, req).await,
             RunKind::Noise => self.start_noise(state, req).await,
         }
     }
 
-    async fn start_lever_arm(&self, state: &AppState, req: CreateRun) -> Result<i64, RunError> {
+    async fn start_lever_arm(&self, state: &RunDeps, req: CreateRun) -> Result<i64, RunError> {
         let plan = req.plan.unwrap_or_default();
         let imu = req.imu.unwrap_or_default();
         let warmup_s = req.warmup_s.unwrap_or(state.config.warmup_s);
@@ -194,11 +193,11 @@ impl RunManager {
         request::check_label(req.label.as_deref())?;
         request::check_controller_limits(
             &plan,
-            &super::geometry(state),
+            &super::geometry(&state.config),
             &state.devices.table.snapshot().limits,
         )?;
         let allow_unobservable = req.allow_unobservable.unwrap_or(false);
-        let blind = super::validate(state, &plan, &imu, allow_unobservable)?;
+        let blind = super::validate(&state.config, &plan, &imu, allow_unobservable)?;
         request::check_duration(&plan, warmup_s)?;
         self.admit(state).await?;
         let handover = crate::handover::RunMetadata::from_request(
@@ -210,30 +209,32 @@ impl RunManager {
         let (ambient_c, approver) =
             request::record_fields(req.certificate, req.ambient_c, &req.approver, &handover)?;
         let mut slot = self.claim(busy_words).await?;
-        let noise = crate::planning::noise_for_unit(state, handover.serial()).await?;
+        let noise = noise::unit_noise(&state.store, handover.serial()).await?;
         let station = StationRecord {
-            geometry: Some(geometry(state)),
+            geometry: Some(geometry(&state.config)),
             allow_unobservable: Some(allow_unobservable),
             // The table's *IDN? answer and the budget's Type B inputs, for the certificate.
             table_identity: state.devices.table_identity(),
             type_b: Some(state.config.type_b()),
-            noise: noise.map(Into::into),
+            noise,
             site_latitude_deg: state.config.site_latitude_deg,
             ..station_basics(state)
         };
         let steps = request::plan_steps(&plan);
-        let id = insert(
-            state,
-            req.label.clone(),
-            &plan,
-            &imu,
-            &station,
-            warmup_s,
-            &steps,
-        )
-        .await?;
-        crate::handover::store::set_metadata(&state.pool, id, &handover).await?;
-        crate::ledger::store::set_run_fields(&state.pool, id, ambient_c, approver.as_deref())
+        let id = state
+            .store
+            .create_run(&NewRun {
+                label: req.label.clone(),
+                kind: RunKind::LeverArm,
+                plan: RunPlan::LeverArm(plan.clone()),
+                imu: imu.clone(),
+                station: station.clone(),
+                warmup_s,
+                steps: steps.clone(),
+                metadata: handover,
+                ambient_c,
+                approver,
+            })
             .await?;
         if !blind.is_empty() {
             // Accepted by the operator's opt-in: the result reports these unobservable.
@@ -246,7 +247,7 @@ impl RunManager {
                 .writer
                 .send(Write::Event {
                     run_id: id,
-                    kind: "unobservable".into(),
+                    kind: EventKind::Unobservable,
                     message,
                 })
                 .await?;
@@ -262,7 +263,7 @@ impl RunManager {
     }
 
     /// `POST /api/runs` with `"kind": "noise"`.
-    async fn start_noise(&self, state: &AppState, req: CreateRun) -> Result<i64, RunError> {
+    async fn start_noise(&self, state: &RunDeps, req: CreateRun) -> Result<i64, RunError> {
         if req.plan.is_some() {
             return Err(RunError::invalid(
                 "plan",
@@ -294,26 +295,25 @@ impl RunManager {
             request::record_fields(req.certificate, req.ambient_c, &req.approver, &handover)?;
         self.admit(state).await?;
         let mut slot = self.claim(busy_words).await?;
-        let steps = request::noise_steps();
-        let plan = serde_json::json!({"kind": "noise", "duration_s": duration_s});
-        let id = insert(
-            state,
-            req.label.clone(),
-            &plan,
-            &imu,
-            &StationRecord {
-                // The table's *IDN? answer, for the noise report (SIMULATED on table-sim).
-                table_identity: state.devices.table_identity(),
-                ..station_basics(state)
-            },
-            warmup_s,
-            &steps,
-        )
-        .await?;
-        crate::handover::store::set_metadata(&state.pool, id, &handover).await?;
-        crate::ledger::store::set_run_fields(&state.pool, id, ambient_c, approver.as_deref())
+        let id = state
+            .store
+            .create_run(&NewRun {
+                label: req.label.clone(),
+                kind: RunKind::Noise,
+                plan: RunPlan::Noise(NoisePlan::new(duration_s)),
+                imu,
+                station: StationRecord {
+                    // The table's *IDN? answer, for the noise report (SIMULATED on table-sim).
+                    table_identity: state.devices.table_identity(),
+                    ..station_basics(state)
+                },
+                warmup_s,
+                steps: request::noise_steps(),
+                metadata: handover,
+                ambient_c,
+                approver,
+            })
             .await?;
-        crate::run_meta::store(&state.pool, id, RunKind::Noise).await?;
         let spec = noise::Spec {
             duration_s,
             warmup_s,
@@ -328,20 +328,22 @@ impl RunManager {
     /// `POST /api/runs/{id}/resume`: continues an interrupted (or failed) run from its
     /// first incomplete step, reusing the completed positions (a partly measured position is
     /// measured again whole).
-    pub async fn resume(&self, state: &AppState, id: i64) -> Result<(), RunError> {
+    pub async fn resume(&self, state: &RunDeps, id: i64) -> Result<(), RunError> {
         check_storage(state)?;
         self.wait_ended_task(ENDING_GRACE).await;
         let mut slot = self
             .claim(|a| format!("run {a} is active on this station"))
             .await?;
-        let row = storage::run(&state.pool, id)
+        let row = state
+            .store
+            .run(id)
             .await?
             .ok_or_else(|| RunError::NotFound(format!("run \"{id}\"")))?;
         state
             .devices
             .check_connected()
             .map_err(RunError::Unavailable)?;
-        if crate::run_meta::kind(&state.pool, id).await? == RunKind::Noise {
+        if row.kind == RunKind::Noise {
             return Err(RunError::Conflict(format!(
                 "run {id} is a noise run: a recording cannot be resumed (a restarted sample clock \
                  would splice two); start a new noise run"
@@ -353,10 +355,17 @@ impl RunManager {
                 row.state
             )));
         }
-        let plan: Plan = serde_json::from_str(&row.plan_json).map_err(anyhow::Error::from)?;
-        let imu: ImuLayout = serde_json::from_str(&row.imu_json).map_err(anyhow::Error::from)?;
-        let station: StationRecord =
-            serde_json::from_str(&row.station_json).map_err(anyhow::Error::from)?;
+        let unreadable = |what: &str| {
+            RunError::Internal(anyhow::anyhow!("run {id}: its stored {what} is unreadable"))
+        };
+        let plan: Plan = row
+            .plan
+            .as_ref()
+            .and_then(RunPlan::lever_arm)
+            .cloned()
+            .ok_or_else(|| unreadable("plan"))?;
+        let imu: ImuLayout = row.imu.clone().ok_or_else(|| unreadable("IMU layout"))?;
+        let station = row.station.clone();
         // The completed steps' windows were counted on the sample clock of that time.
         if let Some(rate) = station.imu_rate_hz
             && rate != state.config.imu_rate
@@ -366,7 +375,7 @@ impl RunManager {
                 state.config.imu_rate
             )));
         }
-        let mut steps = storage::steps(&state.pool, id).await?;
+        let mut steps = state.store.steps(id).await?;
         // Â − Â0 of a position needs its static and rotation windows in one bias epoch and
         // on one sample clock; a restarted station (or IMU) starts both anew. So a resume
         // reuses only whole positions and measures a partly done one again from its first
@@ -394,7 +403,7 @@ impl RunManager {
                 .writer
                 .send(Write::Event {
                     run_id: id,
-                    kind: "resume".into(),
+                    kind: EventKind::Resume,
                     message: format!(
                         "position {position}: {n} completed step(s) measured again, so that \
                          its static and rotation windows share one bias epoch"
@@ -406,7 +415,7 @@ impl RunManager {
             .writer
             .send(Write::Event {
                 run_id: id,
-                kind: "resume".into(),
+                kind: EventKind::Resume,
                 message: format!("attempt {}: resumed", reopened.attempt),
             })
             .await?;
@@ -425,7 +434,7 @@ fn busy_words(id: i64) -> String {
     format!("run {id} is active on this station; abort it or wait for it to end")
 }
 
-fn check_storage(state: &AppState) -> Result<(), RunError> {
+fn check_storage(state: &RunDeps) -> Result<(), RunError> {
     state
         .writer
         .check_file()
@@ -433,7 +442,7 @@ fn check_storage(state: &AppState) -> Result<(), RunError> {
 }
 
 /// The devices and IMU stream every run records.
-fn station_basics(state: &AppState) -> StationRecord {
+fn station_basics(state: &RunDeps) -> StationRecord {
     let c = &state.config;
     StationRecord {
         table: Some(c.table.clone()),
@@ -456,7 +465,7 @@ fn reset(s: &mut StepRow) {
 }
 
 fn lever_arm_spec(
-    state: &AppState,
+    state: &RunDeps,
     plan: Plan,
     imu: ImuLayout,
     warmup_s: f64,
@@ -468,37 +477,14 @@ fn lever_arm_spec(
         imu,
         warmup_s,
         steps,
-        geometry: geometry(state),
+        geometry: geometry(&state.config),
         noise: station.noise_model(state.config.noise()),
         type_b: state.config.type_b(),
         site_latitude_deg: station.site_latitude_deg,
     }
 }
 
-async fn insert(
-    state: &AppState,
-    label: Option<String>,
-    plan: &impl serde::Serialize,
-    imu: &ImuLayout,
-    station: &StationRecord,
-    warmup_s: f64,
-    steps: &[StepRow],
-) -> Result<i64, RunError> {
-    Ok(storage::insert_run(
-        &state.pool,
-        &NewRun {
-            label,
-            plan_json: serde_json::to_string(plan).map_err(anyhow::Error::from)?,
-            imu_json: serde_json::to_string(imu).map_err(anyhow::Error::from)?,
-            station_json: station.to_json(),
-            warmup_s,
-            steps: steps.to_vec(),
-        },
-    )
-    .await?)
-}
-
-fn spawn(state: &AppState, id: i64, initial: RunState, task: Task) -> Active {
+fn spawn(state: &RunDeps, id: i64, initial: RunState, task: Task) -> Active {
     let steps_total = match &task {
         Task::LeverArm(spec) => spec.steps.len() as i64,
         Task::Noise(_) => 1,

@@ -8,10 +8,11 @@
 //!   samples (timeouts, abort, table commands awaited while samples keep flowing), the
 //!   one write path of a run to the storage writer, the live progress.
 //! - [`motion`]: the gyro's word on whether the table has settled.
-//! - [`record`]: the station description stored with a run.
 //!
-//! A run task never sees the HTTP state: it gets a [`RunEnv`] (writer, devices,
-//! shutdown, timings) and what it is to measure. Refusals are [`RunError`]s.
+//! Neither the manager nor a run task sees the HTTP state: the manager gets the
+//! [`RunDeps`] it uses (settings, database, writer, devices, shutdown), a run task a
+//! [`RunEnv`] (writer, devices, shutdown, timings) and what it is to measure. Refusals
+//! are [`RunError`]s, mapped to statuses at the HTTP edge.
 
 pub mod error;
 pub mod manager;
@@ -19,15 +20,13 @@ mod motion;
 pub mod noise;
 mod procedure;
 pub mod progress;
-pub mod record;
 mod recorder;
 pub mod request;
 mod source;
 
 use calib_solver::geometry::TableGeometry;
 use calib_solver::observability::BlindSpot;
-use calib_solver::{ImuLayout, Plan, RotationStats, StaticStats};
-use serde::{Deserialize, Serialize};
+use calib_solver::{ImuLayout, Plan};
 use table_driver::imu::Sample;
 use table_driver::table::TableError;
 use tokio::sync::{mpsc, watch};
@@ -36,169 +35,47 @@ use tokio_util::sync::CancellationToken;
 pub use error::RunError;
 pub use manager::RunManager;
 pub use progress::RunProgress;
-pub use record::{StationRecord, StoredNoise};
 
-use crate::AppState;
+use std::sync::Arc;
+
+use crate::config::Config;
 use crate::devices::Devices;
+use crate::model::RunState;
 use crate::storage::{self, Writer};
 
-/// A run's state (service-contract.md).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
-#[serde(rename_all = "snake_case")]
-#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
-#[schema(as = RunStateName)]
-pub enum RunState {
-    Pending,
-    Running,
-    Solving,
-    Completed,
-    Failed,
-    Aborted,
-    Interrupted,
-}
-
-impl RunState {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            RunState::Pending => "pending",
-            RunState::Running => "running",
-            RunState::Solving => "solving",
-            RunState::Completed => "completed",
-            RunState::Failed => "failed",
-            RunState::Aborted => "aborted",
-            RunState::Interrupted => "interrupted",
-        }
-    }
-
-    pub fn is_terminal(self) -> bool {
-        matches!(
-            self,
-            RunState::Completed | RunState::Failed | RunState::Aborted | RunState::Interrupted
-        )
-    }
-}
-
-impl std::fmt::Display for RunState {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// What a step measures: one static azimuth, or the rotation of a position (a noise
-/// run's one recording at rest is a `static` step).
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
-#[serde(rename_all = "snake_case")]
-#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
-#[schema(as = StepKindName)]
-pub enum StepKind {
-    Static,
-    Rotation,
-}
-
-impl StepKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            StepKind::Static => "static",
-            StepKind::Rotation => "rotation",
-        }
-    }
-}
-
-impl std::fmt::Display for StepKind {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// A step's state.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
-#[serde(rename_all = "snake_case")]
-#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
-#[schema(as = StepStateName)]
-pub enum StepState {
-    Pending,
-    Running,
-    Done,
-}
-
-impl StepState {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            StepState::Pending => "pending",
-            StepState::Running => "running",
-            StepState::Done => "done",
-        }
-    }
-}
-
-impl std::fmt::Display for StepState {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
-
-/// A run's kind (migration 0004's `runs.kind`): a lever-arm calibration or a noise
-/// recording.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, sqlx::Type, utoipa::ToSchema,
-)]
-#[serde(rename_all = "snake_case")]
-#[sqlx(type_name = "TEXT", rename_all = "snake_case")]
-#[schema(as = RunKindName)]
-pub enum RunKind {
-    LeverArm,
-    Noise,
-}
-
-impl RunKind {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            RunKind::LeverArm => "lever_arm",
-            RunKind::Noise => "noise",
-        }
-    }
-}
-
-/// A finished step's statistics as persisted (so a resume reuses them).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case")]
-pub enum StepStats {
-    Static(StaticStats),
-    Rotation(RotationStats),
-    /// A noise run's recording (its figures are the run's result).
-    Noise {
-        block_samples: u64,
-    },
-}
-
 /// The table geometry the station uses: `--table-geometry`'s, else the spec's default.
-pub fn geometry(state: &AppState) -> TableGeometry {
-    crate::table_geometry::configured(&state.config)
+pub fn geometry(config: &Config) -> TableGeometry {
+    config.geometry()
 }
 
 /// The station's limits on a plan ([`request::Limits`]).
-pub fn limits(state: &AppState) -> request::Limits {
+pub fn limits(config: &Config) -> request::Limits {
     request::Limits {
-        rate_hz: state.config.imu_rate,
-        max_rate_dps: state.config.max_rate_dps,
-        geometry: geometry(state),
+        rate_hz: config.imu_rate,
+        max_rate_dps: config.max_rate_dps,
+        geometry: geometry(config),
     }
 }
 
 /// [`request::validate`] with the station's limits (`POST /api/runs`, predict, design).
 pub fn validate(
-    state: &AppState,
+    config: &Config,
     plan: &Plan,
     imu: &ImuLayout,
     allow_unobservable: bool,
 ) -> Result<Vec<BlindSpot>, RunError> {
-    request::validate(plan, imu, allow_unobservable, &limits(state))
+    request::validate(plan, imu, allow_unobservable, &limits(config))
+}
+
+/// What starting and resuming runs use of the station: its settings, the database,
+/// the storage writer, the devices and the shutdown signal (never the HTTP state).
+#[derive(Clone)]
+pub struct RunDeps {
+    pub config: Arc<Config>,
+    pub store: crate::storage::Store,
+    pub writer: Writer,
+    pub devices: Devices,
+    pub shutdown: CancellationToken,
 }
 
 /// What a run task needs of the station (never the HTTP state).
@@ -222,7 +99,7 @@ pub(crate) struct Timing {
 }
 
 impl RunEnv {
-    pub fn of(state: &AppState) -> RunEnv {
+    pub fn of(state: &RunDeps) -> RunEnv {
         let c = &state.config;
         RunEnv {
             writer: state.writer.clone(),

@@ -14,15 +14,43 @@ use std::time::Duration;
 
 use calib_solver::allan::{AllanAccumulator, AllanAnalysis, block_samples_for};
 use calib_solver::geometry::G;
-use serde::Serialize;
 use table_driver::table::{AxisSel, TableHandle};
-use utoipa::ToSchema;
 
 use super::progress::Publisher;
 use super::recorder::Recorder;
 use super::source::SampleSource;
-use super::{RunContext, RunState, StepStats, Stop, Timing};
+use super::{RunContext, RunError, Stop, Timing};
+use crate::model::result::{
+    AllanPointDegH, AllanPointUg, NoiseAccelerometer, NoiseGyro, NoiseResult,
+};
+use crate::model::{EventKind, RunState, StepStats, StoredNoise};
 use crate::storage::StepDone;
+
+/// The noise model a lever-arm run of unit `serial` is solved with, and planning's for
+/// `serial`: its latest completed noise run's figures (the worst accelerometer's white
+/// noise and bias walk, `NoiseResult::planning_figures`). `None` without a serial or
+/// without such a run.
+pub async fn unit_noise(
+    store: &crate::storage::Store,
+    serial: Option<&str>,
+) -> Result<Option<StoredNoise>, RunError> {
+    let Some(serial) = serial.map(str::trim).filter(|s| !s.is_empty()) else {
+        return Ok(None);
+    };
+    let Some(crate::storage::NoiseRun { id, result, .. }) = store.latest_noise_run(serial).await?
+    else {
+        return Ok(None);
+    };
+    let (white, walk) = result
+        .planning_figures()
+        .ok_or_else(|| RunError::Internal(anyhow::anyhow!("noise run {id} has no figures")))?;
+    Ok(Some(StoredNoise {
+        white_ug_rthz: white,
+        bias_walk_ug_rts: walk,
+        source: "noise_run".into(),
+        run: Some(id.to_string()),
+    }))
+}
 
 /// Settling after the stop before the recording starts, s.
 const SETTLE_S: f64 = 1.0;
@@ -73,7 +101,7 @@ impl NoiseRun {
                 .unwrap_or_default();
             let msg = format!("{state}{words}");
             tracing::warn!(run = self.id, "noise run ends {msg}");
-            self.rec.event("stop", msg).await;
+            self.rec.event(EventKind::Stop, msg).await;
             // The table was only stopped; stop it again in case anything moved it.
             let stop = tokio::time::timeout(Duration::from_secs(5), self.table.stop(AxisSel::All));
             let _ = self.src.drain_while(stop).await;
@@ -99,7 +127,7 @@ impl NoiseRun {
         self.progress.state(RunState::Running);
         self.rec
             .event(
-                "start",
+                EventKind::Start,
                 format!("noise run {}: {duration_s} s at rest", self.id),
             )
             .await;
@@ -115,7 +143,7 @@ impl NoiseRun {
             .await?;
         self.rec
             .event(
-                "table",
+                EventKind::Table,
                 "table stopped where it is (STOP ALL); the IMU records at rest".into(),
             )
             .await;
@@ -181,7 +209,7 @@ impl NoiseRun {
         .map_err(|e| Stop::Analysis(e.to_string()))?
         .map_err(Stop::Analysis)?;
         self.rec.result(&result).await?;
-        self.rec.event("solved", summary(&result)).await;
+        self.rec.event(EventKind::Solved, summary(&result)).await;
         Ok(())
     }
 
@@ -314,73 +342,4 @@ fn summary(result: &NoiseResult) -> String {
         })
         .collect();
     format!("noise figures: {}", parts.join("; "))
-}
-
-/// A noise run's result, as stored and served. Figures the fit cannot state
-/// (non-finite) are null; every `*_u` is a standard uncertainty.
-#[derive(Serialize, ToSchema)]
-pub struct NoiseResult {
-    /// Always `noise`.
-    pub kind: String,
-    pub duration_s: f64,
-    pub rate_hz: f64,
-    pub first_index: u64,
-    pub last_index: u64,
-    pub samples: u64,
-    pub lost: u64,
-    pub tau0_s: f64,
-    /// The Allan convention of the figures, in words.
-    pub convention: String,
-    pub accelerometers: Vec<NoiseAccelerometer>,
-    pub gyros: Vec<NoiseGyro>,
-}
-
-/// One accelerometer's noise figures, µg units.
-#[derive(Serialize, ToSchema)]
-pub struct NoiseAccelerometer {
-    pub index: usize,
-    pub white_ug_rthz: Option<f64>,
-    pub white_ug_rthz_u: Option<f64>,
-    pub bias_walk_ug_rts: Option<f64>,
-    pub bias_walk_ug_rts_u: Option<f64>,
-    pub bias_instability_ug: Option<f64>,
-    pub bias_instability_ug_u: Option<f64>,
-    pub bias_instability_ieee952_ug: Option<f64>,
-    pub reduced_chi2: Option<f64>,
-    pub allan: Vec<AllanPointUg>,
-}
-
-/// One τ of an accelerometer's overlapping Allan deviation, µg, with its 68 % band.
-#[derive(Serialize, ToSchema)]
-pub struct AllanPointUg {
-    pub tau_s: f64,
-    pub adev_ug: Option<f64>,
-    pub adev_low_ug: Option<f64>,
-    pub adev_high_ug: Option<f64>,
-    pub edf: Option<f64>,
-}
-
-/// One gyro's noise figures: angle random walk °/√h, bias instability °/h, rate random
-/// walk °/h/√h.
-#[derive(Serialize, ToSchema)]
-pub struct NoiseGyro {
-    pub index: usize,
-    pub arw_deg_rth: Option<f64>,
-    pub arw_deg_rth_u: Option<f64>,
-    pub bias_instability_deg_h: Option<f64>,
-    pub bias_instability_deg_h_u: Option<f64>,
-    pub rate_random_walk_deg_h_rth: Option<f64>,
-    pub rate_random_walk_deg_h_rth_u: Option<f64>,
-    pub reduced_chi2: Option<f64>,
-    pub allan: Vec<AllanPointDegH>,
-}
-
-/// One τ of a gyro's overlapping Allan deviation, °/h, with its 68 % band.
-#[derive(Serialize, ToSchema)]
-pub struct AllanPointDegH {
-    pub tau_s: f64,
-    pub adev_deg_h: Option<f64>,
-    pub adev_low_deg_h: Option<f64>,
-    pub adev_high_deg_h: Option<f64>,
-    pub edf: Option<f64>,
 }

@@ -24,8 +24,9 @@ use super::motion::MotionDetector;
 use super::progress::Publisher;
 use super::recorder::Recorder;
 use super::source::SampleSource;
-use super::{RunContext, RunState, StepKind, StepState, StepStats, Stop, Timing};
-use crate::storage::{StepDone, StepRow};
+use super::{RunContext, Stop, Timing};
+use crate::model::{EventKind, RunState, StepKind, StepRow, StepState, StepStats};
+use crate::storage::StepDone;
 
 /// What a lever-arm run measures.
 pub(super) struct Spec {
@@ -109,7 +110,9 @@ impl Procedure {
                 .as_deref()
                 .map(|e| format!(": {e}"))
                 .unwrap_or_default();
-            self.rec.event("stop", format!("{state}{words}")).await;
+            self.rec
+                .event(EventKind::Stop, format!("{state}{words}"))
+                .await;
             // The run's last samples and its end go to the writer together: one
             // transaction writes the final state and puts the step in progress back to
             // pending, so `samples_logged` is final and no step is `running` once the
@@ -123,7 +126,7 @@ impl Procedure {
             };
             let ((), stopped) =
                 tokio::join!(persisted, stop_table(self.table.clone(), src, self.id));
-            self.rec.event("table", stopped).await;
+            self.rec.event(EventKind::Table, stopped).await;
             // Stopped, the table need not stay servoed either (Acutrol3000: every
             // interlock opened; logged as an event).
             self.release_table().await;
@@ -144,7 +147,7 @@ impl Procedure {
     async fn procedure(&mut self) -> Result<(), Stop> {
         self.set_state(RunState::Running, true).await?;
         self.rec
-            .event("start", format!("run {} started", self.id))
+            .event(EventKind::Start, format!("run {} started", self.id))
             .await;
         self.prepare_table().await?;
         if self.spec.warmup_s > 0.0 {
@@ -212,7 +215,10 @@ impl Procedure {
             let t = self.table.clone();
             self.table_op("CLR", t.clear()).await?;
             self.rec
-                .event("table", "cleared a latched fault (CLR)".to_string())
+                .event(
+                    EventKind::Table,
+                    "cleared a latched fault (CLR)".to_string(),
+                )
                 .await;
         }
         let t = self.table.clone();
@@ -231,7 +237,7 @@ impl Procedure {
         }
         if !homed {
             self.rec
-                .event("table", "homing every axis (HOME ALL)".to_string())
+                .event(EventKind::Table, "homing every axis (HOME ALL)".to_string())
                 .await;
             let t = self.table.clone();
             let timeout = self.motion_timeout(360.0);
@@ -271,7 +277,7 @@ impl Procedure {
     async fn go_to_position(&mut self, step: &StepRow) -> Result<(), Stop> {
         self.rec
             .event(
-                "position",
+                EventKind::Position,
                 format!(
                     "position {}: γ = {}°, β = {}°",
                     step.position, step.gamma_deg, step.beta_deg
@@ -318,7 +324,7 @@ impl Procedure {
             .await?;
         self.rec
             .event(
-                "table",
+                EventKind::Table,
                 format!("table parked at {a1}°, {a2}°, {a3}° (controller angles)"),
             )
             .await;
@@ -349,7 +355,7 @@ impl Procedure {
             .await;
         self.rec
             .event(
-                "table",
+                EventKind::Table,
                 "interlocks opened (:MODE:OFF ALL;:INT:OPEN ALL)".to_string(),
             )
             .await;
@@ -394,7 +400,7 @@ impl Procedure {
         self.rec.set_step(None);
         self.progress.label("warm-up".into(), None);
         self.rec
-            .event("warm-up", format!("warm-up {warmup_s} s"))
+            .event(EventKind::WarmUp, format!("warm-up {warmup_s} s"))
             .await;
         let n = calib_solver::plan::window_samples(warmup_s, self.timing.rate_hz);
         let until = self.src.last_index().map_or(0, |i| i + 1) + n;
@@ -516,7 +522,7 @@ impl Procedure {
         .map_err(Stop::Solve)?;
         self.rec.result(&result).await?;
         self.rec
-            .event("solved", "lever arms solved".to_string())
+            .event(EventKind::Solved, "lever arms solved".to_string())
             .await;
         Ok(())
     }

@@ -5,7 +5,8 @@
 
 use table_driver::imu::Sample;
 
-use super::{RunState, Stop};
+use super::Stop;
+use crate::model::{EventKind, RunState};
 use crate::storage::{StepDone, StorageError, Write, Writer};
 
 /// Longest wait for a run's end to reach the disk before it is published anyway (a
@@ -156,12 +157,12 @@ impl Recorder {
     }
 
     /// An event in the run's log (and the station's); best effort.
-    pub async fn event(&self, kind: &str, message: String) {
-        tracing::info!(run = self.run_id, kind, "{message}");
+    pub async fn event(&self, kind: EventKind, message: String) {
+        tracing::info!(run = self.run_id, kind = kind.as_str(), "{message}");
         let _ = self
             .send(Write::Event {
                 run_id: self.run_id,
-                kind: kind.into(),
+                kind,
                 message,
             })
             .await;

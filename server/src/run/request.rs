@@ -7,8 +7,8 @@ use calib_solver::observability::BlindSpot;
 use calib_solver::{ImuLayout, Plan};
 use table_driver::table::acl::AxisLimits;
 
-use super::{RunError, RunKind, StepKind, StepState};
-use crate::storage::StepRow;
+use super::RunError;
+use crate::model::{RunKind, StepKind, StepRow, StepState};
 
 /// Default and limits of a noise run's `duration_s`, s of the sample clock.
 pub const DEFAULT_DURATION_S: f64 = 3600.0;
@@ -29,11 +29,11 @@ pub struct Limits {
     pub geometry: TableGeometry,
 }
 
-/// The request's kind (`kind`), refusing an unknown kind and a `duration_s` on a
-/// lever-arm run.
-pub fn kind(kind: Option<&str>, duration_s: Option<f64>) -> Result<RunKind, RunError> {
+/// The request's kind (`kind`, default `lever_arm`; an unknown one is refused naming
+/// `kind` when the body is read), refusing a `duration_s` on a lever-arm run.
+pub fn kind(kind: Option<RunKind>, duration_s: Option<f64>) -> Result<RunKind, RunError> {
     match kind {
-        None | Some("lever_arm") => {
+        None | Some(RunKind::LeverArm) => {
             if duration_s.is_some() {
                 return Err(RunError::invalid(
                     "duration_s",
@@ -43,12 +43,17 @@ pub fn kind(kind: Option<&str>, duration_s: Option<f64>) -> Result<RunKind, RunE
             }
             Ok(RunKind::LeverArm)
         }
-        Some("noise") => Ok(RunKind::Noise),
-        Some(other) => Err(RunError::invalid(
-            "kind",
-            format!("kind must be \"lever_arm\" or \"noise\", not {other:?}"),
-        )),
+        Some(RunKind::Noise) => Ok(RunKind::Noise),
     }
+}
+
+/// A noise run's "plan" as stored with it: the IMU at rest for `duration_s` of the
+/// sample clock.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+pub struct NoisePlan {
+    /// Always `noise`.
+    pub kind: RunKind,
+    pub duration_s: f64,
 }
 
 /// `warmup_s`: 0 to 7200 s.
@@ -113,10 +118,7 @@ pub fn check_controller_limits(
     geometry: &TableGeometry,
     limits: &[Option<AxisLimits>; 3],
 ) -> Result<(), RunError> {
-    let wrap = |d: f64| {
-        let w = (d + 180.0).rem_euclid(360.0) - 180.0;
-        if w == -180.0 { 180.0 } else { w }
-    };
+    let wrap = wrap_deg;
     for (k, p) in plan.positions.iter().enumerate() {
         let c = geometry.controller_deg(0.0, p.beta_deg, p.gamma_deg);
         for (m, what) in [(geometry.middle, "beta_deg"), (geometry.inner, "gamma_deg")] {
@@ -153,6 +155,35 @@ pub fn check_controller_limits(
         ));
     }
     Ok(())
+}
+
+/// An angle in (−180°, 180°], as a limited axis's travel is stated.
+fn wrap_deg(d: f64) -> f64 {
+    let w = (d + 180.0).rem_euclid(360.0) - 180.0;
+    if w == -180.0 { 180.0 } else { w }
+}
+
+/// The β travel ±B the controller allows (`:LIM:ABS?` of the middle axis, through the
+/// table geometry's sign and zero offset): the largest B, in 0.5° steps up to 180°,
+/// such that every β in [−B, B] stays within the axis's limits. `None` when the
+/// controller gives no limits for that axis (the station's protocol: its own ±180°).
+pub fn beta_travel_deg(geometry: &TableGeometry, limits: &[Option<AxisLimits>; 3]) -> Option<f64> {
+    let i = usize::from(geometry.middle.controller_axis.clamp(1, 3) - 1);
+    let l = limits[i]?;
+    let (lo, hi) = (l.low_deg?, l.high_deg?);
+    let within =
+        |beta: f64| (lo..=hi).contains(&wrap_deg(geometry.controller_deg(0.0, beta, 0.0)[i]));
+    let mut b = 0.0;
+    while b < 180.0 && within(b + 0.5) && within(-(b + 0.5)) {
+        b += 0.5;
+    }
+    Some(b)
+}
+
+/// The controller's rate ceiling on the spun (outer) axis, °/s, when it gives one.
+pub fn rate_ceiling_dps(geometry: &TableGeometry, limits: &[Option<AxisLimits>; 3]) -> Option<f64> {
+    let i = usize::from(geometry.outer.controller_axis.clamp(1, 3) - 1);
+    limits[i].map(|l| l.rate_dps)
 }
 
 /// Checks a plan and layout as `POST /api/runs` does: ranges (naming the field), the
@@ -306,7 +337,7 @@ pub struct CreateRun {
     /// result then carries the verdict by ILAC-G8's guarded rule.
     pub acceptance: Option<calib_solver::acceptance::Criterion>,
     /// `lever_arm` (default) or `noise` (the IMU at rest for `duration_s`; no `plan`).
-    pub kind: Option<String>,
+    pub kind: Option<RunKind>,
     /// Noise runs: seconds of the sample clock to record (default 3600, ≤ 86400).
     pub duration_s: Option<f64>,
     /// The run is to have a calibration certificate: `unit.serial`, `unit.model` and
@@ -345,10 +376,7 @@ pub fn record_fields(
             "ambient_c must be a temperature in °C between -50 and 100",
         ));
     }
-    let approver = crate::handover::clean_text("approver", approver).map_err(|e| match e {
-        crate::error::ApiError::Invalid { field, message } => RunError::Invalid { field, message },
-        other => RunError::invalid("approver", other.to_string()),
-    })?;
+    let approver = crate::handover::clean_text("approver", approver)?;
     Ok((ambient_c, approver))
 }
 
@@ -418,6 +446,14 @@ mod tests {
                 .contains("controller's rate limit 100 °/s on axis 1"),
             "{e}"
         );
+        // What the designer may use: β within ±80°, the spun axis's 100 °/s.
+        assert_eq!(beta_travel_deg(&g, &limits), Some(80.0));
+        assert_eq!(rate_ceiling_dps(&g, &limits), Some(100.0));
+        assert_eq!(beta_travel_deg(&g, &[None; 3]), None);
+        // A β zero 10° off the controller's: 10° less travel on one side.
+        let mut shifted = g;
+        shifted.middle.zero_offset_deg = 10.0;
+        assert_eq!(beta_travel_deg(&shifted, &limits), Some(70.0));
     }
 
     #[test]
@@ -431,10 +467,16 @@ mod tests {
             Some("duration_s")
         );
         assert_eq!(
-            field(kind(Some("x"), None).unwrap_err()).as_deref(),
-            Some("kind")
+            field(kind(Some(RunKind::LeverArm), Some(1.0)).unwrap_err()).as_deref(),
+            Some("duration_s")
         );
-        assert_eq!(kind(Some("noise"), Some(60.0)).unwrap(), RunKind::Noise);
+        assert_eq!(
+            kind(Some(RunKind::Noise), Some(60.0)).unwrap(),
+            RunKind::Noise
+        );
+        // An unknown kind is refused as the body is read, naming `kind`.
+        let e = serde_json::from_str::<CreateRun>(r#"{"kind": "x"}"#).unwrap_err();
+        assert!(e.to_string().contains("unknown variant"), "{e}");
         assert_eq!(
             field(check_warmup(-1.0).unwrap_err()).as_deref(),
             Some("warmup_s")

@@ -6,9 +6,12 @@
 //!   pending and later call returns [`TableError::Disconnected`] at once.
 //! - After any `!`/`#` reply the task drains the `ERR?` FIFO (until `%0,NO ERROR`, at most
 //!   10 entries) and logs what it held.
-//! - Waits ([`TableHandle::move_to`], [`TableHandle::spin`], ...) poll `STAT?` and have a
-//!   wall-clock timeout; on a timeout or a latched fault they issue `STOP ALL` (`ABORT` if
-//!   that fails) before returning the typed error.
+//! - Waits ([`TableHandle::move_to`], [`TableHandle::spin`], [`TableHandle::home`]) poll
+//!   `STAT?` and read back the position or rate the command asked for, so the "in
+//!   position" or "at rate" the controller may still show for the previous command just
+//!   after a new one is never taken for this one's (no fixed wait after the command).
+//!   Every wait has a wall-clock timeout; on a timeout or a latched fault it issues
+//!   `STOP ALL` (`ABORT` if that fails) before returning the typed error.
 //! - Every `POS?`/`VEL?`/`STAT?`/`MODE?`/`*IDN?` answer updates a [`TableSnapshot`]
 //!   (`watch`), read cheaply with [`TableHandle::snapshot`].
 //!
@@ -688,6 +691,42 @@ where
 }
 
 /// `<code>,<text>` of an `ERR?` entry, if it is a fault (code ≥ 20).
+/// A wait's read-back: `POS?` within [`ARRIVED_TOL_DEG`] of this angle (wrap-aware: the
+/// continuous axis reads [0, 360)), or `VEL?` within [`AT_RATE_TOL_DPS`] of this rate.
+#[derive(Debug, Clone, Copy)]
+enum ReadBack {
+    Position(f64),
+    Rate(f64),
+}
+
+/// How close `POS?` must read to a move's target for the wait to take the controller's
+/// "in position" as this move's, deg: ten times the controller's own window (0.001°,
+/// `table-protocol.md`), so readout jitter never holds a settled axis. (A move shorter
+/// than this cannot be told from the previous one's state: its wait ends at the first
+/// "in position", with the axis within this of the target.)
+pub const ARRIVED_TOL_DEG: f64 = 0.01;
+/// As [`ARRIVED_TOL_DEG`] for `VEL?` against a spin's commanded rate, deg/s.
+pub const AT_RATE_TOL_DPS: f64 = 0.01;
+
+impl ReadBack {
+    async fn read(self, table: &TableHandle, axis: Axis) -> Result<f64, TableError> {
+        match self {
+            ReadBack::Position(_) => table.position(axis).await,
+            ReadBack::Rate(_) => table.rate(axis).await,
+        }
+    }
+
+    fn shows(self, v: f64) -> bool {
+        match self {
+            ReadBack::Position(target) => {
+                let d = (v - target + 180.0).rem_euclid(360.0) - 180.0;
+                d.abs() < ARRIVED_TOL_DEG
+            }
+            ReadBack::Rate(dps) => (v - dps).abs() < AT_RATE_TOL_DPS,
+        }
+    }
+}
+
 fn parse_fault_entry(entry: &str) -> Option<(u16, String)> {
     let (code, text) = entry.split_once(',')?;
     let code: u16 = code.trim().parse().ok()?;
@@ -943,15 +982,19 @@ impl TableHandle {
         TableError::Fault { code, text }
     }
 
-    /// Polls `STAT? <axis>` until `done(status)`, `also` read each round too (for the
-    /// snapshot). Stops the table on a fault bit, an error, or at `deadline`.
+    /// Polls `STAT? <axis>` until `done(status)` and the value `read_back` names shows
+    /// what the command asked for (read each round after the status, which also keeps
+    /// the snapshot current). Stops the table on a fault bit, an error, or at `deadline`.
+    ///
+    /// The read-back is what tells a fresh "in position" / "at rate" from the one the
+    /// controller still reported for the previous command just after a new one.
     async fn wait_until(
         &self,
         axis: Axis,
         what: &str,
         started: Instant,
         deadline: Instant,
-        also: Option<Command>,
+        read_back: Option<ReadBack>,
         done: impl Fn(Status) -> bool,
     ) -> Result<(), TableError> {
         loop {
@@ -966,11 +1009,16 @@ impl TableHandle {
                 self.snapshot_error(&err);
                 return Err(err);
             }
-            if done(st) {
+            let reflected = match read_back {
+                None => true,
+                Some(rb) => match tokio::time::timeout_at(deadline, rb.read(self, axis)).await {
+                    Ok(Ok(v)) => rb.shows(v),
+                    Ok(Err(e)) => return self.fail(e).await,
+                    Err(_) => break,
+                },
+            };
+            if done(st) && reflected {
                 return Ok(());
-            }
-            if let Some(cmd) = also {
-                let _ = self.request(cmd).await;
             }
             if Instant::now() + self.cfg.poll_period >= deadline {
                 break;
@@ -1009,14 +1057,12 @@ impl TableHandle {
         if let Err(e) = self.command(Command::MoveAbs { axis, deg, vel_dps }).await {
             return self.fail(e).await;
         }
-        // Give the controller one poll period to leave the old in-position state.
-        tokio::time::sleep(self.cfg.poll_period).await;
         self.wait_until(
             axis,
             "move to position",
             started,
             deadline,
-            Some(Command::QueryPosition(axis)),
+            Some(ReadBack::Position(deg)),
             |s| s.in_position() && !s.moving(),
         )
         .await
@@ -1047,13 +1093,12 @@ impl TableHandle {
         {
             return self.fail(e).await;
         }
-        tokio::time::sleep(self.cfg.poll_period).await;
         self.wait_until(
             axis,
             "spin up to rate",
             started,
             deadline,
-            Some(Command::QueryVelocity(axis)),
+            Some(ReadBack::Rate(dps)),
             |s| s.at_rate() && !s.moving(),
         )
         .await
@@ -1067,14 +1112,13 @@ impl TableHandle {
         if let Err(e) = self.command(Command::Home(sel)).await {
             return self.fail(e).await;
         }
-        tokio::time::sleep(self.cfg.poll_period).await;
         for axis in sel.axes() {
             self.wait_until(
                 axis,
                 "home",
                 started,
                 deadline,
-                Some(Command::QueryPosition(axis)),
+                Some(ReadBack::Position(0.0)),
                 |s| s.homed() && s.in_position() && !s.moving(),
             )
             .await?;

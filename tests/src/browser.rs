@@ -1,4 +1,4 @@
-//! A small Chrome DevTools Protocol client for the browser test: launches the system
+//! A small Chrome DevTools Protocol client for the browser tests: launches the system
 //! Chromium headless (never downloads one), attaches to one page over the protocol's
 //! WebSocket, sends commands and keeps every JavaScript exception, console error and
 //! browser log error the page produces.
@@ -522,4 +522,18 @@ impl Drop for Killed {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
+}
+
+/// Fails naming every error the page has reported so far (`when`: what the test was
+/// doing), so a test never passes over a broken page.
+pub fn fail_on_page_errors(b: &Chromium, when: &str) -> Result<()> {
+    if !b.errors.is_empty() {
+        let list: Vec<String> = b
+            .errors
+            .iter()
+            .map(|e| format!("  {}: {}", e.kind, e.text))
+            .collect();
+        bail!("the page reported errors {when}:\n{}", list.join("\n"));
+    }
+    Ok(())
 }

@@ -4,15 +4,14 @@
 //! the unit's noise model (service-contract.md "What a run hands over").
 //!
 //! The JSON keys are those the station has always written; every field is optional so
-//! that older rows (and noise runs, which store the first five only) still read.
+//! that older rows (and noise runs, which store the first five only) still read (storage
+//! decodes it; one this version cannot read counts as empty, logged).
 
 use calib_solver::geometry::TableGeometry;
 use calib_solver::{NoiseModel, TypeBInputs};
 use serde::{Deserialize, Serialize};
 use table_driver::imu::{GyroWords, ImuFormat};
 use table_driver::transport::DeviceSpec;
-
-use crate::planning::NoiseUsed;
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct StationRecord {
@@ -43,38 +42,18 @@ pub struct StationRecord {
     pub site_latitude_deg: Option<f64>,
 }
 
-/// A noise model as stored with a run (the fields of [`NoiseUsed`]).
+/// A noise model as stored with a run (the fields of `planning::NoiseUsed`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StoredNoise {
     pub white_ug_rthz: f64,
     pub bias_walk_ug_rts: f64,
+    /// `request`, `noise_run` or `station` (the `--noise-*` flags).
     pub source: String,
+    /// The noise run's id when `source` is `noise_run`.
     pub run: Option<String>,
 }
 
-impl From<NoiseUsed> for StoredNoise {
-    fn from(n: NoiseUsed) -> Self {
-        StoredNoise {
-            white_ug_rthz: n.white_ug_rthz,
-            bias_walk_ug_rts: n.bias_walk_ug_rts,
-            source: n.source,
-            run: n.run,
-        }
-    }
-}
-
 impl StationRecord {
-    /// Reads a stored description; one this version cannot read counts as empty (logged).
-    pub fn parse(json: &str) -> StationRecord {
-        serde_json::from_str(json)
-            .inspect_err(|e| tracing::warn!(error = %e, "unreadable station description of a run"))
-            .unwrap_or_default()
-    }
-
-    pub fn to_json(&self) -> String {
-        serde_json::to_string(self).expect("a station record serialises")
-    }
-
     /// The noise model the run is solved with: the stored one, else `station`'s flags.
     pub fn noise_model(&self, station: NoiseModel) -> NoiseModel {
         let mut n = station;
@@ -93,11 +72,11 @@ mod tests {
     #[test]
     fn older_and_noise_descriptions_read_and_keep_their_keys() {
         let noise = r#"{"table":"sim","imu":"sim","imu_format":"kvh1750a","imu_rate_hz":1000.0,"imu_gyro":"delta"}"#;
-        let r = StationRecord::parse(noise);
+        let r: StationRecord = serde_json::from_str(noise).unwrap();
         assert_eq!(r.imu_rate_hz, Some(1000.0));
         assert_eq!(r.table, Some(DeviceSpec::Sim));
         assert_eq!(
-            serde_json::from_str::<serde_json::Value>(&r.to_json()).unwrap(),
+            serde_json::to_value(&r).unwrap(),
             serde_json::from_str::<serde_json::Value>(noise).unwrap()
         );
         // A lever-arm run's, as written before the record was typed.
@@ -105,7 +84,7 @@ mod tests {
             "imu_rate_hz":400.0,"imu_gyro":"rate","geometry":null,"allow_unobservable":true,
             "table_identity":null,"type_b":{"table_angle_arcsec":5.0},
             "noise":{"white_ug_rthz":30.0,"bias_walk_ug_rts":2.0,"source":"noise_run","run":"4"}}"#;
-        let r = StationRecord::parse(lever);
+        let r: StationRecord = serde_json::from_str(lever).unwrap();
         assert_eq!(r.allow_unobservable, Some(true));
         assert_eq!(r.type_b.unwrap().table_angle_arcsec, 5.0);
         let n = r.noise_model(NoiseModel {
@@ -117,6 +96,5 @@ mod tests {
             (n.noise_density_ug_rthz, n.bias_random_walk_ug_rts),
             (30.0, 2.0)
         );
-        assert_eq!(StationRecord::parse("not json"), StationRecord::default());
     }
 }

@@ -1,0 +1,32 @@
+//! The `events` table: a run's log (entries are written by the writer, `writer.rs`).
+
+use sqlx::{FromRow, SqlitePool};
+
+use crate::model::EventKind;
+use crate::storage::Result;
+use crate::storage::rows::EventRow;
+
+#[derive(FromRow)]
+struct StoredEvent {
+    id: i64,
+    at: String,
+    kind: String,
+    message: String,
+}
+
+pub async fn events(pool: &SqlitePool, run_id: i64) -> Result<Vec<EventRow>> {
+    let rows: Vec<StoredEvent> =
+        sqlx::query_as("SELECT id, at, kind, message FROM events WHERE run_id = ? ORDER BY id")
+            .bind(run_id)
+            .fetch_all(pool)
+            .await?;
+    Ok(rows
+        .into_iter()
+        .map(|e| EventRow {
+            id: e.id,
+            at: e.at,
+            kind: EventKind::parse(&e.kind),
+            message: e.message,
+        })
+        .collect())
+}

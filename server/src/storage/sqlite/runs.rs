@@ -1,0 +1,378 @@
+//! The `runs` table (with `results`): creating a run with its steps and fields in one
+//! transaction, reading one run (whole, for `GET /api/runs/{id}`, in one query), the
+//! list, start-up recovery, deleting a run row and sweeping what a crash left of
+//! deleted runs.
+
+use sqlx::{FromRow, QueryBuilder, Sqlite, SqlitePool};
+
+use super::decode;
+use crate::model::result::StoredResult;
+use crate::model::{RunKind, RunMetadata, RunState, Unit};
+use crate::storage::rows::{
+    IssuedRow, NewRun, RunDetail, RunFields, RunRow, RunSummaryRow, StepCounts, Swept,
+};
+use crate::storage::{Result, StorageError};
+
+/// A run as stored: [`RunRow`] with its JSON still text.
+#[derive(FromRow)]
+struct StoredRun {
+    id: i64,
+    label: Option<String>,
+    #[sqlx(try_from = "String")]
+    state: RunState,
+    #[sqlx(try_from = "String")]
+    kind: RunKind,
+    error: Option<String>,
+    plan_json: String,
+    imu_json: String,
+    station_json: String,
+    warmup_s: f64,
+    created_at: String,
+    started_at: Option<String>,
+    finished_at: Option<String>,
+    samples_logged: i64,
+    attempt: i64,
+}
+
+const RUN_COLUMNS: &str = "runs.id, runs.label, runs.state, runs.kind, runs.error, \
+     runs.plan_json, runs.imu_json, runs.station_json, runs.warmup_s, runs.created_at, \
+     runs.started_at, runs.finished_at, runs.samples_logged, runs.attempt";
+
+impl StoredRun {
+    fn decode(self) -> RunRow {
+        let id = self.id;
+        RunRow {
+            id,
+            label: self.label,
+            state: self.state,
+            kind: self.kind,
+            error: self.error,
+            plan: decode(id, "plan", &self.plan_json),
+            imu: decode(id, "IMU layout", &self.imu_json),
+            station: decode(id, "station description", &self.station_json).unwrap_or_default(),
+            warmup_s: self.warmup_s,
+            created_at: self.created_at,
+            started_at: self.started_at,
+            finished_at: self.finished_at,
+            samples_logged: self.samples_logged,
+            attempt: self.attempt,
+        }
+    }
+}
+
+/// A run's handover columns (migration 0003).
+#[derive(FromRow)]
+struct StoredMeta {
+    unit_model: Option<String>,
+    unit_serial: Option<String>,
+    operator: Option<String>,
+    acceptance_json: Option<String>,
+}
+
+pub(super) const META_COLUMNS: &str =
+    "runs.unit_model, runs.unit_serial, runs.operator, runs.acceptance_json";
+
+impl StoredMeta {
+    fn decode(self, id: i64) -> RunMetadata {
+        let unit = Unit {
+            model: self.unit_model,
+            serial: self.unit_serial,
+        };
+        RunMetadata {
+            unit: (!unit.is_empty()).then_some(unit),
+            operator: self.operator,
+            acceptance: self
+                .acceptance_json
+                .as_deref()
+                .and_then(|j| decode(id, "acceptance criterion", j)),
+        }
+    }
+}
+
+/// Inserts a run in state `pending` with its kind, handover metadata, record fields
+/// and all its steps, in one transaction; returns its id.
+pub async fn create(pool: &SqlitePool, run: &NewRun) -> Result<i64> {
+    let acceptance = run
+        .metadata
+        .acceptance
+        .as_ref()
+        .map(serde_json::to_string)
+        .transpose()?;
+    let mut tx = pool.begin().await?;
+    let (id,): (i64,) = sqlx::query_as(
+        "INSERT INTO runs (label, state, kind, plan_json, imu_json, station_json, warmup_s, \
+         unit_model, unit_serial, operator, acceptance_json, ambient_c, approver) \
+         VALUES (?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+    )
+    .bind(&run.label)
+    .bind(run.kind.as_str())
+    .bind(serde_json::to_string(&run.plan)?)
+    .bind(serde_json::to_string(&run.imu)?)
+    .bind(serde_json::to_string(&run.station)?)
+    .bind(run.warmup_s)
+    .bind(run.metadata.unit.as_ref().and_then(|u| u.model.as_deref()))
+    .bind(run.metadata.serial())
+    .bind(run.metadata.operator.as_deref())
+    .bind(acceptance)
+    .bind(run.ambient_c)
+    .bind(run.approver.as_deref())
+    .fetch_one(&mut *tx)
+    .await?;
+    for chunk in run.steps.chunks(500) {
+        let mut qb: QueryBuilder<Sqlite> = QueryBuilder::new(
+            "INSERT INTO steps (run_id, idx, position, gamma_deg, beta_deg, kind, azimuth_deg, state) ",
+        );
+        qb.push_values(chunk, |mut b, s| {
+            b.push_bind(id)
+                .push_bind(s.index)
+                .push_bind(s.position)
+                .push_bind(s.gamma_deg)
+                .push_bind(s.beta_deg)
+                .push_bind(s.kind.as_str())
+                .push_bind(s.azimuth_deg)
+                .push_bind(s.state.as_str());
+        });
+        qb.build().execute(&mut *tx).await?;
+    }
+    tx.commit().await?;
+    Ok(id)
+}
+
+/// Marks runs a crash left active as `interrupted`; returns their ids.
+pub async fn mark_interrupted(pool: &SqlitePool) -> Result<Vec<i64>> {
+    let rows: Vec<(i64,)> = sqlx::query_as(
+        "UPDATE runs SET state = 'interrupted', \
+         error = 'the station stopped while the run was active' \
+         WHERE state IN ('pending', 'running', 'solving') RETURNING id",
+    )
+    .fetch_all(pool)
+    .await?;
+    sqlx::query(
+        "UPDATE steps SET state = 'pending' WHERE state = 'running' \
+         AND run_id IN (SELECT id FROM runs WHERE state = 'interrupted')",
+    )
+    .execute(pool)
+    .await?;
+    Ok(rows.into_iter().map(|r| r.0).collect())
+}
+
+/// Sample chunks deleted per statement by [`sweep_orphans`] (about 260 000 samples, a
+/// few MB): each is a short write transaction, so a run's writer is never held up for
+/// long.
+const SWEEP_CHUNKS: i64 = 64;
+
+/// Deletes every sample, step, event and result whose run no longer exists, samples
+/// [`SWEEP_CHUNKS`] chunks at a time (the station runs this at start-up, in the
+/// background).
+/// Run ids are never reused (`AUTOINCREMENT`), so an orphan never joins a later run.
+pub async fn sweep_orphans(pool: &SqlitePool) -> Result<Swept> {
+    let mut swept = Swept::default();
+    // The distinct run ids of the samples, one index seek each.
+    let mut after = i64::MIN;
+    loop {
+        let next: Option<(i64,)> = sqlx::query_as(
+            "SELECT run_id FROM sample_chunks WHERE run_id > ? ORDER BY run_id LIMIT 1",
+        )
+        .bind(after)
+        .fetch_optional(pool)
+        .await?;
+        let Some((run_id,)) = next else { break };
+        after = run_id;
+        let exists: Option<(i64,)> = sqlx::query_as("SELECT id FROM runs WHERE id = ?")
+            .bind(run_id)
+            .fetch_optional(pool)
+            .await?;
+        if exists.is_some() {
+            continue;
+        }
+        loop {
+            let gone: Vec<(i64,)> = sqlx::query_as(
+                "DELETE FROM sample_chunks WHERE id IN \
+                 (SELECT id FROM sample_chunks WHERE run_id = ? LIMIT ?) \
+                 AND NOT EXISTS (SELECT 1 FROM runs WHERE id = ?) RETURNING samples",
+            )
+            .bind(run_id)
+            .bind(SWEEP_CHUNKS)
+            .bind(run_id)
+            .fetch_all(pool)
+            .await?;
+            swept.samples += gone.iter().map(|g| g.0 as u64).sum::<u64>();
+            if gone.is_empty() {
+                break;
+            }
+        }
+    }
+    for (table, n) in [
+        ("steps", &mut swept.steps),
+        ("events", &mut swept.events),
+        ("results", &mut swept.results),
+    ] {
+        let r = sqlx::query(&format!(
+            "DELETE FROM {table} WHERE run_id NOT IN (SELECT id FROM runs)"
+        ))
+        .execute(pool)
+        .await?;
+        *n = r.rows_affected();
+    }
+    Ok(swept)
+}
+
+pub async fn run(pool: &SqlitePool, id: i64) -> Result<Option<RunRow>> {
+    let row: Option<StoredRun> =
+        sqlx::query_as(&format!("SELECT {RUN_COLUMNS} FROM runs WHERE id = ?"))
+            .bind(id)
+            .fetch_optional(pool)
+            .await?;
+    Ok(row.map(StoredRun::decode))
+}
+
+/// [`RunDetail`]'s row: the run, its handover and record columns, its step counts and
+/// its issued documents (as a JSON array), in one query.
+#[derive(FromRow)]
+struct StoredDetail {
+    #[sqlx(flatten)]
+    run: StoredRun,
+    #[sqlx(flatten)]
+    meta: StoredMeta,
+    retired_at: Option<String>,
+    retired_reason: Option<String>,
+    ambient_c: Option<f64>,
+    approver: Option<String>,
+    steps_total: i64,
+    steps_done: i64,
+    first_open: Option<i64>,
+    issued_json: String,
+}
+
+/// Everything `GET /api/runs/{id}` shows of a stored run, in one query.
+pub async fn detail(pool: &SqlitePool, id: i64) -> Result<Option<RunDetail>> {
+    let row: Option<StoredDetail> = sqlx::query_as(&format!(
+        "SELECT {RUN_COLUMNS}, {META_COLUMNS}, runs.retired_at, runs.retired_reason, \
+         runs.ambient_c, runs.approver, \
+         (SELECT COUNT(*) FROM steps WHERE steps.run_id = runs.id) AS steps_total, \
+         (SELECT COUNT(*) FROM steps WHERE steps.run_id = runs.id AND steps.state = 'done') \
+           AS steps_done, \
+         (SELECT MIN(idx) FROM steps WHERE steps.run_id = runs.id AND steps.state <> 'done') \
+           AS first_open, \
+         (SELECT json_group_array(json_object('run_id', c.run_id, 'number', c.number, \
+            'kind', c.kind, 'amendment', c.amendment, 'amends', c.amends, 'reason', c.reason, \
+            'approver', c.approver, 'sha256', c.sha256, 'issued_at', c.issued_at)) \
+          FROM (SELECT * FROM certificates WHERE certificates.run_id = runs.id \
+                ORDER BY amendment) AS c) AS issued_json \
+         FROM runs WHERE runs.id = ?"
+    ))
+    .bind(id)
+    .fetch_optional(pool)
+    .await?;
+    let Some(row) = row else { return Ok(None) };
+    let mut issued: Vec<IssuedRow> = serde_json::from_str(&row.issued_json)?;
+    // (json_group_array keeps the subquery's order in practice; this makes it certain.)
+    issued.sort_by_key(|d| d.amendment);
+    Ok(Some(RunDetail {
+        metadata: row.meta.decode(id),
+        run: row.run.decode(),
+        fields: RunFields {
+            retired_at: row.retired_at,
+            retired_reason: row.retired_reason,
+            ambient_c: row.ambient_c,
+            approver: row.approver,
+        },
+        issued,
+        steps: StepCounts {
+            total: row.steps_total,
+            done: row.steps_done,
+            first_open: row.first_open,
+        },
+    }))
+}
+
+#[derive(FromRow)]
+struct StoredSummary {
+    id: i64,
+    label: Option<String>,
+    #[sqlx(try_from = "String")]
+    state: RunState,
+    #[sqlx(try_from = "String")]
+    kind: RunKind,
+    created_at: String,
+    finished_at: Option<String>,
+    #[sqlx(flatten)]
+    meta: StoredMeta,
+    result_json: Option<String>,
+}
+
+/// The runs not retired, newest first (of unit `serial` only, when given), each with
+/// its result when it has one and an acceptance criterion (its verdict). A result that
+/// does not decode is left out of its run's row and handed to `unreadable`.
+pub async fn list(
+    pool: &SqlitePool,
+    serial: Option<&str>,
+    unreadable: &mut (dyn FnMut(StorageError) + Send),
+) -> Result<Vec<RunSummaryRow>> {
+    let rows: Vec<StoredSummary> = sqlx::query_as(&format!(
+        "SELECT runs.id, runs.label, runs.state, runs.kind, runs.created_at, runs.finished_at, \
+         {META_COLUMNS}, \
+         CASE WHEN runs.acceptance_json IS NOT NULL THEN (SELECT result_json FROM results WHERE results.run_id = runs.id) END \
+           AS result_json \
+         FROM runs WHERE runs.retired_at IS NULL AND (? IS NULL OR runs.unit_serial = ?) \
+         ORDER BY runs.id DESC"
+    ))
+    .bind(serial)
+    .bind(serial)
+    .fetch_all(pool)
+    .await?;
+    Ok(rows
+        .into_iter()
+        .map(|r| RunSummaryRow {
+            metadata: r.meta.decode(r.id),
+            result: r
+                .result_json
+                .as_deref()
+                .and_then(|json| decode_result(r.id, json).map_err(&mut *unreadable).ok()),
+            id: r.id,
+            label: r.label,
+            state: r.state,
+            kind: r.kind,
+            created_at: r.created_at,
+            finished_at: r.finished_at,
+        })
+        .collect())
+}
+
+/// The handover metadata of run `id` (default when the run does not exist).
+pub async fn metadata(pool: &SqlitePool, id: i64) -> Result<RunMetadata> {
+    let row: Option<StoredMeta> =
+        sqlx::query_as(&format!("SELECT {META_COLUMNS} FROM runs WHERE id = ?"))
+            .bind(id)
+            .fetch_optional(pool)
+            .await?;
+    Ok(row.map(|r| r.decode(id)).unwrap_or_default())
+}
+
+/// The run's result, decoded (`None` before it has one).
+pub async fn result(pool: &SqlitePool, run_id: i64) -> Result<Option<StoredResult>> {
+    let row: Option<(String,)> = sqlx::query_as("SELECT result_json FROM results WHERE run_id = ?")
+        .bind(run_id)
+        .fetch_optional(pool)
+        .await?;
+    row.map(|r| decode_result(run_id, &r.0)).transpose()
+}
+
+/// Decodes run `run`'s stored result; one that does not decode names the run.
+pub(crate) fn decode_result(run: i64, json: &str) -> Result<StoredResult> {
+    StoredResult::from_json(json).map_err(|source| StorageError::UnreadableResult { run, source })
+}
+
+/// Deletes run `id` with its steps, events and result (foreign keys cascade), not its
+/// samples (`samples::delete` next); returns false when there was no such run. The
+/// run row goes first, in one statement: once it is gone nothing shows a half-deleted
+/// run (the deletion is all-or-nothing); samples left behind by a crash in between
+/// belong to no run, are never shown, and the next start-up sweeps them
+/// ([`sweep_orphans`]) and gives the space back.
+pub async fn delete(pool: &SqlitePool, id: i64) -> Result<bool> {
+    let r = sqlx::query("DELETE FROM runs WHERE id = ?")
+        .bind(id)
+        .execute(pool)
+        .await?;
+    Ok(r.rows_affected() > 0)
+}

@@ -1,0 +1,78 @@
+//! A unit's runs (by `runs.unit_serial`, migration 0003): whether any run names it, its
+//! completed lever-arm results (history, repeatability) and its latest noise run.
+
+use sqlx::{FromRow, SqlitePool};
+
+use crate::model::result::StoredResult;
+use crate::storage::rows::{NoiseRun, UnitResult};
+use crate::storage::{Result, StorageError};
+
+/// Whether any run names the unit `serial`.
+pub async fn known(pool: &SqlitePool, serial: &str) -> Result<bool> {
+    let row: Option<(i64,)> = sqlx::query_as("SELECT id FROM runs WHERE unit_serial = ? LIMIT 1")
+        .bind(serial)
+        .fetch_optional(pool)
+        .await?;
+    Ok(row.is_some())
+}
+
+#[derive(FromRow)]
+struct UnitResultRow {
+    id: i64,
+    label: Option<String>,
+    finished_at: Option<String>,
+    result_json: String,
+}
+
+/// The unit's completed lever-arm runs not retired, with their results, oldest first.
+pub async fn results(pool: &SqlitePool, serial: &str) -> Result<Vec<UnitResult>> {
+    let rows: Vec<UnitResultRow> = sqlx::query_as(
+        "SELECT r.id, r.label, r.finished_at, res.result_json FROM runs r \
+         JOIN results res ON res.run_id = r.id \
+         WHERE r.unit_serial = ? AND r.state = 'completed' AND r.kind = 'lever_arm' \
+         AND r.retired_at IS NULL \
+         ORDER BY r.id",
+    )
+    .bind(serial)
+    .fetch_all(pool)
+    .await?;
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows {
+        if let StoredResult::LeverArm(result) = super::runs::decode_result(r.id, &r.result_json)? {
+            out.push(UnitResult {
+                id: r.id,
+                label: r.label,
+                finished_at: r.finished_at,
+                result: *result,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The latest completed noise run of unit `serial` not retired.
+pub async fn latest_noise_run(pool: &SqlitePool, serial: &str) -> Result<Option<NoiseRun>> {
+    let row: Option<(i64, String, Option<String>)> = sqlx::query_as(
+        "SELECT runs.id, results.result_json, runs.finished_at FROM runs \
+         JOIN results ON results.run_id = runs.id \
+         WHERE runs.kind = 'noise' AND runs.state = 'completed' AND runs.unit_serial = ? \
+         AND runs.retired_at IS NULL \
+         ORDER BY runs.id DESC LIMIT 1",
+    )
+    .bind(serial)
+    .fetch_optional(pool)
+    .await?;
+    let Some((id, json, finished_at)) = row else {
+        return Ok(None);
+    };
+    match super::runs::decode_result(id, &json)? {
+        StoredResult::Noise(result) => Ok(Some(NoiseRun {
+            id,
+            result,
+            finished_at,
+        })),
+        StoredResult::LeverArm(_) => Err(StorageError::Fault(format!(
+            "noise run {id}'s stored result is a lever-arm calibration"
+        ))),
+    }
+}
