@@ -347,25 +347,40 @@ impl Chromium {
     }
 
     /// The centre of the element `selector`, scrolled into view, in CSS pixels.
+    /// The centre of `selector` after scrolling it into view, once the element under
+    /// that point is `selector` itself (or inside it): a banner that appears or a table
+    /// that re-renders shifts the layout, and a press at stale coordinates lands elsewhere.
     fn centre(&mut self, selector: &str) -> Result<(f64, f64)> {
         let sel = serde_json::to_string(selector)?;
-        let v = self.eval(&format!(
-            "(() => {{ const e = document.querySelector({sel}); if (!e) return null; \
-               e.scrollIntoView({{block: 'center', inline: 'center'}}); const r = e.getBoundingClientRect(); \
-               return [r.left + r.width / 2, r.top + r.height / 2, r.width * r.height]; }})()"
-        ))?;
-        let a = v
-            .as_array()
-            .with_context(|| format!("no element matches {selector}"))?;
-        let (x, y, area) = (
-            a[0].as_f64().unwrap_or(0.0),
-            a[1].as_f64().unwrap_or(0.0),
-            a[2].as_f64().unwrap_or(0.0),
-        );
-        if area <= 0.0 {
-            bail!("{selector} is not visible (zero size)");
+        let deadline = Instant::now() + Duration::from_secs(5);
+        loop {
+            let v = self.eval(&format!(
+                "(() => {{ const e = document.querySelector({sel}); if (!e) return null; \
+                   e.scrollIntoView({{block: 'center', inline: 'center'}}); const r = e.getBoundingClientRect(); \
+                   const x = r.left + r.width / 2, y = r.top + r.height / 2; \
+                   const hit = document.elementFromPoint(x, y); \
+                   return [x, y, r.width * r.height, !!hit && (hit === e || e.contains(hit))]; }})()"
+            ))?;
+            let a = v
+                .as_array()
+                .with_context(|| format!("no element matches {selector}"))?;
+            let (x, y, area, on_target) = (
+                a[0].as_f64().unwrap_or(0.0),
+                a[1].as_f64().unwrap_or(0.0),
+                a[2].as_f64().unwrap_or(0.0),
+                a[3].as_bool().unwrap_or(false),
+            );
+            if area <= 0.0 {
+                bail!("{selector} is not visible (zero size)");
+            }
+            if on_target {
+                return Ok((x, y));
+            }
+            if Instant::now() > deadline {
+                bail!("{selector} stayed covered by another element at its centre for 5 s");
+            }
+            std::thread::sleep(Duration::from_millis(50));
         }
-        Ok((x, y))
     }
 
     /// Clicks the element with a real (trusted) mouse press and release.

@@ -495,7 +495,8 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         "!document.querySelector('#view-new').hidden",
         Duration::from_secs(5),
     )?;
-    b.click("#start-run")?;
+    // From the keyboard: the live motion banner reflows the header while the table turns.
+    b.press_key("#start-run", "Enter")?;
     let refusal = b.wait_for(
         "the refusal of a second run",
         "(() => { const e = document.querySelector('#form-error'); return !e.hidden && e.textContent; })()",
