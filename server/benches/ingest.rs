@@ -180,6 +180,7 @@ fn new_run() -> storage::NewRun {
             imu_gyro: Some(table_driver::imu::GyroWords::Delta),
             ..Default::default()
         },
+        station_id: "bench".into(),
         warmup_s: 0.0,
         metadata: Default::default(),
         ambient_c: None,

@@ -68,6 +68,9 @@ pub struct RunView {
     pub label: Option<String>,
     /// `pending`, `running`, `solving`, `completed`, `failed`, `aborted`, `interrupted`.
     pub state: RunState,
+    /// The station (`--station-id`) that made the run.
+    #[schema(required = true)]
+    pub station: Option<String>,
     pub progress: ProgressView,
     pub error: Option<String>,
     pub created_at: String,
@@ -112,6 +115,9 @@ pub struct RunSummary {
     pub id: String,
     pub label: Option<String>,
     pub state: RunState,
+    /// The station (`--station-id`) that made the run.
+    #[schema(required = true)]
+    pub station: Option<String>,
     pub created_at: String,
     pub finished_at: Option<String>,
     /// `unit`, `operator`, `acceptance` as given with the run.
@@ -273,7 +279,10 @@ pub async fn list_runs(
     axum::extract::Query(q): axum::extract::Query<crate::handover::routes::ListQuery>,
 ) -> Result<Json<Vec<RunSummary>>, ApiError> {
     // Retired runs are kept, never listed (GET /api/runs/{id} still shows them).
-    let rows = state.store.runs(q.serial.as_deref()).await?;
+    let rows = state
+        .store
+        .runs(q.serial.as_deref(), q.station.as_deref())
+        .await?;
     let mut out = Vec::with_capacity(rows.len());
     for r in rows {
         let handover = r.metadata;
@@ -289,6 +298,7 @@ pub async fn list_runs(
             id: r.id.to_string(),
             label: r.label,
             state: run_state,
+            station: r.station_id,
             created_at: r.created_at,
             finished_at: r.finished_at,
             handover,
@@ -389,6 +399,7 @@ pub async fn run_view(state: &AppState, id: i64) -> Result<RunView, ApiError> {
         id: row.id.to_string(),
         label: row.label,
         state: run_state,
+        station: row.station_id,
         progress,
         error,
         created_at: row.created_at,

@@ -187,6 +187,15 @@ impl Station {
             .await
             .with_context(|| format!("opening the database {}", config.db))?;
         let interrupted = store.mark_interrupted().await?;
+        // Runs of a database written before runs named their station: this one's.
+        let adopted = store.adopt_unnamed_runs(&config.station_id()).await?;
+        if adopted > 0 {
+            tracing::info!(
+                runs = adopted,
+                station = %config.station_id(),
+                "runs stored before stations were recorded are named as this station's"
+            );
+        }
         if let Err(e) = store.prepare_space().await {
             tracing::warn!(error = %e, "incremental auto-vacuum not enabled; deletes use VACUUM");
         }

@@ -116,6 +116,7 @@ use crate::station_view::StationView;
         calib_solver::design::Shares,
         calib_solver::design::DefaultComparison,
         crate::handover::routes::RepeatabilityRunAccelerometer,
+        crate::handover::routes::RepeatabilityEn,
         crate::ledger::CertificateView,
         crate::ledger::AmendmentView,
         crate::ledger::Retired,

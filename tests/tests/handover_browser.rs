@@ -285,12 +285,17 @@ fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) ->
       const c = document.querySelector('#unit-trend');
       let inked = 0;
       if (c) { const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; for (let i = 3; i < d.length; i += 4) if (d[i]) inked++; }
-      return { verdicts: v, trend: !!c, inked, noise: (document.querySelector('#unit-noise') || {}).textContent || '' };
+      const st = Object.fromEntries([...document.querySelectorAll('[data-testid=unit-station]')].map(e => [e.dataset.run, e.textContent]));
+      return { verdicts: v, stations: st, en_none: !!document.querySelector('#unit-en-none'), trend: !!c, inked, noise: (document.querySelector('#unit-noise') || {}).textContent || '' };
     })()"#,
     )?;
     ensure!(
         unit["verdicts"][&id] == "PASS" && unit["verdicts"][&first] == "no criterion",
         "the unit page's verdicts: {unit}"
+    );
+    ensure!(
+        unit["stations"] == rep["run_stations"] && unit["en_none"] == true,
+        "each run's station under its column, one station so no En: {unit} {rep}"
     );
     ensure!(
         unit["trend"] == true && unit["inked"].as_u64().unwrap_or(0) > 1000,
@@ -323,6 +328,12 @@ fn drive(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtime) ->
             && cells.get(4) == Some(&operator)
             && cells.get(8) == Some(&"PASS"),
         "history row {cells:?}"
+    );
+    let (_, view) = rt.block_on(api.get(&format!("/api/runs/{id}")))?;
+    ensure!(
+        view["station"].is_string() && cells.get(9).copied() == view["station"].as_str(),
+        "the history row names the run's station {}: {cells:?}",
+        view["station"]
     );
     b.type_into("#history-filter", "noise")?;
     b.wait_for(

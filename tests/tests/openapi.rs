@@ -604,6 +604,26 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     let (s, v) = checked(d, &st, "get", "/api/runs", "/api/runs?serial=SN-OA-1", None).await;
     assert_eq!((s, v.as_array().map(Vec::len)), (200, Some(1)), "{v}");
     assert_eq!(v[0]["unit"]["serial"], "SN-OA-1", "{v}");
+    // `?station=`: this station's runs; a station that made none lists none.
+    let station = v[0]["station"].as_str().expect("the run names its station");
+    let path = format!("/api/runs?station={station}");
+    let (s, mine) = checked(d, &st, "get", "/api/runs", &path, None).await;
+    assert_eq!(s, 200, "{mine}");
+    let mine = mine.as_array().unwrap();
+    assert!(
+        !mine.is_empty() && mine.iter().all(|r| r["station"] == station),
+        "{mine:?}"
+    );
+    let (s, none) = checked(
+        d,
+        &st,
+        "get",
+        "/api/runs",
+        "/api/runs?station=NO-SUCH",
+        None,
+    )
+    .await;
+    assert_eq!((s, none), (200, json!([])));
     let (s, v) = checked(
         d,
         &st,
@@ -631,6 +651,12 @@ async fn real_responses_of_every_json_route_validate_against_the_document() {
     assert_eq!(
         (s, v["per_run"].as_array().map(Vec::len)),
         (200, Some(1)),
+        "{v}"
+    );
+    // One station's runs: each named, no pair of stations to compare.
+    assert_eq!(
+        (v["run_stations"].as_object().map(|m| m.len()), &v["en"]),
+        (Some(1), &json!([])),
         "{v}"
     );
     let (s, _) = checked(

@@ -189,7 +189,7 @@ async fn a_database_of_sample_rows_migrates_on_start_and_exports_the_same_sample
     let dir = tempfile::tempdir().unwrap();
     let old = dir.path().join("old-migrations");
     std::fs::create_dir(&old).unwrap();
-    let migrations = Path::new(env!("CARGO_MANIFEST_DIR")).join("../migrations");
+    let migrations = Path::new(env!("CARGO_MANIFEST_DIR")).join("../migrations/sqlite");
     for e in std::fs::read_dir(&migrations).unwrap() {
         let e = e.unwrap();
         let name = e.file_name().to_string_lossy().into_owned();

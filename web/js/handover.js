@@ -2,8 +2,9 @@
 // New run form, the run's metadata line with the certificate and calibration-file
 // links, the verdict and goodness-of-fit words under the result, and one unit's view
 // (#/units/{serial}: GET /api/units/{serial}/repeatability, its runs side by side with
-// their verdicts, a trend plot of each ρ component ± U across the runs, and the unit's
-// runs from GET /api/runs?serial=, noise runs among them). The result's error model is
+// their stations and verdicts, the En numbers between runs of different stations, a
+// trend plot of each ρ component ± U across the runs, and the unit's runs from
+// GET /api/runs?serial=, noise runs among them). The result's error model is
 // drawn by model.js; its Kalibr file is linked beside the calibration file.
 
 import { get } from "./api.js";
@@ -64,6 +65,7 @@ const unitHref = (serial) => `#/units/${encodeURIComponent(serial)}`;
 export function renderHandoverRun(run) {
   const parts = [];
   const u = run.unit || {};
+  if (run.station) parts.push(el("span", {}, "station ", el("span", { "data-testid": "run-station" }, run.station)));
   if (u.model) parts.push(`unit ${u.model}`);
   if (u.serial) parts.push(el("span", {}, "serial ", el("a", { href: unitHref(u.serial), "data-testid": "unit-link" }, u.serial)));
   if (run.operator) parts.push(`operator ${run.operator}`);
@@ -177,6 +179,37 @@ function noiseSection(list) {
   );
 }
 
+/** The En numbers between runs of different stations (nothing when one station made them all). */
+function enSection(en) {
+  if (!en.length) return el("p", { class: "muted", id: "unit-en-none" }, "All these runs were made by one station: no comparison between stations.");
+  const cell = (v) => el("td", { class: isNum(v) && Math.abs(v) > 1 ? "bad" : "", dataset: { en: isNum(v) ? v : "" } }, isNum(v) ? fmt(v, 2) : "n/o");
+  return el(
+    "section",
+    { id: "unit-en-section", "aria-labelledby": "unit-en-h" },
+    el("h3", { id: "unit-en-h" }, "Between stations (En)"),
+    el("p", { class: "hint" }, "En = (ρa − ρb) / √(Ua² + Ub²) per component: |En| ≤ 1 when two stations agree within their expanded uncertainties; beyond it is marked."),
+    el(
+      "table",
+      { class: "grid-table", id: "unit-en" },
+      el("thead", {}, el("tr", {}, ...["Runs", "Stations", "Accel.", "En x", "En y", "En z"].map((h) => el("th", { scope: "col" }, h)))),
+      el(
+        "tbody",
+        {},
+        ...en.map((p) =>
+          el(
+            "tr",
+            { dataset: { runs: p.runs.join(","), accelerometer: p.accelerometer } },
+            el("td", {}, el("a", { href: `#/runs/${encodeURIComponent(p.runs[0])}` }, `run ${p.runs[0]}`), " / ", el("a", { href: `#/runs/${encodeURIComponent(p.runs[1])}` }, `run ${p.runs[1]}`)),
+            el("td", {}, `${p.stations[0]} / ${p.stations[1]}`),
+            el("td", {}, String(p.accelerometer)),
+            ...p.en.map(cell),
+          ),
+        ),
+      ),
+    ),
+  );
+}
+
 /** ρ ± U of each component across the runs (oldest first), one panel per component. */
 function trendPlot(runs, accIndexes) {
   const canvas = el("canvas", { id: "unit-trend", width: 720, height: 480, role: "img", "aria-label": "Trend of each lever-arm component ρ with its expanded uncertainty U across the unit's runs" });
@@ -225,6 +258,7 @@ export async function showUnit(serial) {
   if (my !== unitSeq) return;
   list = Array.isArray(list) ? list : [];
   const verdicts = new Map(list.map((r) => [String(r.id), r.verdict]));
+  const stations = rep.run_stations || {};
   const runs = rep.per_run || [];
   if (!runs.length) {
     fill(body, el("p", { class: "muted" }, `The unit ${serial} has no completed calibration run yet.`), noiseSection(list));
@@ -234,7 +268,7 @@ export async function showUnit(serial) {
     "tr",
     {},
     el("th", { scope: "col" }, "ρ, mm"),
-    ...runs.map((r) => el("th", { scope: "col", dataset: { run: r.id } }, el("a", { href: `#/runs/${encodeURIComponent(r.id)}` }, `run ${r.id}`), el("br"), el("span", { class: "muted" }, r.finished_at ? when(r.finished_at) : ""), el("br"), el("span", { class: "unit-verdict", dataset: { testid: "unit-verdict", run: r.id } }, verdictOf(verdicts.get(String(r.id)))))),
+    ...runs.map((r) => el("th", { scope: "col", dataset: { run: r.id } }, el("a", { href: `#/runs/${encodeURIComponent(r.id)}` }, `run ${r.id}`), el("br"), el("span", { class: "muted" }, r.finished_at ? when(r.finished_at) : ""), el("br"), el("span", { class: "unit-station", dataset: { testid: "unit-station", run: r.id } }, stations[r.id] || "—"), el("br"), el("span", { class: "unit-verdict", dataset: { testid: "unit-verdict", run: r.id } }, verdictOf(verdicts.get(String(r.id)))))),
     el("th", { scope: "col" }, "mean ± std"),
     el("th", { scope: "col" }, "n"),
   );
@@ -264,8 +298,9 @@ export async function showUnit(serial) {
   const trend = trendPlot(runs, (rep.accelerometers || []).map((a) => a.index));
   fill(
     body,
-    el("p", { class: "hint" }, `${runs.length} completed lever-arm run${runs.length === 1 ? "" : "s"}: each cell is ρ ± U of that run, under it the run's verdict; the last columns are the mean over the runs ± the sample standard deviation across them (shown from two runs).`),
+    el("p", { class: "hint" }, `${runs.length} completed lever-arm run${runs.length === 1 ? "" : "s"}: each cell is ρ ± U of that run, under it the station that made it and the run's verdict; the last columns are the mean over the runs ± the sample standard deviation across them (shown from two runs).`),
     el("table", { class: "grid-table", id: "unit-table" }, el("thead", {}, head), el("tbody", {}, ...rows)),
+    enSection(rep.en || []),
     el("h3", {}, "Trend across runs"),
     el("p", { class: "hint" }, "Each point is one run's ρ component, its bar ± U (expanded, k ≈ 2); a unit that holds its calibration stays within the bars."),
     trend.canvas,

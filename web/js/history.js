@@ -1,7 +1,8 @@
-// History: every run (GET /api/runs, newest first) with label, unit serial, kind,
-// operator, dates, state and verdict; each opens the run's page (the serial its unit's).
-// A short list in the sidebar, the full table in its own view with a filter box
-// (serial, kind, label, operator: every word must match).
+// History: every run (GET /api/runs, newest first: every station's, on a lab database)
+// with label, unit serial, kind, operator, dates, state, verdict and the station that
+// made it; each opens the run's page (the serial its unit's). A short list in the
+// sidebar, the full table in its own view with a filter box (serial, kind, label,
+// operator, verdict, station: every word must match).
 
 import { get } from "./api.js";
 import { $, el, fill, stateBadge, when } from "./dom.js";
@@ -24,7 +25,7 @@ function verdictCell(v) {
 /** Whether run `r` matches every word of the filter text. */
 function matches(r, words) {
   if (!words.length) return true;
-  const hay = [r.id, r.label, r.unit && r.unit.serial, r.unit && r.unit.model, r.kind, KIND[r.kind], r.operator, r.state, r.verdict].filter(Boolean).join(" ").toLowerCase();
+  const hay = [r.id, r.label, r.unit && r.unit.serial, r.unit && r.unit.model, r.kind, KIND[r.kind], r.operator, r.state, r.verdict, r.station].filter(Boolean).join(" ").toLowerCase();
   return words.every((w) => hay.includes(w));
 }
 
@@ -32,7 +33,7 @@ function table(list, id) {
   return el(
     "table",
     { class: "history-table", id, "data-testid": id },
-    el("thead", {}, el("tr", {}, ["Run", "Label", "Serial", "Kind", "Operator", "Created", "Finished", "State", "Verdict"].map((h) => el("th", { scope: "col" }, h)))),
+    el("thead", {}, el("tr", {}, ["Run", "Label", "Serial", "Kind", "Operator", "Created", "Finished", "State", "Verdict", "Station"].map((h) => el("th", { scope: "col" }, h)))),
     el(
       "tbody",
       {},
@@ -40,7 +41,7 @@ function table(list, id) {
         const serial = r.unit && r.unit.serial;
         return el(
           "tr",
-          { dataset: { run: r.id, state: r.state, kind: r.kind || "", serial: serial || "", verdict: r.verdict || "" } },
+          { dataset: { run: r.id, state: r.state, kind: r.kind || "", serial: serial || "", verdict: r.verdict || "", station: r.station || "" } },
           el("td", { class: "num" }, el("a", { href: `#/runs/${encodeURIComponent(r.id)}` }, `#${r.id}`)),
           el("td", {}, r.label || el("span", { class: "muted" }, "(no label)")),
           el("td", { class: "serial" }, serial ? el("a", { href: `#/units/${encodeURIComponent(serial)}` }, serial) : el("span", { class: "muted" }, "—")),
@@ -50,6 +51,7 @@ function table(list, id) {
           el("td", {}, when(r.finished_at)),
           el("td", {}, stateBadge(r.state)),
           el("td", { class: "verdict-cell" }, verdictCell(r.verdict)),
+          el("td", { class: "station" }, r.station || el("span", { class: "muted" }, "—")),
         );
       }),
     ),

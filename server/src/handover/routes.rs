@@ -37,11 +37,14 @@ pub fn writes() -> axum::Router<AppState> {
         .route("/api/runs/{id}/amendments", post(create_amendment))
 }
 
-/// `GET /api/runs?serial=SN`.
+/// `GET /api/runs?serial=SN&station=NAME`.
 #[derive(Debug, Clone, Default, Deserialize, utoipa::IntoParams)]
 pub struct ListQuery {
     /// Only the runs of the unit with this serial number.
     pub serial: Option<String>,
+    /// Only the runs made by the station with this id (`--station-id`); a station
+    /// that made none lists none.
+    pub station: Option<String>,
 }
 
 /// The run's state as the API reports it (live while it is the active run).
@@ -383,6 +386,28 @@ pub struct Repeatability {
     pub accelerometers: Vec<RepeatabilityAccelerometer>,
     /// Each run's ρ and U per accelerometer (for a side-by-side view).
     pub per_run: Vec<RepeatabilityRun>,
+    /// The station (`--station-id`) that made each of `runs`, by run id.
+    pub run_stations: std::collections::BTreeMap<String, Option<String>>,
+    /// The En numbers of each pair of `runs` made by different stations (older run
+    /// first), per accelerometer both measured.
+    pub en: Vec<RepeatabilityEn>,
+}
+
+/// How two stations' measurements of one accelerometer agree: En = (ρ_a − ρ_b) /
+/// √(U_a² + U_b²) per component, U the expanded uncertainties (|En| ≤ 1: they agree
+/// within their uncertainties, ISO/IEC 17043).
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+pub struct RepeatabilityEn {
+    /// Run a (the older), run b.
+    pub runs: [String; 2],
+    /// The stations of run a and run b.
+    pub stations: [String; 2],
+    /// The accelerometer's index.
+    pub accelerometer: u64,
+    /// En of x, y, z; null where either run's U of that component is null
+    /// (unobservable) or both are zero.
+    #[schema(required = true)]
+    pub en: [Option<f64>; 3],
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -414,6 +439,46 @@ pub struct RepeatabilityRunAccelerometer {
     /// Expanded uncertainty of ρ, mm (null: unobservable component).
     #[schema(required = true)]
     pub expanded_mm: [Option<f64>; 3],
+}
+
+/// The En numbers of every pair of runs (in `per_run`'s order, older first) whose
+/// stations are known and differ, per accelerometer both runs measured.
+pub fn en_pairs(
+    per_run: &[RepeatabilityRun],
+    stations: &std::collections::BTreeMap<String, Option<String>>,
+) -> Vec<RepeatabilityEn> {
+    let station = |r: &RepeatabilityRun| stations.get(&r.id).cloned().flatten();
+    let mut out = Vec::new();
+    for (i, a) in per_run.iter().enumerate() {
+        let Some(station_a) = station(a) else {
+            continue;
+        };
+        for b in &per_run[i + 1..] {
+            let Some(station_b) = station(b) else {
+                continue;
+            };
+            if station_a == station_b {
+                continue;
+            }
+            for acc_a in &a.accelerometers {
+                let Some(acc_b) = b.accelerometers.iter().find(|x| x.index == acc_a.index) else {
+                    continue;
+                };
+                let en: [Option<f64>; 3] = std::array::from_fn(|c| {
+                    let (ua, ub) = (acc_a.expanded_mm[c]?, acc_b.expanded_mm[c]?);
+                    let u = (ua * ua + ub * ub).sqrt();
+                    (u > 0.0).then(|| (acc_a.rho_mm[c] - acc_b.rho_mm[c]) / u)
+                });
+                out.push(RepeatabilityEn {
+                    runs: [a.id.clone(), b.id.clone()],
+                    stations: [station_a.clone(), station_b.clone()],
+                    accelerometer: acc_a.index,
+                    en,
+                });
+            }
+        }
+    }
+    out
 }
 
 /// Mean and sample standard deviation (n − 1) per component; std null below 2 values.
@@ -475,11 +540,18 @@ pub async fn repeatability(
             }
         })
         .collect();
+    let run_stations = rows
+        .iter()
+        .map(|r| (r.id.to_string(), r.station_id.clone()))
+        .collect();
+    let en = en_pairs(&per_run, &run_stations);
     Ok(Json(Repeatability {
         serial,
         runs: rows.iter().map(|r| r.id.to_string()).collect(),
         accelerometers,
         per_run,
+        run_stations,
+        en,
     }))
 }
 
@@ -591,7 +663,72 @@ pub async fn drop_samples(
 
 #[cfg(test)]
 mod tests {
-    use super::mean_std;
+    use super::*;
+
+    #[test]
+    fn en_pairs_only_runs_of_different_stations_per_shared_accelerometer() {
+        let run = |id: &str, accs: &[(u64, [f64; 3], [Option<f64>; 3])]| RepeatabilityRun {
+            id: id.into(),
+            label: None,
+            finished_at: None,
+            accelerometers: accs
+                .iter()
+                .map(
+                    |&(index, rho_mm, expanded_mm)| RepeatabilityRunAccelerometer {
+                        index,
+                        rho_mm,
+                        expanded_mm,
+                    },
+                )
+                .collect(),
+        };
+        let u = [Some(0.3), Some(0.4), None];
+        let per_run = [
+            run("1", &[(1, [10.0, 20.0, 30.0], u), (2, [0.0; 3], u)]),
+            run("2", &[(1, [10.0, 20.5, 31.0], u)]),
+            run(
+                "3",
+                &[(1, [9.0, 20.0, 30.0], [Some(0.4), Some(0.0), Some(1.0)])],
+            ),
+            run("4", &[(1, [0.0; 3], u)]),
+        ];
+        let stations = [
+            ("1", Some("A")),
+            ("2", Some("A")),
+            ("3", Some("B")),
+            ("4", None),
+        ]
+        .into_iter()
+        .map(|(id, s)| (id.to_string(), s.map(str::to_string)))
+        .collect();
+        let en = en_pairs(&per_run, &stations);
+        // Runs 1 and 2 share station A; run 4 has none; accelerometer 2 is run 1's only.
+        let got: Vec<_> = en
+            .iter()
+            .map(|e| (e.runs.clone(), e.stations.clone(), e.accelerometer))
+            .collect();
+        let ab = || ["A".to_string(), "B".to_string()];
+        assert_eq!(
+            got,
+            vec![
+                (["1".into(), "3".into()], ab(), 1),
+                (["2".into(), "3".into()], ab(), 1)
+            ]
+        );
+        // (10 − 9)/√(0.3² + 0.4²) = 2; (20 − 20)/√(0.4² + 0²) = 0; z: run 1's U is null.
+        // Run 2 against 3: (10 − 9)/0.5 = 2, (20.5 − 20)/0.4 = 1.25, null.
+        for (e, want) in en
+            .iter()
+            .zip([[Some(2.0), Some(0.0), None], [Some(2.0), Some(1.25), None]])
+        {
+            for c in 0..3 {
+                match (e.en[c], want[c]) {
+                    (Some(g), Some(w)) => assert!((g - w).abs() < 1e-12, "{e:?}"),
+                    (g, w) => assert_eq!(g, w, "{e:?}"),
+                }
+            }
+        }
+    }
 
     #[test]
     fn mean_and_sample_std_across_runs() {

@@ -229,6 +229,7 @@ impl RunManager {
                 plan: RunPlan::LeverArm(plan.clone()),
                 imu: imu.clone(),
                 station: station.clone(),
+                station_id: state.config.station_id(),
                 warmup_s,
                 steps: steps.clone(),
                 metadata: handover,
@@ -307,6 +308,7 @@ impl RunManager {
                     table_identity: state.devices.table_identity(),
                     ..station_basics(state)
                 },
+                station_id: state.config.station_id(),
                 warmup_s,
                 steps: request::noise_steps(),
                 metadata: handover,

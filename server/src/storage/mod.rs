@@ -127,6 +127,12 @@ impl Store {
     // -----------------------------------------------------------------------------
     // Start-up and space
 
+    /// Names the runs stored before stations were recorded as made by `station` (the
+    /// station opening the database, at start-up); returns how many.
+    pub async fn adopt_unnamed_runs(&self, station: &str) -> Result<u64> {
+        on!(self, db => sqlite::runs::adopt_unnamed(db, station).await)
+    }
+
     /// Marks runs a crash left active as `interrupted` (their running step pending
     /// again); returns their ids.
     pub async fn mark_interrupted(&self) -> Result<Vec<i64>> {
@@ -177,10 +183,15 @@ impl Store {
         on!(self, db => sqlite::runs::detail(db, id).await)
     }
 
-    /// The runs not retired, newest first (of unit `serial` only, when given). A run
-    /// whose stored result does not decode is listed without it (no verdict), and
-    /// logged once with its id; [`Store::result`] names what failed.
-    pub async fn runs(&self, serial: Option<&str>) -> Result<Vec<RunSummaryRow>> {
+    /// The runs not retired, newest first (of unit `serial` only, and made by station
+    /// `station` only, when given). A run whose stored result does not decode is
+    /// listed without it (no verdict), and logged once with its id; [`Store::result`]
+    /// names what failed.
+    pub async fn runs(
+        &self,
+        serial: Option<&str>,
+        station: Option<&str>,
+    ) -> Result<Vec<RunSummaryRow>> {
         let mut unreadable = |e: StorageError| {
             let StorageError::UnreadableResult { run, .. } = &e else {
                 return;
@@ -194,7 +205,7 @@ impl Store {
                 tracing::warn!(run, error = %e, "run listed without its result, which does not decode");
             }
         };
-        on!(self, db => sqlite::runs::list(db, serial, &mut unreadable).await)
+        on!(self, db => sqlite::runs::list(db, serial, station, &mut unreadable).await)
     }
 
     /// The handover metadata of run `id` (default when the run does not exist).
@@ -337,6 +348,7 @@ mod tests {
             plan: RunPlan::LeverArm(Default::default()),
             imu: Default::default(),
             station: Default::default(),
+            station_id: "ST".into(),
             warmup_s: 0.0,
             steps: vec![],
             metadata: Default::default(),
@@ -614,7 +626,7 @@ mod tests {
         };
         assert!(store.create_run(&broken).await.is_err());
         let listed: Vec<i64> = store
-            .runs(None)
+            .runs(None, None)
             .await
             .unwrap()
             .iter()
@@ -742,7 +754,7 @@ mod tests {
                 .unwrap();
         }
         writer.flush().await.unwrap();
-        let all = store.runs(None).await.unwrap();
+        let all = store.runs(None, None).await.unwrap();
         assert_eq!(all.iter().map(|r| r.id).collect::<Vec<_>>(), vec![b, a]);
         // Only a run with an acceptance criterion carries its result (its verdict).
         assert!(all[0].result.is_none());
@@ -758,10 +770,55 @@ mod tests {
         );
         assert!(listed.lever_arm().unwrap().accelerometers.is_empty());
         assert_eq!(all[1].metadata, metadata("SN-A"));
-        let of_b = store.runs(Some("SN-B")).await.unwrap();
+        let of_b = store.runs(Some("SN-B"), None).await.unwrap();
         assert_eq!(of_b.iter().map(|r| r.id).collect::<Vec<_>>(), vec![b]);
         drop(writer);
         task.await.unwrap();
+    }
+
+    #[tokio::test]
+    async fn runs_keep_their_station_the_list_filters_on_it_and_unnamed_runs_are_adopted() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = temp_store(&dir).await;
+        let on = |station: &str| NewRun {
+            station_id: station.into(),
+            ..new_run()
+        };
+        let a = store.create_run(&on("A")).await.unwrap();
+        let b = store.create_run(&on("B")).await.unwrap();
+        // A run stored before stations were recorded (migration 0008 leaves it NULL).
+        let old = store.create_run(&on("A")).await.unwrap();
+        let Engine::Sqlite(db) = &store.engine;
+        sqlx::query("UPDATE runs SET station = NULL WHERE id = ?")
+            .bind(old)
+            .execute(&db.pool)
+            .await
+            .unwrap();
+        assert_eq!(store.run(old).await.unwrap().unwrap().station_id, None);
+        let ids = |rows: Vec<RunSummaryRow>| {
+            rows.iter()
+                .map(|r| (r.id, r.station_id.clone()))
+                .collect::<Vec<_>>()
+        };
+        let of = |s: &str| Some(s.to_string());
+        assert_eq!(
+            ids(store.runs(None, Some("A")).await.unwrap()),
+            vec![(a, of("A"))]
+        );
+        assert_eq!(
+            ids(store.runs(None, Some("B")).await.unwrap()),
+            vec![(b, of("B"))]
+        );
+        assert!(store.runs(None, Some("C")).await.unwrap().is_empty());
+        // The station opening the file names the unnamed run, and only that one.
+        assert_eq!(store.adopt_unnamed_runs("C").await.unwrap(), 1);
+        assert_eq!(store.adopt_unnamed_runs("D").await.unwrap(), 0);
+        assert_eq!(
+            ids(store.runs(None, None).await.unwrap()),
+            vec![(old, of("C")), (b, of("B")), (a, of("A"))]
+        );
+        let d = store.run_detail(b).await.unwrap().unwrap();
+        assert_eq!(d.run.station_id.as_deref(), Some("B"));
     }
 
     #[tokio::test]
@@ -798,7 +855,7 @@ mod tests {
         .unwrap();
         for _ in 0..2 {
             let all = store
-                .runs(None)
+                .runs(None, None)
                 .await
                 .expect("the list survives an unreadable result");
             assert_eq!(

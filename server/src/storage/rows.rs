@@ -24,6 +24,9 @@ pub struct RunRow {
     pub imu: Option<ImuLayout>,
     /// The station description (empty when unreadable: logged).
     pub station: StationRecord,
+    /// The station (`--station-id`) that made the run (`None`: a run stored before
+    /// stations were recorded that no station has opened the database since).
+    pub station_id: Option<String>,
     pub warmup_s: f64,
     pub created_at: String,
     pub started_at: Option<String>,
@@ -61,6 +64,8 @@ pub struct RunSummaryRow {
     pub label: Option<String>,
     pub state: RunState,
     pub kind: RunKind,
+    /// The station that made the run (as [`RunRow::station_id`]).
+    pub station_id: Option<String>,
     pub created_at: String,
     pub finished_at: Option<String>,
     pub metadata: RunMetadata,
@@ -104,6 +109,8 @@ pub struct NewRun {
     pub plan: RunPlan,
     pub imu: ImuLayout,
     pub station: StationRecord,
+    /// The station making the run (`--station-id`).
+    pub station_id: String,
     pub warmup_s: f64,
     pub steps: Vec<StepRow>,
     /// Unit, operator and acceptance criterion.
@@ -145,6 +152,8 @@ impl Swept {
 #[derive(Debug, Clone)]
 pub struct UnitResult {
     pub id: i64,
+    /// The station that made the run (as [`RunRow::station_id`]).
+    pub station_id: Option<String>,
     pub label: Option<String>,
     pub finished_at: Option<String>,
     /// The lever-arm calibration, decoded.

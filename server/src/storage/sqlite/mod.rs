@@ -60,7 +60,7 @@ impl SqliteDb {
             .max_lifetime(None)
             .connect_with(options)
             .await?;
-        sqlx::migrate!("../migrations").run(&pool).await?;
+        sqlx::migrate!("../migrations/sqlite").run(&pool).await?;
         // One at a time, once the file is in WAL mode (opened together on a new file they
         // race for the journal-mode switch: "database is locked").
         let mut held = Vec::with_capacity(POOL_CONNECTIONS as usize);

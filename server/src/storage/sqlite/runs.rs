@@ -1,6 +1,7 @@
 //! The `runs` table (with `results`): creating a run with its steps and fields in one
 //! transaction, reading one run (whole, for `GET /api/runs/{id}`, in one query), the
-//! list, start-up recovery, deleting a run row and sweeping what a crash left of
+//! list (by unit, by station), start-up recovery and naming the runs stored before
+//! stations were recorded, deleting a run row and sweeping what a crash left of
 //! deleted runs.
 
 use sqlx::{FromRow, QueryBuilder, Sqlite, SqlitePool};
@@ -26,6 +27,7 @@ struct StoredRun {
     plan_json: String,
     imu_json: String,
     station_json: String,
+    station: Option<String>,
     warmup_s: f64,
     created_at: String,
     started_at: Option<String>,
@@ -35,7 +37,7 @@ struct StoredRun {
 }
 
 const RUN_COLUMNS: &str = "runs.id, runs.label, runs.state, runs.kind, runs.error, \
-     runs.plan_json, runs.imu_json, runs.station_json, runs.warmup_s, runs.created_at, \
+     runs.plan_json, runs.imu_json, runs.station_json, runs.station, runs.warmup_s, runs.created_at, \
      runs.started_at, runs.finished_at, runs.samples_logged, runs.attempt";
 
 impl StoredRun {
@@ -50,6 +52,7 @@ impl StoredRun {
             plan: decode(id, "plan", &self.plan_json),
             imu: decode(id, "IMU layout", &self.imu_json),
             station: decode(id, "station description", &self.station_json).unwrap_or_default(),
+            station_id: self.station,
             warmup_s: self.warmup_s,
             created_at: self.created_at,
             started_at: self.started_at,
@@ -100,15 +103,16 @@ pub async fn create(pool: &SqlitePool, run: &NewRun) -> Result<i64> {
         .transpose()?;
     let mut tx = pool.begin().await?;
     let (id,): (i64,) = sqlx::query_as(
-        "INSERT INTO runs (label, state, kind, plan_json, imu_json, station_json, warmup_s, \
-         unit_model, unit_serial, operator, acceptance_json, ambient_c, approver) \
-         VALUES (?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        "INSERT INTO runs (label, state, kind, plan_json, imu_json, station_json, station, \
+         warmup_s, unit_model, unit_serial, operator, acceptance_json, ambient_c, approver) \
+         VALUES (?, 'pending', ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
     )
     .bind(&run.label)
     .bind(run.kind.as_str())
     .bind(serde_json::to_string(&run.plan)?)
     .bind(serde_json::to_string(&run.imu)?)
     .bind(serde_json::to_string(&run.station)?)
+    .bind(&run.station_id)
     .bind(run.warmup_s)
     .bind(run.metadata.unit.as_ref().and_then(|u| u.model.as_deref()))
     .bind(run.metadata.serial())
@@ -136,6 +140,17 @@ pub async fn create(pool: &SqlitePool, run: &NewRun) -> Result<i64> {
     }
     tx.commit().await?;
     Ok(id)
+}
+
+/// Names the runs stored before stations were recorded (migration 0008) as made by
+/// `station`, the station that opened the file: a SQLite database belongs to one
+/// station. Returns how many were named.
+pub async fn adopt_unnamed(pool: &SqlitePool, station: &str) -> Result<u64> {
+    let r = sqlx::query("UPDATE runs SET station = ? WHERE station IS NULL")
+        .bind(station)
+        .execute(pool)
+        .await?;
+    Ok(r.rows_affected())
 }
 
 /// Marks runs a crash left active as `interrupted`; returns their ids.
@@ -294,6 +309,7 @@ struct StoredSummary {
     state: RunState,
     #[sqlx(try_from = "String")]
     kind: RunKind,
+    station: Option<String>,
     created_at: String,
     finished_at: Option<String>,
     #[sqlx(flatten)]
@@ -301,24 +317,29 @@ struct StoredSummary {
     result_json: Option<String>,
 }
 
-/// The runs not retired, newest first (of unit `serial` only, when given), each with
-/// its result when it has one and an acceptance criterion (its verdict). A result that
-/// does not decode is left out of its run's row and handed to `unreadable`.
+/// The runs not retired, newest first (of unit `serial` only, and made by station
+/// `station` only, when given), each with its result when it has one and an
+/// acceptance criterion (its verdict). A result that does not decode is left out of
+/// its run's row and handed to `unreadable`.
 pub async fn list(
     pool: &SqlitePool,
     serial: Option<&str>,
+    station: Option<&str>,
     unreadable: &mut (dyn FnMut(StorageError) + Send),
 ) -> Result<Vec<RunSummaryRow>> {
     let rows: Vec<StoredSummary> = sqlx::query_as(&format!(
-        "SELECT runs.id, runs.label, runs.state, runs.kind, runs.created_at, runs.finished_at, \
-         {META_COLUMNS}, \
+        "SELECT runs.id, runs.label, runs.state, runs.kind, runs.station, runs.created_at, \
+         runs.finished_at, {META_COLUMNS}, \
          CASE WHEN runs.acceptance_json IS NOT NULL THEN (SELECT result_json FROM results WHERE results.run_id = runs.id) END \
            AS result_json \
          FROM runs WHERE runs.retired_at IS NULL AND (? IS NULL OR runs.unit_serial = ?) \
+         AND (? IS NULL OR runs.station = ?) \
          ORDER BY runs.id DESC"
     ))
     .bind(serial)
     .bind(serial)
+    .bind(station)
+    .bind(station)
     .fetch_all(pool)
     .await?;
     Ok(rows
@@ -333,6 +354,7 @@ pub async fn list(
             label: r.label,
             state: r.state,
             kind: r.kind,
+            station_id: r.station,
             created_at: r.created_at,
             finished_at: r.finished_at,
         })

@@ -19,6 +19,7 @@ pub async fn known(pool: &SqlitePool, serial: &str) -> Result<bool> {
 #[derive(FromRow)]
 struct UnitResultRow {
     id: i64,
+    station: Option<String>,
     label: Option<String>,
     finished_at: Option<String>,
     result_json: String,
@@ -27,7 +28,7 @@ struct UnitResultRow {
 /// The unit's completed lever-arm runs not retired, with their results, oldest first.
 pub async fn results(pool: &SqlitePool, serial: &str) -> Result<Vec<UnitResult>> {
     let rows: Vec<UnitResultRow> = sqlx::query_as(
-        "SELECT r.id, r.label, r.finished_at, res.result_json FROM runs r \
+        "SELECT r.id, r.station, r.label, r.finished_at, res.result_json FROM runs r \
          JOIN results res ON res.run_id = r.id \
          WHERE r.unit_serial = ? AND r.state = 'completed' AND r.kind = 'lever_arm' \
          AND r.retired_at IS NULL \
@@ -41,6 +42,7 @@ pub async fn results(pool: &SqlitePool, serial: &str) -> Result<Vec<UnitResult>>
         if let StoredResult::LeverArm(result) = super::runs::decode_result(r.id, &r.result_json)? {
             out.push(UnitResult {
                 id: r.id,
+                station_id: r.station,
                 label: r.label,
                 finished_at: r.finished_at,
                 result: *result,
