@@ -993,7 +993,13 @@ async fn document_names_every_property_state_and_the_bearer_scheme() {
                 });
                 // An object that admits no member at all (`{}` bodies) is described.
                 let closed_empty = m.get("additionalProperties") == Some(&json!(false));
-                if is_object && !m.contains_key("properties") && !closed_empty {
+                // A map whose values have a schema (`run_stations`: run id → station) is
+                // described too.
+                let typed_map = m
+                    .get("additionalProperties")
+                    .and_then(Value::as_object)
+                    .is_some_and(|v| v.contains_key("type") || v.contains_key("$ref"));
+                if is_object && !m.contains_key("properties") && !closed_empty && !typed_map {
                     out.push(at.to_string());
                 }
                 for (k, x) in m {
