@@ -665,9 +665,12 @@ pub async fn drop_samples(
 mod tests {
     use super::*;
 
+    /// An accelerometer of a run: its index, ρ and expanded U (mm).
+    type Measured = (u64, [f64; 3], [Option<f64>; 3]);
+
     #[test]
     fn en_pairs_only_runs_of_different_stations_per_shared_accelerometer() {
-        let run = |id: &str, accs: &[(u64, [f64; 3], [Option<f64>; 3])]| RepeatabilityRun {
+        let run = |id: &str, accs: &[Measured]| RepeatabilityRun {
             id: id.into(),
             label: None,
             finished_at: None,
@@ -721,8 +724,8 @@ mod tests {
             .iter()
             .zip([[Some(2.0), Some(0.0), None], [Some(2.0), Some(1.25), None]])
         {
-            for c in 0..3 {
-                match (e.en[c], want[c]) {
+            for (got, want) in e.en.iter().zip(want) {
+                match (*got, want) {
                     (Some(g), Some(w)) => assert!((g - w).abs() < 1e-12, "{e:?}"),
                     (g, w) => assert_eq!(g, w, "{e:?}"),
                 }
