@@ -179,7 +179,13 @@ async fn a_station_restarted_after_sigkill_mid_spin_brings_the_table_to_rest() {
     let args = ["--table", table.as_str(), "--imu", imu.as_str()];
     let (mut station, base) = spawn_station_on(STATION, &db, &args).unwrap();
     let api = Api::new(base);
-    let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
+    // The simulator runs as fast as the station reads, so the short plan's 24 s spin
+    // can end (and the station stop the table itself) between seeing 180 °/s and the
+    // kill on a loaded machine. A 1000-revolution spin (2000 s of sample clock) is still
+    // turning when the kill lands.
+    let mut plan = short_plan();
+    plan["revolutions"] = json!(1000);
+    let id = api.start_run(&json!({"plan": plan})).await.unwrap();
     api.wait_run(&id, RUN_TIMEOUT, in_step("rotation"))
         .await
         .unwrap();
