@@ -176,6 +176,16 @@ pub fn station_id(state: &AppState) -> String {
     state.config.station_id()
 }
 
+/// The station whose sequence numbers run `row`'s documents: the station that made the
+/// run (on a lab database any station may serve another's certificate, and its number
+/// is still the making station's), else this one (a run stored before stations were
+/// recorded).
+fn issuing_station(state: &AppState, row: &RunRow) -> String {
+    row.station_id
+        .clone()
+        .unwrap_or_else(|| station_id(state))
+}
+
 /// Now, UTC, RFC 3339 with milliseconds (as SQLite's `strftime('%Y-%m-%dT%H:%M:%fZ')`).
 pub fn utc_now() -> String {
     let d = std::time::SystemTime::now()
@@ -232,7 +242,7 @@ pub async fn issue_or_get(
     if let Some(pdf) = state.store.pdf(row.id, 0).await? {
         return Ok(pdf);
     }
-    let station = station_id(state);
+    let station = issuing_station(state, row);
     let sequence = state.store.next_sequence(&station).await?;
     let issue = Issue {
         number: format!("{station}-{sequence}"),
@@ -288,7 +298,7 @@ pub async fn amend(
     let kind = last.kind.clone();
     let index = last.amendment + 1;
     let replaces = last.number.clone();
-    let station = station_id(state);
+    let station = issuing_station(state, row);
     let sequence = state.store.next_sequence(&station).await?;
     let issue = Issue {
         number: format!("{station}-{sequence}"),
