@@ -407,6 +407,56 @@ mod tests {
         task.await.unwrap();
     }
 
+    /// A write that fails while nobody flushes (the database locked between runs) and
+    /// reaches the database on a retry is not the next flush's failure: the first run
+    /// after an outage must not fail on it.
+    #[tokio::test]
+    async fn a_fault_the_writer_recovered_from_is_not_the_next_flushs() {
+        use sqlx::Connection;
+        let dir = tempfile::tempdir().unwrap();
+        let url = format!("sqlite://{}/t.db", dir.path().display());
+        let store = temp_store(&dir).await;
+        let run_id = store.create_run(&new_run()).await.unwrap();
+        let (writer, _stats, task) = store.spawn_writer(4);
+        // Another connection holds the write lock: the writer's batch times out twice.
+        let mut blocker = sqlx::SqliteConnection::connect(&url).await.unwrap();
+        sqlx::query("BEGIN EXCLUSIVE")
+            .execute(&mut blocker)
+            .await
+            .unwrap();
+        let faults = writer.fault_count();
+        writer
+            .send(Write::Event {
+                run_id,
+                kind: crate::model::EventKind::Table,
+                message: "during the outage".into(),
+            })
+            .await
+            .unwrap();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
+        while writer.fault_since(faults).is_none() {
+            assert!(std::time::Instant::now() < deadline, "the locked batch never failed");
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        sqlx::query("ROLLBACK").execute(&mut blocker).await.unwrap();
+        // The kept event reaches the database on a retry (every second).
+        let logged = || async {
+            store
+                .events(run_id)
+                .await
+                .unwrap()
+                .iter()
+                .any(|e| e.message == "during the outage")
+        };
+        while !logged().await {
+            assert!(std::time::Instant::now() < deadline, "the kept event never landed");
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        writer.flush().await.unwrap();
+        drop(writer);
+        task.await.unwrap();
+    }
+
     #[tokio::test]
     async fn the_writer_keeps_the_sample_count_and_attempt_with_the_run() {
         let dir = tempfile::tempdir().unwrap();

@@ -218,6 +218,7 @@ impl Writer {
             attempts: HashMap::new(),
             stats: stats.clone(),
             health: health.clone(),
+            unreported: None,
         };
         let task = tokio::spawn(writer_task(batcher, rx));
         (Writer { tx, health }, stats, task)
@@ -304,12 +305,14 @@ struct Batcher {
     attempts: HashMap<i64, i64>,
     stats: Arc<WriterStats>,
     health: Arc<Health>,
+    /// The first write failure since the last `Flush`, reported to its sender; forgotten
+    /// once the writes kept from it reach the database (a failure during an outage
+    /// with no run is not the next run's).
+    unreported: Option<String>,
 }
 
 async fn writer_task(mut b: Batcher, mut rx: mpsc::Receiver<Write>) {
     let mut deadline: Option<tokio::time::Instant> = None;
-    // The first write failure since the last `Flush`, reported to its sender.
-    let mut failed: Option<String> = None;
     loop {
         let wake = match (deadline, b.retry_at) {
             (Some(a), Some(r)) => Some(a.min(r)),
@@ -319,9 +322,7 @@ async fn writer_task(mut b: Batcher, mut rx: mpsc::Receiver<Write>) {
             Some(d) => tokio::select! {
                 m = rx.recv() => m,
                 _ = tokio::time::sleep_until(d) => {
-                    if let Err(e) = b.flush().await {
-                        failed.get_or_insert(e);
-                    }
+                    let _ = b.flush().await;
                     deadline = None;
                     continue;
                 }
@@ -355,7 +356,10 @@ async fn writer_task(mut b: Batcher, mut rx: mpsc::Receiver<Write>) {
             } => {
                 let r = match b.flush().await {
                     Ok(()) => b.reopen(run_id, &positions).await,
-                    Err(e) => Err(e),
+                    Err(e) => {
+                        b.unreported = None; // told to the resume, which fails on it
+                        Err(e)
+                    }
                 };
                 deadline = None;
                 let _ = reply.send(r);
@@ -364,7 +368,7 @@ async fn writer_task(mut b: Batcher, mut rx: mpsc::Receiver<Write>) {
             Write::Flush(reply) => {
                 let r = b.flush().await;
                 deadline = None;
-                let r = match failed.take() {
+                let r = match b.unreported.take() {
                     Some(e) => Err(e),
                     None => r,
                 };
@@ -380,9 +384,7 @@ async fn writer_task(mut b: Batcher, mut rx: mpsc::Receiver<Write>) {
             }
         }
         if b.rows.len() >= FLUSH_ROWS || b.ops.len() >= 64 {
-            if let Err(e) = b.flush().await {
-                failed.get_or_insert(e);
-            }
+            let _ = b.flush().await;
             deadline = None;
         } else if deadline.is_none() {
             deadline = Some(tokio::time::Instant::now() + FLUSH_AFTER);
@@ -412,6 +414,9 @@ impl Batcher {
                         .fetch_add(self.rows.len() as u64, Relaxed);
                     self.stats.batches.fetch_add(1, Relaxed);
                     if !self.retry.is_empty() {
+                        // What the failure kept is on disk now; what it lost was
+                        // published (`fault_since`), so the active run failed on it.
+                        self.unreported = None;
                         tracing::info!(
                             writes = self.retry.len(),
                             "storage accepts writes again: the run states and events kept \
@@ -464,6 +469,7 @@ impl Batcher {
             self.retry.drain(..excess);
         }
         self.retry_at = (!self.retry.is_empty()).then(|| tokio::time::Instant::now() + RETRY_EVERY);
+        self.unreported.get_or_insert_with(|| last_err.clone());
         Err(last_err)
     }
 
