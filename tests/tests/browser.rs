@@ -426,7 +426,6 @@ fn drive_page(b: &mut Chromium, station: &InProcess, rt: &tokio::runtime::Runtim
 }
 
 #[test]
-#[ignore = "flaky when run beside the other browser tests: the page shows no refusal of the second start (open, see the closing note); passes alone: cargo test --test browser -- --ignored"]
 fn technician_with_a_token_is_refused_a_second_run_and_aborts_with_confirmation() -> Result<()> {
     browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
@@ -497,23 +496,23 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         Duration::from_secs(5),
     )?;
     // From the keyboard: the live motion banner reflows the header while the table turns.
-    // On a loaded CI machine a press right after the view switch was seen to start
-    // nothing (no request, no message): a technician presses again, and so does this
-    // test, at most three times.
-    let mut tries = 0;
-    let refusal = loop {
-        tries += 1;
-        b.press_key("#start-run", "Enter")?;
-        match b.wait_for(
-            "the refusal of a second run",
-            "(() => { const e = document.querySelector('#form-error'); return !e.hidden && e.textContent; })()",
-            Duration::from_secs(8),
-        ) {
-            Ok(v) => break v,
-            Err(e) if tries >= 3 => return Err(e),
-            Err(_) => continue,
-        }
-    };
+    // Pressed at once: the prediction the view switch starts (on a timer, slow on a
+    // loaded machine) must not wipe the refusal that arrives before it (it did).
+    b.press_key("#start-run", "Enter")?;
+    let refusal = b.wait_for(
+        "the refusal of a second run",
+        "(() => { const e = document.querySelector('#form-error'); return !e.hidden && e.textContent; })()",
+        Duration::from_secs(20),
+    )?;
+    // Still shown once the prediction the view started (350 ms debounce) has come back.
+    std::thread::sleep(Duration::from_millis(1000));
+    b.wait_for(
+        "the view's prediction",
+        "document.querySelector('#prediction-status').textContent !== 'Computing…'",
+        Duration::from_secs(20),
+    )?;
+    let shown = b.eval("(() => { const e = document.querySelector('#form-error'); return !e.hidden && e.textContent; })()")?;
+    ensure!(shown == refusal, "the refusal stays after the prediction: {shown}");
     ensure!(
         refusal
             .as_str()

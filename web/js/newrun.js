@@ -118,8 +118,15 @@ function fieldErrorNode(input) {
   return node;
 }
 
-function clearFieldErrors() {
+/**
+ * Clears the form's error messages. A prediction (`keepStartError`) keeps the answer to
+ * the last Start (#form-error: "Cannot start: run 7 is active"), which it did not
+ * produce and would not show again: it runs on a timer after the view opens or a field
+ * changes, and cleared that refusal just after it appeared.
+ */
+function clearFieldErrors({ keepStartError = false } = {}) {
   for (const n of $$("#new-run .field-error")) {
+    if (keepStartError && n.id === "form-error") continue;
     n.hidden = true;
     n.textContent = "";
   }
@@ -319,7 +326,7 @@ function predictionUnavailable(message, cls = "warn") {
 
 async function predictNow() {
   const seq = ++predictSeq;
-  clearFieldErrors();
+  clearFieldErrors({ keepStartError: true });
   let req;
   try {
     req = readRequest();
@@ -460,7 +467,13 @@ export function initNewRun(started) {
 }
 
 /** Re-runs the prediction (when the form view is shown again). */
-export const refreshPrediction = () => predictSoon();
+/** The form shown afresh (the New run view opened): an earlier Start's answer is stale. */
+export function refreshPrediction() {
+  const e = $("#form-error");
+  e.hidden = true;
+  e.textContent = "";
+  predictSoon();
+}
 
 /** Fills the form with `plan` (a designed plan) and predicts it. */
 export function applyPlan(plan) {
