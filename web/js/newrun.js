@@ -119,22 +119,45 @@ function fieldErrorNode(input) {
 }
 
 /**
- * Clears the form's error messages. A prediction (`keepStartError`) keeps the answer to
- * the last Start (#form-error: "Cannot start: run 7 is active"), which it did not
- * produce and would not show again: it runs on a timer after the view opens or a field
- * changes, and cleared that refusal just after it appeared.
+ * Clears the form's error messages; a prediction (`keepStart`) keeps the station's
+ * answers to the last Start ("Cannot start: run 7 is active", a refused acceptance
+ * criterion), which it did not produce and would not show again. A prediction runs on
+ * a timer after the view opens or a field changes: it used to clear a refusal just
+ * after it appeared. Those answers go with the next Start, an edit of the form
+ * ([`clearStartErrors`]) or the view opened afresh.
  */
-function clearFieldErrors({ keepStartError = false } = {}) {
+function clearFieldErrors({ keepStart = false } = {}) {
   for (const n of $$("#new-run .field-error")) {
-    if (keepStartError && n.id === "form-error") continue;
+    if (keepStart && n.dataset.from === "start") continue;
     n.hidden = true;
     n.textContent = "";
+    delete n.dataset.from;
   }
-  for (const i of $$("#new-run [aria-invalid]")) i.removeAttribute("aria-invalid");
+  for (const i of $$("#new-run [aria-invalid]")) {
+    if (keepStart && i.dataset.invalidFrom === "start") continue;
+    i.removeAttribute("aria-invalid");
+    delete i.dataset.invalidFrom;
+  }
 }
 
-/** Shows `message` next to the form part `field` (an API field path) names. */
-function showFieldError(field, message) {
+/** Clears the answers to the last Start only (the request they answered has changed). */
+function clearStartErrors() {
+  for (const n of $$('#new-run .field-error[data-from="start"]')) {
+    n.hidden = true;
+    n.textContent = "";
+    delete n.dataset.from;
+  }
+  for (const i of $$('#new-run [data-invalid-from="start"]')) {
+    i.removeAttribute("aria-invalid");
+    delete i.dataset.invalidFrom;
+  }
+}
+
+/**
+ * Shows `message` next to the form part `field` (an API field path) names; `from`
+ * says who answered (`start`: the station, to Start; else the form or a prediction).
+ */
+function showFieldError(field, message, from = "form") {
   const f = field || "";
   let target = null;
   let input = null;
@@ -149,7 +172,11 @@ function showFieldError(field, message) {
   if (!target) target = $("#form-error");
   target.textContent = message;
   target.hidden = false;
-  if (input) input.setAttribute("aria-invalid", "true");
+  target.dataset.from = from;
+  if (input) {
+    input.setAttribute("aria-invalid", "true");
+    input.dataset.invalidFrom = from;
+  }
   const m = f.match(/positions\[(\d+)\]\.(gamma|beta)/);
   if (m) $(`#pos-${Number(m[1]) + 1}-${m[2]}`)?.setAttribute("aria-invalid", "true");
   const a = f.match(/accelerometers\[(\d+)\]/);
@@ -326,7 +353,7 @@ function predictionUnavailable(message, cls = "warn") {
 
 async function predictNow() {
   const seq = ++predictSeq;
-  clearFieldErrors({ keepStartError: true });
+  clearFieldErrors({ keepStart: true });
   let req;
   try {
     req = readRequest();
@@ -391,11 +418,11 @@ async function start(ev) {
   } catch (e) {
     const message = e.message;
     if (e instanceof ApiError && e.status === 422) {
-      showFieldError(e.field, `Refused: ${message}`).scrollIntoView({ block: "center" });
+      showFieldError(e.field, `Refused: ${message}`, "start").scrollIntoView({ block: "center" });
     } else if (e instanceof ApiError && e.status === 409) {
-      showFieldError(null, `Cannot start: ${message}`);
+      showFieldError(null, `Cannot start: ${message}`, "start");
     } else {
-      showFieldError(null, `Could not start the run: ${message}`);
+      showFieldError(null, `Could not start the run: ${message}`, "start");
       showError(e, "Starting the run");
     }
   } finally {
@@ -421,6 +448,7 @@ export function initNewRun(started) {
   resetForm();
   form.addEventListener("submit", start);
   form.addEventListener("input", (ev) => {
+    clearStartErrors();
     if (ev.target.matches(".pos-gamma, .pos-beta")) $("#plan-preset").value = "custom";
     // The unit's serial chooses the noise model (its latest noise run); the rest of the handover does not.
     if (ev.target.id === "unit-serial" || (ev.target.id !== "run-label" && !ev.target.closest("#handover-fieldset"))) predictSoon();
@@ -469,9 +497,7 @@ export function initNewRun(started) {
 /** Re-runs the prediction (when the form view is shown again). */
 /** The form shown afresh (the New run view opened): an earlier Start's answer is stale. */
 export function refreshPrediction() {
-  const e = $("#form-error");
-  e.hidden = true;
-  e.textContent = "";
+  clearStartErrors();
   predictSoon();
 }
 
