@@ -403,10 +403,14 @@ async fn noise_run_then_design_then_the_designed_run_lands_within_u() {
                 u < 2.0 * predicted,
                 "component U {u} vs predicted worst {predicted}"
             );
+            // U is the 95 % (k = 2) interval of each component: all nine inside it at
+            // once is a ~65 % event (the coverage itself is checked by Monte Carlo in
+            // calib-solver), so one run is held to 1.5 U (k = 3, 99.7 % each).
             assert!(
-                err <= u,
-                "accelerometer {} component {c}: |error| {err} > U {u}",
-                i + 1
+                err <= 1.5 * u,
+                "accelerometer {} component {c}: |error| {err} > 1.5 U = {}",
+                i + 1,
+                1.5 * u
             );
         }
     }
