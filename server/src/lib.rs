@@ -183,16 +183,24 @@ impl Station {
             Some(l) => Some(l),
             None => storage::DbLock::acquire(&config.db)?,
         };
+        let db = storage::postgres::redacted(&config.db);
         let store = storage::Store::open(&config.db)
             .await
-            .with_context(|| format!("opening the database {}", config.db))?;
-        let interrupted = store.mark_interrupted().await?;
+            .with_context(|| format!("opening the database {db}"))?;
+        // On a lab database: this station's id, before anything changes a run (a second
+        // station with a held id exits here, before its devices).
+        let station_id = config.station_id();
+        store
+            .hold_station(&station_id)
+            .await
+            .with_context(|| format!("the database {db}"))?;
+        let interrupted = store.mark_interrupted(&station_id).await?;
         // Runs of a database written before runs named their station: this one's.
-        let adopted = store.adopt_unnamed_runs(&config.station_id()).await?;
+        let adopted = store.adopt_unnamed_runs(&station_id).await?;
         if adopted > 0 {
             tracing::info!(
                 runs = adopted,
-                station = %config.station_id(),
+                station = %station_id,
                 "runs stored before stations were recorded are named as this station's"
             );
         }
@@ -436,7 +444,7 @@ async fn run_main(config: Config) -> anyhow::Result<()> {
         "station ready: page and API on http://{addr}/ (table {}, IMU {}, database {})",
         station.state.config.table,
         station.state.config.imu,
-        station.state.config.db
+        storage::postgres::redacted(&station.state.config.db)
     );
     let state = station.state.clone();
     serve(listener, state, shutdown_signal()).await?;

@@ -23,6 +23,22 @@ pub struct StationView {
     pub imu: ImuView,
     /// The table wiring in force (`--table-geometry`).
     pub geometry: calib_solver::TableGeometry,
+    /// The database the station keeps its records in.
+    pub database: DatabaseView,
+}
+
+/// `GET /api/station`'s `database`: which one, and whether it answers.
+#[derive(Debug, Clone, Serialize, ToSchema)]
+pub struct DatabaseView {
+    /// `sqlite` or `postgres` (a lab database).
+    pub engine: &'static str,
+    /// `--db`, its password (if any) shown as `***`.
+    pub url: String,
+    /// Whether the database answers (SQLite: its file is still the one opened).
+    pub reachable: bool,
+    /// Why not, in words ("the lab database is unreachable: …"); null when it answers.
+    #[schema(required = true)]
+    pub error: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, ToSchema)]
@@ -161,6 +177,7 @@ impl StationView {
         active_run: Option<i64>,
         geometry: calib_solver::TableGeometry,
         park_deg: [f64; 3],
+        database: DatabaseView,
     ) -> StationView {
         let DevicesStatus {
             simulated,
@@ -175,6 +192,7 @@ impl StationView {
         } = devices;
         StationView {
             simulated,
+            database,
             active_run: active_run.map(|id| id.to_string()),
             table: TableView {
                 spec: table_spec,
@@ -213,11 +231,20 @@ impl StationView {
     pub async fn read(state: &AppState) -> StationView {
         let active = state.runs.active_id().await;
         let devices = state.devices.status().await;
+        let (engine, unreachable) = state.store.reachability();
+        let error = unreachable.or_else(|| state.writer.check_file().err());
+        let database = DatabaseView {
+            engine,
+            url: crate::storage::postgres::redacted(&state.config.db),
+            reachable: error.is_none(),
+            error,
+        };
         let mut view = StationView::new(
             devices,
             active,
             state.config.geometry(),
             state.config.park_deg.0,
+            database,
         );
         view.table.found_moving = state.table_rest.last();
         view

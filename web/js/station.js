@@ -179,6 +179,8 @@ function structureKey(s) {
     m.error,
     m.format,
     m.rate_hz,
+    s.database && s.database.reachable,
+    s.database && s.database.error,
   ]);
 }
 
@@ -240,6 +242,8 @@ function render(s) {
   if (m.connected === false || (m.counters && m.counters.disconnected)) problems.push(`The IMU (${m.spec || "?"}) is disconnected: no samples are arriving${m.error ? ` (${m.error})` : ""}.`);
   const faults = (t.axes || []).filter((a) => a.fault).map((a) => a.axis);
   if (faults.length) problems.push(`Table axis ${faults.join(", ")} reports a fault.`);
+  const d = s.database;
+  if (d && d.reachable === false) problems.push(`The ${d.engine === "postgres" ? "lab database" : "database"} (${d.url || "?"}) does not answer: ${d.error || "unreachable"}. Records are not being kept; the station reconnects on its own.`);
   banner(problems);
   const summary = $("#station-summary");
   summary.textContent = `${s.simulated ? "Simulator" : "Hardware"} · table ${t.connected ? "connected" : "DISCONNECTED"} · IMU ${m.connected ? `${m.format || ""} ${isNum(m.rate_hz) ? m.rate_hz + " Hz" : ""}`.trim() : "DISCONNECTED"}${s.active_run ? ` · run ${s.active_run} active` : ""}`;

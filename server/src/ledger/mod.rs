@@ -181,9 +181,7 @@ pub fn station_id(state: &AppState) -> String {
 /// is still the making station's), else this one (a run stored before stations were
 /// recorded).
 fn issuing_station(state: &AppState, row: &RunRow) -> String {
-    row.station_id
-        .clone()
-        .unwrap_or_else(|| station_id(state))
+    row.station_id.clone().unwrap_or_else(|| station_id(state))
 }
 
 /// Now, UTC, RFC 3339 with milliseconds (as SQLite's `strftime('%Y-%m-%dT%H:%M:%fZ')`).

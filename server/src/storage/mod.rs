@@ -2,10 +2,14 @@
 //! seam, [`Store`], that the rest of the server calls with typed values
 //! ([`rows`], [`crate::model`]) and that never answers in HTTP terms.
 //!
-//! - [`Store`] (cheap to clone) holds the engine: `enum Engine { Sqlite(..) }`. Each
-//!   method dispatches on it to the engine's SQL, which lives in `storage/<engine>/`
-//!   by table or concern (SQLite: [`sqlite`]'s `runs`, `steps`, `samples`, `events`,
-//!   `units`, `ledger`, `space`, `lock`).
+//! - [`Store`] (cheap to clone) holds the engine: `enum Engine { Sqlite(..),
+//!   Postgres(..) }`, chosen by the `--db` URL. Each method dispatches on it to the
+//!   engine's SQL, which lives in `storage/<engine>/` by table or concern, the same
+//!   modules in each ([`sqlite`]: `runs`, `steps`, `samples`, `events`, `units`,
+//!   `ledger`, `space`, `lock`; [`postgres`], a lab's database shared by its stations:
+//!   the same but `space`, with `lock` the station id's advisory lock).
+//! - [`stored`]: the rows as stored (`FromRow`, generic over the driver) and their
+//!   decoding, shared by the engines: only the SQL differs between them.
 //! - [`writer`]: the one writer task (batching, retries, published faults, the database
 //!   file check) is engine-agnostic; an engine supplies its connection and the SQL of a
 //!   batch ([`writer::Target`], the same enum shape).
@@ -23,8 +27,10 @@
 //! deleting a run or its samples, the record's documents, retirements and audit log.
 
 pub mod chunks;
+pub mod postgres;
 pub mod rows;
 pub mod sqlite;
+pub(crate) mod stored;
 pub mod writer;
 
 use std::sync::Arc;
@@ -72,6 +78,13 @@ pub enum StorageError {
     /// A write failed; the reason as the writer published it.
     #[error("{0}")]
     Fault(String),
+    /// Another running station holds this station id on the lab database.
+    #[error(
+        "station id {station:?} is in use by another running station on this database{}: \
+         each station of a lab needs its own --station-id",
+        if holder.is_empty() { String::new() } else { format!(" ({holder})") }
+    )]
+    StationHeld { station: String, holder: String },
 }
 
 pub type Result<T, E = StorageError> = std::result::Result<T, E>;
@@ -88,35 +101,69 @@ pub struct Store {
 #[derive(Debug, Clone)]
 enum Engine {
     Sqlite(sqlite::SqliteDb),
+    Postgres(postgres::PgDb),
 }
 
-/// `on!(self, db => expr)`: `expr` with `db` bound to the engine's pool.
+/// `on!(self, module::function(args))`: the engine's `module::function(pool, args)`,
+/// awaited (each engine has the same modules and functions).
 macro_rules! on {
-    ($store:expr, $db:ident => $body:expr) => {
+    ($store:expr, $module:ident :: $function:ident ( $($arg:expr),* )) => {
         match &$store.engine {
-            Engine::Sqlite(db) => {
-                let $db = &db.pool;
-                $body
-            }
+            Engine::Sqlite(db) => sqlite::$module::$function(&db.pool $(, $arg)*).await,
+            Engine::Postgres(db) => postgres::$module::$function(&db.pool $(, $arg)*).await,
         }
     };
 }
 
 impl Store {
-    /// Opens (creating it, and the file's directory, if missing) and migrates the
-    /// database at `url` (`sqlite://PATH`, `sqlite::memory:`).
+    /// Opens (creating it if missing) and migrates the database at `url`:
+    /// `sqlite://PATH` or `sqlite::memory:` (the file's directory created too), or a lab
+    /// database `postgres://USER:PASS@HOST:PORT/DB`.
     pub async fn open(url: &str) -> Result<Store> {
+        let engine = if postgres::is_postgres_url(url) {
+            Engine::Postgres(postgres::PgDb::open(url).await?)
+        } else {
+            Engine::Sqlite(sqlite::SqliteDb::open(url).await?)
+        };
         Ok(Store {
-            engine: Engine::Sqlite(sqlite::SqliteDb::open(url).await?),
+            engine,
             unreadable_logged: Arc::default(),
         })
+    }
+
+    /// Takes station id `station` for this process's life: on a lab database, the id's
+    /// advisory lock ([`StorageError::StationHeld`] while a running station holds it);
+    /// SQLite's file lock ([`DbLock`], taken before the database opens) covers it there.
+    pub async fn hold_station(&self, station: &str) -> Result<()> {
+        match &self.engine {
+            Engine::Sqlite(_) => Ok(()),
+            Engine::Postgres(db) => {
+                let held = postgres::lock::StationLock::take(&db.options, station).await?;
+                *db.station.lock().await = Some(held);
+                let keeper = tokio::spawn(postgres::lock::keep(db.clone(), station.to_string()));
+                *db.keeper.lock().unwrap_or_else(|e| e.into_inner()) = Some(keeper);
+                Ok(())
+            }
+        }
+    }
+
+    /// The engine (`sqlite`, `postgres`) and why the database does not answer now
+    /// (`None`: it does; SQLite's file is checked by the writer instead).
+    pub fn reachability(&self) -> (&'static str, Option<String>) {
+        match &self.engine {
+            Engine::Sqlite(_) => ("sqlite", None),
+            Engine::Postgres(db) => ("postgres", db.unreachable()),
+        }
     }
 
     /// Closes every connection of the pool (every clone of this store), waiting for
     /// those in use to come back: when it returns, the engine has finished with its
     /// files (SQLite's last connection checkpoints the WAL into the database on close).
     pub async fn close(&self) {
-        on!(self, db => db.close().await)
+        match &self.engine {
+            Engine::Sqlite(db) => db.pool.close().await,
+            Engine::Postgres(db) => db.close().await,
+        }
     }
 
     /// Starts the writer task on its own connection ([`Writer::spawn`]).
@@ -130,25 +177,38 @@ impl Store {
     /// Names the runs stored before stations were recorded as made by `station` (the
     /// station opening the database, at start-up); returns how many.
     pub async fn adopt_unnamed_runs(&self, station: &str) -> Result<u64> {
-        on!(self, db => sqlite::runs::adopt_unnamed(db, station).await)
+        match &self.engine {
+            Engine::Sqlite(db) => sqlite::runs::adopt_unnamed(&db.pool, station).await,
+            // A lab database's runs name their station from the start.
+            Engine::Postgres(_) => Ok(0),
+        }
     }
 
-    /// Marks runs a crash left active as `interrupted` (their running step pending
-    /// again); returns their ids.
-    pub async fn mark_interrupted(&self) -> Result<Vec<i64>> {
-        on!(self, db => sqlite::runs::mark_interrupted(db).await)
+    /// Marks the runs a crash of station `station` left active as `interrupted` (their
+    /// running step pending again); returns their ids. SQLite: every run of the file
+    /// (it belongs to the station holding it); a lab database: `station`'s only (the
+    /// other stations are running theirs).
+    pub async fn mark_interrupted(&self, station: &str) -> Result<Vec<i64>> {
+        match &self.engine {
+            Engine::Sqlite(db) => sqlite::runs::mark_interrupted(&db.pool).await,
+            Engine::Postgres(db) => postgres::runs::mark_interrupted(&db.pool, station).await,
+        }
     }
 
     /// Deletes every sample, step, event and result whose run no longer exists, in
     /// short chunks (start-up, in the background).
     pub async fn sweep_orphans(&self) -> Result<Swept> {
-        on!(self, db => sqlite::runs::sweep_orphans(db).await)
+        on!(self, runs::sweep_orphans())
     }
 
     /// Prepares the database so that deleting a run can give its space back in short
     /// steps (SQLite: incremental auto-vacuum, one VACUUM the first time).
     pub async fn prepare_space(&self) -> Result<()> {
-        on!(self, db => sqlite::space::prepare(db).await)
+        match &self.engine {
+            Engine::Sqlite(db) => sqlite::space::prepare(&db.pool).await,
+            // The server's autovacuum gives deleted rows' space back.
+            Engine::Postgres(_) => Ok(()),
+        }
     }
 
     /// Moves the sample rows of a database of an earlier version (a row per sample)
@@ -156,12 +216,19 @@ impl Store {
     /// transactions (`None`: all, then the old table is dropped). Start-up, before the
     /// writer.
     pub async fn convert_legacy_samples(&self, max_batches: Option<usize>) -> Result<Converted> {
-        on!(self, db => sqlite::samples::convert_legacy(db, max_batches).await)
+        match &self.engine {
+            Engine::Sqlite(db) => sqlite::samples::convert_legacy(&db.pool, max_batches).await,
+            // No lab database ever had a row per sample.
+            Engine::Postgres(_) => Ok(Converted::default()),
+        }
     }
 
     /// Gives free space back to the file system; returns the freed page count.
     pub async fn reclaim_space(&self) -> Result<i64> {
-        on!(self, db => sqlite::space::reclaim(db).await)
+        match &self.engine {
+            Engine::Sqlite(db) => sqlite::space::reclaim(&db.pool).await,
+            Engine::Postgres(_) => Ok(0),
+        }
     }
 
     // -----------------------------------------------------------------------------
@@ -170,17 +237,17 @@ impl Store {
     /// Stores a new run in state `pending` with all its steps and fields, in one
     /// transaction; returns its id.
     pub async fn create_run(&self, run: &NewRun) -> Result<i64> {
-        on!(self, db => sqlite::runs::create(db, run).await)
+        on!(self, runs::create(run))
     }
 
     pub async fn run(&self, id: i64) -> Result<Option<RunRow>> {
-        on!(self, db => sqlite::runs::run(db, id).await)
+        on!(self, runs::run(id))
     }
 
     /// The run with its handover metadata, record fields, issued documents and step
     /// counts, in one query (`GET /api/runs/{id}`).
     pub async fn run_detail(&self, id: i64) -> Result<Option<RunDetail>> {
-        on!(self, db => sqlite::runs::detail(db, id).await)
+        on!(self, runs::detail(id))
     }
 
     /// The runs not retired, newest first (of unit `serial` only, and made by station
@@ -205,56 +272,59 @@ impl Store {
                 tracing::warn!(run, error = %e, "run listed without its result, which does not decode");
             }
         };
-        on!(self, db => sqlite::runs::list(db, serial, station, &mut unreadable).await)
+        on!(self, runs::list(serial, station, &mut unreadable))
     }
 
     /// The handover metadata of run `id` (default when the run does not exist).
     pub async fn metadata(&self, id: i64) -> Result<RunMetadata> {
-        on!(self, db => sqlite::runs::metadata(db, id).await)
+        on!(self, runs::metadata(id))
     }
 
     /// The stored result of run `id`, decoded (`None` before it has one;
     /// [`StorageError::UnreadableResult`] when it does not decode).
     pub async fn result(&self, run_id: i64) -> Result<Option<StoredResult>> {
-        on!(self, db => sqlite::runs::result(db, run_id).await)
+        on!(self, runs::result(run_id))
     }
 
     /// Deletes run `id` with its steps, events and result, not its samples
     /// ([`Store::delete_samples`] next); false when there was no such run.
     pub async fn delete_run(&self, id: i64) -> Result<bool> {
-        on!(self, db => sqlite::runs::delete(db, id).await)
+        on!(self, runs::delete(id))
     }
 
     pub async fn steps(&self, run_id: i64) -> Result<Vec<StepRow>> {
-        on!(self, db => sqlite::steps::steps(db, run_id).await)
+        on!(self, steps::steps(run_id))
     }
 
     pub async fn events(&self, run_id: i64) -> Result<Vec<EventRow>> {
-        on!(self, db => sqlite::events::events(db, run_id).await)
+        on!(self, events::events(run_id))
     }
 
     // -----------------------------------------------------------------------------
     // Samples
 
     pub async fn sample_count(&self, run_id: i64) -> Result<i64> {
-        on!(self, db => sqlite::samples::count(db, run_id).await)
+        on!(self, samples::count(run_id))
     }
 
     /// The run's samples in arrival order, streamed (never all in memory).
     pub fn samples(&self, run_id: i64) -> BoxStream<'static, Result<SampleRow>> {
-        on!(self, db => sqlite::samples::stream(db.clone(), run_id).boxed())
+        match &self.engine {
+            Engine::Sqlite(db) => sqlite::samples::stream(db.pool.clone(), run_id).boxed(),
+            Engine::Postgres(db) => postgres::samples::stream(db.pool.clone(), run_id).boxed(),
+        }
     }
 
     /// Inserts samples straight, in one transaction, as attempt 1, without the writer
     /// (and without counting them on their run): the ingest benchmark's baseline.
     pub async fn insert_samples_direct(&self, rows: &[SampleOf]) -> Result<()> {
-        on!(self, db => sqlite::samples::insert_direct(db, rows).await)
+        on!(self, samples::insert_direct(rows))
     }
 
     /// Deletes the samples of run `id` in short chunks (its count follows); returns how
     /// many went.
     pub async fn delete_samples(&self, id: i64) -> Result<u64> {
-        on!(self, db => sqlite::samples::delete(db, id).await)
+        on!(self, samples::delete(id))
     }
 
     // -----------------------------------------------------------------------------
@@ -262,17 +332,17 @@ impl Store {
 
     /// Whether any run names the unit `serial`.
     pub async fn unit_known(&self, serial: &str) -> Result<bool> {
-        on!(self, db => sqlite::units::known(db, serial).await)
+        on!(self, units::known(serial))
     }
 
     /// The unit's completed lever-arm runs not retired, with their results, oldest first.
     pub async fn unit_results(&self, serial: &str) -> Result<Vec<UnitResult>> {
-        on!(self, db => sqlite::units::results(db, serial).await)
+        on!(self, units::results(serial))
     }
 
     /// The unit's latest completed noise run not retired.
     pub async fn latest_noise_run(&self, serial: &str) -> Result<Option<NoiseRun>> {
-        on!(self, db => sqlite::units::latest_noise_run(db, serial).await)
+        on!(self, units::latest_noise_run(serial))
     }
 
     // -----------------------------------------------------------------------------
@@ -280,46 +350,46 @@ impl Store {
 
     /// Every document issued for run `id`, the first one first.
     pub async fn issued(&self, run_id: i64) -> Result<Vec<IssuedRow>> {
-        on!(self, db => sqlite::ledger::issued(db, run_id).await)
+        on!(self, ledger::issued(run_id))
     }
 
     /// The PDF of run `id`'s document `amendment` (0: the one first issued).
     pub async fn pdf(&self, run_id: i64, amendment: i64) -> Result<Option<Vec<u8>>> {
-        on!(self, db => sqlite::ledger::pdf(db, run_id, amendment).await)
+        on!(self, ledger::pdf(run_id, amendment))
     }
 
     /// The next sequence number of `station` (1 for its first document).
     pub async fn next_sequence(&self, station: &str) -> Result<i64> {
-        on!(self, db => sqlite::ledger::next_sequence(db, station).await)
+        on!(self, ledger::next_sequence(station))
     }
 
     pub async fn insert_issued(&self, d: &NewIssued<'_>) -> Result<()> {
-        on!(self, db => sqlite::ledger::insert_issued(db, d).await)
+        on!(self, ledger::insert_issued(d))
     }
 
     /// The certificates (first issued) of lever-arm runs solved with noise run
     /// `noise_id`'s noise model: `(certificate number, run id)`.
     pub async fn citing(&self, noise_id: i64) -> Result<Vec<(String, i64)>> {
-        on!(self, db => sqlite::ledger::citing(db, noise_id).await)
+        on!(self, ledger::citing(noise_id))
     }
 
     /// The record's fields of a run (default when the run does not exist).
     pub async fn run_fields(&self, run_id: i64) -> Result<RunFields> {
-        on!(self, db => sqlite::ledger::run_fields(db, run_id).await)
+        on!(self, ledger::run_fields(run_id))
     }
 
     /// Retires run `id` (hidden from listings, kept whole); false when it already was.
     pub async fn retire(&self, run_id: i64, at: &str, reason: &str) -> Result<bool> {
-        on!(self, db => sqlite::ledger::retire(db, run_id, at, reason).await)
+        on!(self, ledger::retire(run_id, at, reason))
     }
 
     pub async fn insert_audit(&self, e: &NewAudit) -> Result<()> {
-        on!(self, db => sqlite::ledger::insert_audit(db, e).await)
+        on!(self, ledger::insert_audit(e))
     }
 
     /// The audit log, newest first: at most `limit` entries, older than `before`.
     pub async fn audit(&self, before: Option<i64>, limit: i64) -> Result<Vec<AuditEntry>> {
-        on!(self, db => sqlite::ledger::audit(db, before, limit).await)
+        on!(self, ledger::audit(before, limit))
     }
 }
 
@@ -435,7 +505,10 @@ mod tests {
             .unwrap();
         let deadline = std::time::Instant::now() + std::time::Duration::from_secs(60);
         while writer.fault_since(faults).is_none() {
-            assert!(std::time::Instant::now() < deadline, "the locked batch never failed");
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the locked batch never failed"
+            );
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
         sqlx::query("ROLLBACK").execute(&mut blocker).await.unwrap();
@@ -449,7 +522,10 @@ mod tests {
                 .any(|e| e.message == "during the outage")
         };
         while !logged().await {
-            assert!(std::time::Instant::now() < deadline, "the kept event never landed");
+            assert!(
+                std::time::Instant::now() < deadline,
+                "the kept event never landed"
+            );
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
         writer.flush().await.unwrap();
@@ -582,12 +658,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = temp_store(&dir).await;
         let id = store.create_run(&new_run()).await.unwrap();
-        assert_eq!(store.mark_interrupted().await.unwrap(), vec![id]);
+        assert_eq!(store.mark_interrupted("S").await.unwrap(), vec![id]);
         assert_eq!(
             store.run(id).await.unwrap().unwrap().state,
             RunState::Interrupted
         );
-        assert!(store.mark_interrupted().await.unwrap().is_empty());
+        assert!(store.mark_interrupted("S").await.unwrap().is_empty());
     }
 
     fn pending_step(index: i64, position: i64, kind: StepKind) -> crate::model::StepRow {
@@ -838,7 +914,9 @@ mod tests {
         let b = store.create_run(&on("B")).await.unwrap();
         // A run stored before stations were recorded (migration 0008 leaves it NULL).
         let old = store.create_run(&on("A")).await.unwrap();
-        let Engine::Sqlite(db) = &store.engine;
+        let Engine::Sqlite(db) = &store.engine else {
+            unreachable!("a SQLite store")
+        };
         sqlx::query("UPDATE runs SET station = NULL WHERE id = ?")
             .bind(old)
             .execute(&db.pool)
@@ -894,7 +972,9 @@ mod tests {
         }
         writer.flush().await.unwrap();
         // What a version whose result this one cannot read leaves (a member's type changed).
-        let Engine::Sqlite(db) = &store.engine;
+        let Engine::Sqlite(db) = &store.engine else {
+            unreachable!("a SQLite store")
+        };
         sqlx::query(
             "UPDATE results SET result_json = json_set(result_json, '$.accelerometers', 'three') \
              WHERE run_id = ?",
@@ -943,7 +1023,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = temp_store(&dir).await;
         let id = store.create_run(&new_run()).await.unwrap();
-        let Engine::Sqlite(db) = &store.engine;
+        let Engine::Sqlite(db) = &store.engine else {
+            unreachable!("a SQLite store")
+        };
         sqlx::query(
             "UPDATE runs SET plan_json = '{\"future\": 1}', imu_json = 'not json', \
              station_json = '[]', acceptance_json = '{}' WHERE id = ?",

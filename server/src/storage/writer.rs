@@ -28,7 +28,7 @@ use tokio::sync::{mpsc, oneshot};
 use tokio::task::JoinHandle;
 
 use super::rows::{Reopened, StepDone};
-use super::{Engine, Result, StorageError, Store, sqlite};
+use super::{Engine, Result, StorageError, Store, postgres, sqlite};
 use crate::model::{EventKind, RunState};
 
 /// What the writer task applies, in order.
@@ -149,6 +149,7 @@ pub(crate) enum Fault {
 /// after a failure) and the SQL of a batch and of a resume's reopening.
 pub(crate) enum Target {
     Sqlite(sqlite::writer::SqliteTarget),
+    Postgres(postgres::writer::PgTarget),
 }
 
 impl Target {
@@ -156,6 +157,7 @@ impl Target {
     fn file(&self) -> Option<PathBuf> {
         match self {
             Target::Sqlite(t) => t.file(),
+            Target::Postgres(_) => None,
         }
     }
 
@@ -171,6 +173,7 @@ impl Target {
     ) -> Result<(), (String, Fault)> {
         match self {
             Target::Sqlite(t) => t.write_batch(retry, rows, ops, attempts).await,
+            Target::Postgres(t) => t.write_batch(retry, rows, ops, attempts).await,
         }
     }
 
@@ -178,6 +181,7 @@ impl Target {
     async fn reopen(&mut self, run_id: i64, positions: &[i64]) -> Result<Reopened, String> {
         match self {
             Target::Sqlite(t) => t.reopen(run_id, positions).await,
+            Target::Postgres(t) => t.reopen(run_id, positions).await,
         }
     }
 
@@ -185,6 +189,7 @@ impl Target {
     async fn close(&mut self) {
         match self {
             Target::Sqlite(t) => t.close().await,
+            Target::Postgres(t) => t.close().await,
         }
     }
 }
@@ -199,6 +204,7 @@ impl Writer {
         let stats = Arc::new(WriterStats::default());
         let target = match &store.engine {
             Engine::Sqlite(db) => Target::Sqlite(db.writer_target()),
+            Engine::Postgres(db) => Target::Postgres(db.writer_target()),
         };
         let file = target.file().and_then(|path| {
             std::fs::metadata(&path)

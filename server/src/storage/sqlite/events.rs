@@ -1,18 +1,10 @@
 //! The `events` table: a run's log (entries are written by the writer, `writer.rs`).
 
-use sqlx::{FromRow, SqlitePool};
+use sqlx::SqlitePool;
 
-use crate::model::EventKind;
 use crate::storage::Result;
 use crate::storage::rows::EventRow;
-
-#[derive(FromRow)]
-struct StoredEvent {
-    id: i64,
-    at: String,
-    kind: String,
-    message: String,
-}
+use crate::storage::stored::StoredEvent;
 
 pub async fn events(pool: &SqlitePool, run_id: i64) -> Result<Vec<EventRow>> {
     let rows: Vec<StoredEvent> =
@@ -20,13 +12,5 @@ pub async fn events(pool: &SqlitePool, run_id: i64) -> Result<Vec<EventRow>> {
             .bind(run_id)
             .fetch_all(pool)
             .await?;
-    Ok(rows
-        .into_iter()
-        .map(|e| EventRow {
-            id: e.id,
-            at: e.at,
-            kind: EventKind::parse(&e.kind),
-            message: e.message,
-        })
-        .collect())
+    Ok(rows.into_iter().map(StoredEvent::decode).collect())
 }

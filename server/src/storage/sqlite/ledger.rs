@@ -2,47 +2,23 @@
 //! and the run fields a certificate states (ambient temperature, approver). An issued
 //! document is only ever inserted, never updated or deleted.
 
-use sqlx::{FromRow, SqlitePool};
+use sqlx::SqlitePool;
 
 use crate::storage::Result;
 use crate::storage::rows::{AuditEntry, IssuedRow, NewAudit, NewIssued, RunFields};
-
-#[derive(FromRow)]
-struct StoredIssued {
-    run_id: i64,
-    number: String,
-    kind: String,
-    amendment: i64,
-    amends: Option<String>,
-    reason: Option<String>,
-    approver: Option<String>,
-    sha256: String,
-    issued_at: String,
-}
+use crate::storage::stored::{
+    AUDIT_COLUMNS, FIELD_COLUMNS, ISSUED_COLUMNS, StoredAudit, StoredFields, StoredIssued,
+};
 
 /// Every document issued for run `id`, the first one first.
 pub async fn issued(pool: &SqlitePool, run_id: i64) -> Result<Vec<IssuedRow>> {
-    let rows: Vec<StoredIssued> = sqlx::query_as(
-        "SELECT run_id, number, kind, amendment, amends, reason, approver, sha256, issued_at \
-         FROM certificates WHERE run_id = ? ORDER BY amendment",
-    )
+    let rows: Vec<StoredIssued> = sqlx::query_as(&format!(
+        "SELECT {ISSUED_COLUMNS} FROM certificates WHERE run_id = ? ORDER BY amendment"
+    ))
     .bind(run_id)
     .fetch_all(pool)
     .await?;
-    Ok(rows
-        .into_iter()
-        .map(|r| IssuedRow {
-            run_id: r.run_id,
-            number: r.number,
-            kind: r.kind,
-            amendment: r.amendment,
-            amends: r.amends,
-            reason: r.reason,
-            approver: r.approver,
-            sha256: r.sha256,
-            issued_at: r.issued_at,
-        })
-        .collect())
+    Ok(rows.into_iter().map(StoredIssued::decode).collect())
 }
 
 /// The PDF of run `id`'s document `amendment` (0: the one first issued).
@@ -101,29 +77,13 @@ pub async fn citing(pool: &SqlitePool, noise_id: i64) -> Result<Vec<(String, i64
     .await?)
 }
 
-#[derive(FromRow)]
-struct StoredFields {
-    retired_at: Option<String>,
-    retired_reason: Option<String>,
-    ambient_c: Option<f64>,
-    approver: Option<String>,
-}
-
 pub async fn run_fields(pool: &SqlitePool, run_id: i64) -> Result<RunFields> {
-    let row: Option<StoredFields> = sqlx::query_as(
-        "SELECT retired_at, retired_reason, ambient_c, approver FROM runs WHERE id = ?",
-    )
-    .bind(run_id)
-    .fetch_optional(pool)
-    .await?;
-    Ok(row
-        .map(|r| RunFields {
-            retired_at: r.retired_at,
-            retired_reason: r.retired_reason,
-            ambient_c: r.ambient_c,
-            approver: r.approver,
-        })
-        .unwrap_or_default())
+    let row: Option<StoredFields> =
+        sqlx::query_as(&format!("SELECT {FIELD_COLUMNS} FROM runs WHERE id = ?"))
+            .bind(run_id)
+            .fetch_optional(pool)
+            .await?;
+    Ok(row.map(StoredFields::decode).unwrap_or_default())
 }
 
 /// Retires run `id` (hidden from listings, kept whole); false when it already was.
@@ -157,41 +117,14 @@ pub async fn insert_audit(pool: &SqlitePool, e: &NewAudit) -> Result<()> {
     Ok(())
 }
 
-#[derive(FromRow)]
-struct StoredAudit {
-    id: i64,
-    at: String,
-    who: String,
-    method: String,
-    path: String,
-    status: i64,
-    run: Option<i64>,
-    reason: Option<String>,
-    detail: Option<String>,
-}
-
 /// The audit log, newest first: at most `limit` entries, older than `before` when given.
 pub async fn audit(pool: &SqlitePool, before: Option<i64>, limit: i64) -> Result<Vec<AuditEntry>> {
-    let rows: Vec<StoredAudit> = sqlx::query_as(
-        "SELECT id, at, who, method, path, status, run_id AS run, reason, detail FROM audit \
-         WHERE id < ? ORDER BY id DESC LIMIT ?",
-    )
+    let rows: Vec<StoredAudit> = sqlx::query_as(&format!(
+        "SELECT {AUDIT_COLUMNS} FROM audit WHERE id < ? ORDER BY id DESC LIMIT ?"
+    ))
     .bind(before.unwrap_or(i64::MAX))
     .bind(limit)
     .fetch_all(pool)
     .await?;
-    Ok(rows
-        .into_iter()
-        .map(|r| AuditEntry {
-            id: r.id,
-            at: r.at,
-            who: r.who,
-            method: r.method,
-            path: r.path,
-            status: r.status,
-            run: r.run,
-            reason: r.reason,
-            detail: r.detail,
-        })
-        .collect())
+    Ok(rows.into_iter().map(StoredAudit::decode).collect())
 }

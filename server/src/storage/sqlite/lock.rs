@@ -53,10 +53,14 @@ fn flock(file: &std::fs::File, arg: FlockArg) -> nix::Result<()> {
 }
 
 impl DbLock {
-    /// Takes the lock of the database at `url` (`None` for an in-memory database).
-    /// Creates the database's directory and an empty database file if missing (SQLite
-    /// takes an empty file as a new database).
+    /// Takes the lock of the database at `url` (`None` for an in-memory database, and
+    /// for a lab database, where each station holds its id instead:
+    /// `Store::hold_station`). Creates the database's directory and an empty database
+    /// file if missing (SQLite takes an empty file as a new database).
     pub fn acquire(url: &str) -> anyhow::Result<Option<DbLock>> {
+        if crate::storage::postgres::is_postgres_url(url) {
+            return Ok(None);
+        }
         let options =
             SqliteConnectOptions::from_str(url).with_context(|| format!("database URL {url:?}"))?;
         let db = options.get_filename();

@@ -81,17 +81,6 @@ pub(crate) fn is_memory(path: &Path) -> bool {
         .is_some_and(|p| p == ":memory:" || p.is_empty())
 }
 
-/// Decodes a stored JSON column; one this version cannot read is logged and absent.
-pub(crate) fn decode<T: serde::de::DeserializeOwned>(
-    run: i64,
-    what: &str,
-    json: &str,
-) -> Option<T> {
-    serde_json::from_str(json)
-        .inspect_err(|e| tracing::warn!(run, error = %e, "unreadable stored {what} of a run"))
-        .ok()
-}
-
 /// Whether a failed batch may succeed later unchanged: the disk or the file (full, I/O,
 /// read-only, locked, cannot open, gone), as opposed to a write the database refuses
 /// (a constraint), which is never retried.

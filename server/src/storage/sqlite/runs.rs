@@ -4,93 +4,16 @@
 //! stations were recorded, deleting a run row and sweeping what a crash left of
 //! deleted runs.
 
-use sqlx::{FromRow, QueryBuilder, Sqlite, SqlitePool};
+use sqlx::{QueryBuilder, Sqlite, SqlitePool};
 
-use super::decode;
+use crate::model::RunMetadata;
 use crate::model::result::StoredResult;
-use crate::model::{RunKind, RunMetadata, RunState, Unit};
-use crate::storage::rows::{
-    IssuedRow, NewRun, RunDetail, RunFields, RunRow, RunSummaryRow, StepCounts, Swept,
+use crate::storage::rows::{NewRun, RunDetail, RunRow, RunSummaryRow, Swept};
+use crate::storage::stored::{
+    FIELD_COLUMNS, META_COLUMNS, RUN_COLUMNS, StoredDetail, StoredMeta, StoredRun, StoredSummary,
+    decode_result,
 };
 use crate::storage::{Result, StorageError};
-
-/// A run as stored: [`RunRow`] with its JSON still text.
-#[derive(FromRow)]
-struct StoredRun {
-    id: i64,
-    label: Option<String>,
-    #[sqlx(try_from = "String")]
-    state: RunState,
-    #[sqlx(try_from = "String")]
-    kind: RunKind,
-    error: Option<String>,
-    plan_json: String,
-    imu_json: String,
-    station_json: String,
-    station: Option<String>,
-    warmup_s: f64,
-    created_at: String,
-    started_at: Option<String>,
-    finished_at: Option<String>,
-    samples_logged: i64,
-    attempt: i64,
-}
-
-const RUN_COLUMNS: &str = "runs.id, runs.label, runs.state, runs.kind, runs.error, \
-     runs.plan_json, runs.imu_json, runs.station_json, runs.station, runs.warmup_s, runs.created_at, \
-     runs.started_at, runs.finished_at, runs.samples_logged, runs.attempt";
-
-impl StoredRun {
-    fn decode(self) -> RunRow {
-        let id = self.id;
-        RunRow {
-            id,
-            label: self.label,
-            state: self.state,
-            kind: self.kind,
-            error: self.error,
-            plan: decode(id, "plan", &self.plan_json),
-            imu: decode(id, "IMU layout", &self.imu_json),
-            station: decode(id, "station description", &self.station_json).unwrap_or_default(),
-            station_id: self.station,
-            warmup_s: self.warmup_s,
-            created_at: self.created_at,
-            started_at: self.started_at,
-            finished_at: self.finished_at,
-            samples_logged: self.samples_logged,
-            attempt: self.attempt,
-        }
-    }
-}
-
-/// A run's handover columns (migration 0003).
-#[derive(FromRow)]
-struct StoredMeta {
-    unit_model: Option<String>,
-    unit_serial: Option<String>,
-    operator: Option<String>,
-    acceptance_json: Option<String>,
-}
-
-pub(super) const META_COLUMNS: &str =
-    "runs.unit_model, runs.unit_serial, runs.operator, runs.acceptance_json";
-
-impl StoredMeta {
-    fn decode(self, id: i64) -> RunMetadata {
-        let unit = Unit {
-            model: self.unit_model,
-            serial: self.unit_serial,
-        };
-        RunMetadata {
-            unit: (!unit.is_empty()).then_some(unit),
-            operator: self.operator,
-            acceptance: self
-                .acceptance_json
-                .as_deref()
-                .and_then(|j| decode(id, "acceptance criterion", j)),
-        }
-    }
-}
 
 /// Inserts a run in state `pending` with its kind, handover metadata, record fields
 /// and all its steps, in one transaction; returns its id.
@@ -241,29 +164,10 @@ pub async fn run(pool: &SqlitePool, id: i64) -> Result<Option<RunRow>> {
     Ok(row.map(StoredRun::decode))
 }
 
-/// [`RunDetail`]'s row: the run, its handover and record columns, its step counts and
-/// its issued documents (as a JSON array), in one query.
-#[derive(FromRow)]
-struct StoredDetail {
-    #[sqlx(flatten)]
-    run: StoredRun,
-    #[sqlx(flatten)]
-    meta: StoredMeta,
-    retired_at: Option<String>,
-    retired_reason: Option<String>,
-    ambient_c: Option<f64>,
-    approver: Option<String>,
-    steps_total: i64,
-    steps_done: i64,
-    first_open: Option<i64>,
-    issued_json: String,
-}
-
 /// Everything `GET /api/runs/{id}` shows of a stored run, in one query.
 pub async fn detail(pool: &SqlitePool, id: i64) -> Result<Option<RunDetail>> {
     let row: Option<StoredDetail> = sqlx::query_as(&format!(
-        "SELECT {RUN_COLUMNS}, {META_COLUMNS}, runs.retired_at, runs.retired_reason, \
-         runs.ambient_c, runs.approver, \
+        "SELECT {RUN_COLUMNS}, {META_COLUMNS}, {FIELD_COLUMNS}, \
          (SELECT COUNT(*) FROM steps WHERE steps.run_id = runs.id) AS steps_total, \
          (SELECT COUNT(*) FROM steps WHERE steps.run_id = runs.id AND steps.state = 'done') \
            AS steps_done, \
@@ -279,42 +183,7 @@ pub async fn detail(pool: &SqlitePool, id: i64) -> Result<Option<RunDetail>> {
     .bind(id)
     .fetch_optional(pool)
     .await?;
-    let Some(row) = row else { return Ok(None) };
-    let mut issued: Vec<IssuedRow> = serde_json::from_str(&row.issued_json)?;
-    // (json_group_array keeps the subquery's order in practice; this makes it certain.)
-    issued.sort_by_key(|d| d.amendment);
-    Ok(Some(RunDetail {
-        metadata: row.meta.decode(id),
-        run: row.run.decode(),
-        fields: RunFields {
-            retired_at: row.retired_at,
-            retired_reason: row.retired_reason,
-            ambient_c: row.ambient_c,
-            approver: row.approver,
-        },
-        issued,
-        steps: StepCounts {
-            total: row.steps_total,
-            done: row.steps_done,
-            first_open: row.first_open,
-        },
-    }))
-}
-
-#[derive(FromRow)]
-struct StoredSummary {
-    id: i64,
-    label: Option<String>,
-    #[sqlx(try_from = "String")]
-    state: RunState,
-    #[sqlx(try_from = "String")]
-    kind: RunKind,
-    station: Option<String>,
-    created_at: String,
-    finished_at: Option<String>,
-    #[sqlx(flatten)]
-    meta: StoredMeta,
-    result_json: Option<String>,
+    row.map(|r| r.decode(id)).transpose()
 }
 
 /// The runs not retired, newest first (of unit `serial` only, and made by station
@@ -344,20 +213,7 @@ pub async fn list(
     .await?;
     Ok(rows
         .into_iter()
-        .map(|r| RunSummaryRow {
-            metadata: r.meta.decode(r.id),
-            result: r
-                .result_json
-                .as_deref()
-                .and_then(|json| decode_result(r.id, json).map_err(&mut *unreadable).ok()),
-            id: r.id,
-            label: r.label,
-            state: r.state,
-            kind: r.kind,
-            station_id: r.station,
-            created_at: r.created_at,
-            finished_at: r.finished_at,
-        })
+        .map(|r| r.decode(&mut *unreadable))
         .collect())
 }
 
@@ -378,11 +234,6 @@ pub async fn result(pool: &SqlitePool, run_id: i64) -> Result<Option<StoredResul
         .fetch_optional(pool)
         .await?;
     row.map(|r| decode_result(run_id, &r.0)).transpose()
-}
-
-/// Decodes run `run`'s stored result; one that does not decode names the run.
-pub(crate) fn decode_result(run: i64, json: &str) -> Result<StoredResult> {
-    StoredResult::from_json(json).map_err(|source| StorageError::UnreadableResult { run, source })
 }
 
 /// Deletes run `id` with its steps, events and result (foreign keys cascade), not its

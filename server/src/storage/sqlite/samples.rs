@@ -12,6 +12,7 @@ use table_driver::imu::Sample;
 
 use crate::storage::chunks::{self, Hints};
 use crate::storage::rows::{Converted, SampleRow};
+use crate::storage::stored::{CHUNK_COLUMNS, StoredChunk, chunk_hints};
 use crate::storage::writer::SampleOf;
 use crate::storage::{Result, StorageError};
 
@@ -23,28 +24,13 @@ const PAGE_CHUNKS: i64 = 4;
 /// Rows of the per-sample table moved per transaction by [`convert_legacy`].
 const CONVERT_ROWS: i64 = 4 * chunks::CHUNK_SAMPLES as i64;
 
-/// The chunk codec's hints for a run: the conversions its IMU decoder applied (from the
-/// run's station JSON), so the device's float32 words are found and kept. Wrong hints
-/// cost space, never exactness.
-pub fn hints(station_json: &str) -> Hints {
-    // A description this version cannot read gives the default hints (still exact).
-    let r: crate::model::StationRecord = serde_json::from_str(station_json).unwrap_or_default();
-    match r.imu_format {
-        Some(table_driver::imu::ImuFormat::Vnimu) => Hints::default(),
-        _ => Hints::kvh(
-            r.imu_gyro != Some(table_driver::imu::GyroWords::Rate),
-            r.imu_rate_hz.unwrap_or(1000.0),
-        ),
-    }
-}
-
 /// The hints of run `run_id` (none for a run that does not exist).
 pub async fn run_hints(conn: &mut SqliteConnection, run_id: i64) -> Result<Hints> {
     let row: Option<(String,)> = sqlx::query_as("SELECT station_json FROM runs WHERE id = ?")
         .bind(run_id)
         .fetch_optional(&mut *conn)
         .await?;
-    Ok(row.map_or_else(Hints::default, |r| hints(&r.0)))
+    Ok(row.map_or_else(Hints::default, |r| chunk_hints(&r.0)))
 }
 
 async fn insert_chunk(
@@ -125,14 +111,6 @@ pub async fn count(pool: &SqlitePool, run_id: i64) -> Result<i64> {
     Ok(row.0)
 }
 
-#[derive(FromRow)]
-struct StoredChunk {
-    id: i64,
-    step: Option<i64>,
-    attempt: i64,
-    data: Vec<u8>,
-}
-
 /// The run's samples in arrival order, streamed (a few chunks in memory at a time,
 /// whatever the run's size). A chunk that cannot be decoded ends the stream with an
 /// error naming it.
@@ -144,10 +122,10 @@ pub fn stream(
     // never holds a read transaction (and the WAL) open for the whole export.
     futures::stream::unfold(Some((pool, 0i64)), move |state| async move {
         let (pool, after) = state?;
-        let page = sqlx::query_as::<_, StoredChunk>(
-            "SELECT id, step, attempt, data FROM sample_chunks \
-             WHERE run_id = ? AND id > ? ORDER BY id LIMIT ?",
-        )
+        let page = sqlx::query_as::<_, StoredChunk>(&format!(
+            "SELECT {CHUNK_COLUMNS} FROM sample_chunks \
+             WHERE run_id = ? AND id > ? ORDER BY id LIMIT ?"
+        ))
         .bind(run_id)
         .bind(after)
         .bind(PAGE_CHUNKS)
@@ -160,32 +138,8 @@ pub fn stream(
         };
         let last = page.last().map_or(after, |c| c.id);
         let next = (page.len() as i64 == PAGE_CHUNKS).then_some((pool, last));
-        let mut rows = Vec::with_capacity(page.len() * chunks::CHUNK_SAMPLES);
-        for c in page {
-            match chunks::decode(&c.data) {
-                Ok(samples) => rows.extend(samples.into_iter().map(|s| {
-                    Ok(SampleRow {
-                        run_id,
-                        step: c.step,
-                        idx: s.index as i64,
-                        ax: s.accel_mps2[0],
-                        ay: s.accel_mps2[1],
-                        az: s.accel_mps2[2],
-                        gx: s.gyro_radps[0],
-                        gy: s.gyro_radps[1],
-                        gz: s.gyro_radps[2],
-                        temp_c: s.temperature_c,
-                        attempt: c.attempt,
-                    })
-                })),
-                Err(e) => {
-                    tracing::error!(run = run_id, chunk = c.id, error = %e, "unreadable sample chunk");
-                    rows.push(Err(StorageError::Chunk(format!("chunk {}: {e}", c.id))));
-                    return Some((rows, None));
-                }
-            }
-        }
-        Some((rows, next))
+        let (rows, whole) = StoredChunk::decode_page(run_id, page);
+        Some((rows, next.filter(|_| whole)))
     })
     .map(futures::stream::iter)
     .flatten()

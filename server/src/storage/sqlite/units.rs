@@ -1,11 +1,11 @@
 //! A unit's runs (by `runs.unit_serial`, migration 0003): whether any run names it, its
 //! completed lever-arm results (history, repeatability) and its latest noise run.
 
-use sqlx::{FromRow, SqlitePool};
+use sqlx::SqlitePool;
 
-use crate::model::result::StoredResult;
+use crate::storage::Result;
 use crate::storage::rows::{NoiseRun, UnitResult};
-use crate::storage::{Result, StorageError};
+use crate::storage::stored::{StoredUnitResult, decode_noise_run};
 
 /// Whether any run names the unit `serial`.
 pub async fn known(pool: &SqlitePool, serial: &str) -> Result<bool> {
@@ -16,18 +16,9 @@ pub async fn known(pool: &SqlitePool, serial: &str) -> Result<bool> {
     Ok(row.is_some())
 }
 
-#[derive(FromRow)]
-struct UnitResultRow {
-    id: i64,
-    station: Option<String>,
-    label: Option<String>,
-    finished_at: Option<String>,
-    result_json: String,
-}
-
 /// The unit's completed lever-arm runs not retired, with their results, oldest first.
 pub async fn results(pool: &SqlitePool, serial: &str) -> Result<Vec<UnitResult>> {
-    let rows: Vec<UnitResultRow> = sqlx::query_as(
+    let rows: Vec<StoredUnitResult> = sqlx::query_as(
         "SELECT r.id, r.station, r.label, r.finished_at, res.result_json FROM runs r \
          JOIN results res ON res.run_id = r.id \
          WHERE r.unit_serial = ? AND r.state = 'completed' AND r.kind = 'lever_arm' \
@@ -37,19 +28,7 @@ pub async fn results(pool: &SqlitePool, serial: &str) -> Result<Vec<UnitResult>>
     .bind(serial)
     .fetch_all(pool)
     .await?;
-    let mut out = Vec::with_capacity(rows.len());
-    for r in rows {
-        if let StoredResult::LeverArm(result) = super::runs::decode_result(r.id, &r.result_json)? {
-            out.push(UnitResult {
-                id: r.id,
-                station_id: r.station,
-                label: r.label,
-                finished_at: r.finished_at,
-                result: *result,
-            });
-        }
-    }
-    Ok(out)
+    StoredUnitResult::decode_all(rows)
 }
 
 /// The latest completed noise run of unit `serial` not retired.
@@ -64,17 +43,5 @@ pub async fn latest_noise_run(pool: &SqlitePool, serial: &str) -> Result<Option<
     .bind(serial)
     .fetch_optional(pool)
     .await?;
-    let Some((id, json, finished_at)) = row else {
-        return Ok(None);
-    };
-    match super::runs::decode_result(id, &json)? {
-        StoredResult::Noise(result) => Ok(Some(NoiseRun {
-            id,
-            result,
-            finished_at,
-        })),
-        StoredResult::LeverArm(_) => Err(StorageError::Fault(format!(
-            "noise run {id}'s stored result is a lever-arm calibration"
-        ))),
-    }
+    row.map(decode_noise_run).transpose()
 }

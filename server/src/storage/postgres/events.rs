@@ -1,0 +1,16 @@
+//! The `events` table on PostgreSQL: a run's log (entries are written by the writer).
+
+use sqlx::PgPool;
+
+use crate::storage::Result;
+use crate::storage::rows::EventRow;
+use crate::storage::stored::StoredEvent;
+
+pub async fn events(pool: &PgPool, run_id: i64) -> Result<Vec<EventRow>> {
+    let rows: Vec<StoredEvent> =
+        sqlx::query_as("SELECT id, at, kind, message FROM events WHERE run_id = $1 ORDER BY id")
+            .bind(run_id)
+            .fetch_all(pool)
+            .await?;
+    Ok(rows.into_iter().map(StoredEvent::decode).collect())
+}
