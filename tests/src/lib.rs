@@ -3,7 +3,8 @@
 //! wait for run and station states, and compare a result with the simulator's truth.
 //! [`no_socket`]: the same station without a socket (requests through its `Router`);
 //! [`raw_http`]: requests written byte for byte; [`disk`]: tmpfs and read-only mounts;
-//! [`browser`]: the headless Chromium of the browser tests.
+//! [`browser`]: the headless Chromium of the browser tests; [`pg`]: a throwaway
+//! PostgreSQL cluster for the lab tests.
 
 use std::io::{BufRead, BufReader};
 use std::path::PathBuf;
@@ -19,6 +20,7 @@ use tokio::sync::oneshot;
 pub mod browser;
 pub mod disk;
 pub mod no_socket;
+pub mod pg;
 pub mod raw_http;
 
 /// Where a test leaves what a person may want to look at afterwards (screenshots,
@@ -114,7 +116,7 @@ impl InProcess {
 
     pub async fn start_with(extra: &[&str], sim: SimConfig) -> Result<InProcess> {
         let dir = tempfile::tempdir()?;
-        Self::start_on(&sqlite_url(dir.path()), extra, sim, dir).await
+        Self::start_on(&fresh_db_url(dir.path()), extra, sim, dir).await
     }
 
     /// Starts a station on the database `db` (a URL); `dir` is kept until shutdown.
@@ -159,9 +161,9 @@ impl InProcess {
         })
     }
 
-    /// The station's SQLite file.
-    pub fn db_path(&self) -> std::path::PathBuf {
-        self._dir.path().join("station.db")
+    /// The station's SQLite file (`None` on the lab engine, [`on_postgres`]).
+    pub fn db_path(&self) -> Option<std::path::PathBuf> {
+        (!on_postgres()).then(|| self._dir.path().join("station.db"))
     }
 
     pub fn api(&self) -> Api {
@@ -415,6 +417,36 @@ pub fn spawn_pty_sim(exe: &str, args: &[&str]) -> Result<PtySim> {
 /// The URL of a fresh SQLite database `station.db` in `dir`.
 pub fn sqlite_url(dir: &std::path::Path) -> String {
     format!("sqlite://{}/station.db", dir.display())
+}
+
+/// The environment variable naming a PostgreSQL server (`postgres://USER@HOST:PORT`)
+/// on which the engine-independent tests run instead of SQLite (`tests/on-postgres`).
+pub const TEST_PG_ENV: &str = "STATION_TEST_PG";
+
+/// Whether the tests run on the lab engine ([`TEST_PG_ENV`] is set).
+pub fn on_postgres() -> bool {
+    std::env::var_os(TEST_PG_ENV).is_some_and(|v| !v.is_empty())
+}
+
+/// A fresh database for one station of a test: a new database (the station creates it
+/// on start) on [`TEST_PG_ENV`]'s server when it is set, else [`sqlite_url`]`(dir)`.
+pub fn fresh_db_url(dir: &std::path::Path) -> String {
+    static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    match std::env::var(TEST_PG_ENV) {
+        Ok(server) if !server.is_empty() => {
+            let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let stamp = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .unwrap_or_default()
+                .as_micros();
+            format!(
+                "{}/t{}_{stamp}_{n}",
+                server.trim_end_matches('/'),
+                std::process::id()
+            )
+        }
+        _ => sqlite_url(dir),
+    }
 }
 
 /// Spawns the station binary on the database `db` (a URL), listening on a free loopback

@@ -6,7 +6,7 @@ use std::collections::HashSet;
 use std::time::Duration;
 
 use serde_json::json;
-use station_tests::{InProcess, csv_rows, reached_step, short_plan, sqlite_url};
+use station_tests::{InProcess, csv_rows, fresh_db_url, reached_step, short_plan};
 use table_driver::sim::SimConfig;
 
 const RUN_TIMEOUT: Duration = Duration::from_secs(150);
@@ -14,7 +14,7 @@ const RUN_TIMEOUT: Duration = Duration::from_secs(150);
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_resumed_run_exports_no_repeated_sample_identity() {
     let dir = tempfile::tempdir().unwrap();
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     let st = InProcess::start_on(&db, &[], SimConfig::default(), tempfile::tempdir().unwrap())
         .await
         .unwrap();

@@ -512,7 +512,10 @@ fn abort_from_page(b: &mut Chromium, base: &str) -> Result<()> {
         Duration::from_secs(20),
     )?;
     let shown = b.eval("(() => { const e = document.querySelector('#form-error'); return !e.hidden && e.textContent; })()")?;
-    ensure!(shown == refusal, "the refusal stays after the prediction: {shown}");
+    ensure!(
+        shown == refusal,
+        "the refusal stays after the prediction: {shown}"
+    );
     ensure!(
         refusal
             .as_str()

@@ -20,7 +20,6 @@
 //!   result, certificate and calibration file name the run and the member that failed.
 
 use std::io::Read;
-use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
@@ -601,9 +600,12 @@ async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_datab
         .unwrap();
     assert_eq!(plain, csv);
 
-    // Dropping the raw samples: the file shrinks, the result and certificate stay.
+    // Dropping the raw samples: the file shrinks (SQLite: the station's own file; the
+    // lab engine's server gives space back by autovacuum), the result and certificate
+    // stay.
     let db = st.db_path();
-    let size = |p: &Path| -> u64 {
+    let size = |p: &Option<std::path::PathBuf>| -> u64 {
+        let Some(p) = p else { return 0 };
         let wal = p.with_extension("db-wal");
         std::fs::metadata(p).map(|m| m.len()).unwrap_or(0)
             + std::fs::metadata(wal).map(|m| m.len()).unwrap_or(0)
@@ -612,11 +614,13 @@ async fn samples_csv_has_units_time_steps_gzip_and_dropping_it_shrinks_the_datab
     let (status, body) = delete(&api, &format!("/api/runs/{id}/samples")).await;
     assert_eq!(status, 204, "{body}");
     let after = size(&db);
-    eprintln!("database + WAL: {before} bytes before, {after} after dropping {logged} samples");
-    assert!(
-        after * 3 < before,
-        "the file shrinks: {before} → {after} bytes"
-    );
+    if db.is_some() {
+        eprintln!("database + WAL: {before} bytes before, {after} after dropping {logged} samples");
+        assert!(
+            after * 3 < before,
+            "the file shrinks: {before} → {after} bytes"
+        );
+    }
     let run = api.run(&id).await.unwrap();
     assert_eq!(run["samples_logged"], 0);
     let (_, csv) = api

@@ -741,6 +741,7 @@ async fn station_predict_and_design_bodies_keep_their_shape() {
     });
     let expected = json!({
         "active_run": "null",
+        "database": {"engine": "string", "error": "null", "reachable": "bool", "url": "string"},
         "geometry": {"inner": wiring, "middle": wiring, "outer": wiring},
         "imu": {
             "connected": "bool",

@@ -119,7 +119,7 @@ async fn a_default_plan_run_takes_at_most_24_bytes_of_database_per_sample() {
         samples > 3_000_000,
         "the default plan logs millions: {samples}"
     );
-    let db = st.db_path();
+    let db = st.db_path().expect("a SQLite station");
     let p = pool(&db).await;
     sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)")
         .execute(&p)
@@ -320,7 +320,7 @@ async fn a_database_of_sample_rows_migrates_on_start_and_exports_the_same_sample
     let st = InProcess::start_on(&url, &[], SimConfig::default(), dir)
         .await
         .unwrap();
-    let p = pool(&st.db_path()).await;
+    let p = pool(&st.db_path().expect("a SQLite station")).await;
     let (left,): (i64,) = sqlx::query_as(
         "SELECT COUNT(*) FROM sqlite_master WHERE type = 'table' AND name = 'samples'",
     )
