@@ -430,9 +430,10 @@ mod tests {
     #[tokio::test]
     async fn writer_keeps_every_sample_in_order_and_reports_lost_writes() {
         let dir = tempfile::tempdir().unwrap();
-        let store = Store::open(&format!("sqlite://{}/sub/t.db", dir.path().display()))
-            .await
-            .unwrap();
+        // SQLite: the file's directory is created too.
+        let url =
+            lab_test_url().unwrap_or_else(|| format!("sqlite://{}/sub/t.db", dir.path().display()));
+        let store = Store::open(&url).await.unwrap();
         let run = store.create_run(&new_run()).await.unwrap();
         let (writer, stats, task) = store.spawn_writer(4);
         for chunk in 0..25u64 {
@@ -483,6 +484,9 @@ mod tests {
     #[tokio::test]
     async fn a_fault_the_writer_recovered_from_is_not_the_next_flushs() {
         use sqlx::Connection;
+        if lab_test_url().is_some() {
+            return; // SQLite's write lock, taken by another connection of the file.
+        }
         let dir = tempfile::tempdir().unwrap();
         let url = format!("sqlite://{}/t.db", dir.path().display());
         let store = temp_store(&dir).await;
@@ -658,12 +662,12 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = temp_store(&dir).await;
         let id = store.create_run(&new_run()).await.unwrap();
-        assert_eq!(store.mark_interrupted("S").await.unwrap(), vec![id]);
+        assert_eq!(store.mark_interrupted("ST").await.unwrap(), vec![id]);
         assert_eq!(
             store.run(id).await.unwrap().unwrap().state,
             RunState::Interrupted
         );
-        assert!(store.mark_interrupted("S").await.unwrap().is_empty());
+        assert!(store.mark_interrupted("ST").await.unwrap().is_empty());
     }
 
     fn pending_step(index: i64, position: i64, kind: StepKind) -> crate::model::StepRow {
@@ -697,10 +701,51 @@ mod tests {
         }
     }
 
+    /// A fresh database on the PostgreSQL server `STATION_TEST_PG` names (the lab
+    /// engine's pass, `tests/on-postgres`), when it is set.
+    fn lab_test_url() -> Option<String> {
+        static NEXT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+        let server = std::env::var("STATION_TEST_PG")
+            .ok()
+            .filter(|s| !s.is_empty())?;
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let stamp = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default()
+            .as_micros();
+        Some(format!(
+            "{}/unit{}_{stamp}_{n}",
+            server.trim_end_matches('/'),
+            std::process::id()
+        ))
+    }
+
+    /// A fresh store: SQLite in `dir`, or a lab database ([`lab_test_url`]).
     async fn temp_store(dir: &tempfile::TempDir) -> Store {
-        Store::open(&format!("sqlite://{}/t.db", dir.path().display()))
-            .await
-            .unwrap()
+        let url =
+            lab_test_url().unwrap_or_else(|| format!("sqlite://{}/t.db", dir.path().display()));
+        Store::open(&url).await.unwrap()
+    }
+
+    /// Raw SQL with one id bound on the store's own pool (a test's fixture, in each
+    /// engine's dialect).
+    async fn raw(store: &Store, sqlite: &str, postgres: &str, id: i64) {
+        match &store.engine {
+            Engine::Sqlite(db) => {
+                sqlx::query(sqlite)
+                    .bind(id)
+                    .execute(&db.pool)
+                    .await
+                    .unwrap();
+            }
+            Engine::Postgres(db) => {
+                sqlx::query(postgres)
+                    .bind(id)
+                    .execute(&db.pool)
+                    .await
+                    .unwrap();
+            }
+        }
     }
 
     #[tokio::test]
@@ -910,13 +955,15 @@ mod tests {
             station_id: station.into(),
             ..new_run()
         };
+        let Engine::Sqlite(db) = &store.engine else {
+            // A lab database's runs name their station from the start (NOT NULL); its
+            // listing by station: tests/tests/lab_postgres.rs.
+            return;
+        };
         let a = store.create_run(&on("A")).await.unwrap();
         let b = store.create_run(&on("B")).await.unwrap();
         // A run stored before stations were recorded (migration 0008 leaves it NULL).
         let old = store.create_run(&on("A")).await.unwrap();
-        let Engine::Sqlite(db) = &store.engine else {
-            unreachable!("a SQLite store")
-        };
         sqlx::query("UPDATE runs SET station = NULL WHERE id = ?")
             .bind(old)
             .execute(&db.pool)
@@ -972,17 +1019,15 @@ mod tests {
         }
         writer.flush().await.unwrap();
         // What a version whose result this one cannot read leaves (a member's type changed).
-        let Engine::Sqlite(db) = &store.engine else {
-            unreachable!("a SQLite store")
-        };
-        sqlx::query(
+        raw(
+            &store,
             "UPDATE results SET result_json = json_set(result_json, '$.accelerometers', 'three') \
              WHERE run_id = ?",
+            "UPDATE results SET result_json = \
+             jsonb_set(result_json::jsonb, '{accelerometers}', '\"three\"')::text WHERE run_id = $1",
+            bad,
         )
-        .bind(bad)
-        .execute(&db.pool)
-        .await
-        .unwrap();
+        .await;
         for _ in 0..2 {
             let all = store
                 .runs(None, None)
@@ -1023,17 +1068,9 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let store = temp_store(&dir).await;
         let id = store.create_run(&new_run()).await.unwrap();
-        let Engine::Sqlite(db) = &store.engine else {
-            unreachable!("a SQLite store")
-        };
-        sqlx::query(
-            "UPDATE runs SET plan_json = '{\"future\": 1}', imu_json = 'not json', \
-             station_json = '[]', acceptance_json = '{}' WHERE id = ?",
-        )
-        .bind(id)
-        .execute(&db.pool)
-        .await
-        .unwrap();
+        let set = "UPDATE runs SET plan_json = '{\"future\": 1}', imu_json = 'not json', \
+             station_json = '[]', acceptance_json = '{}' WHERE id = ";
+        raw(&store, &format!("{set}?"), &format!("{set}$1"), id).await;
         let row = store.run(id).await.unwrap().unwrap();
         assert_eq!((row.plan, row.imu), (None, None));
         assert_eq!(row.station, Default::default());
