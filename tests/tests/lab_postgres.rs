@@ -83,10 +83,18 @@ async fn two_stations_share_a_lab_database_and_a_third_with_a_held_id_exits() {
     assert!(took < Duration::from_secs(10), "exited at once: {took:?}");
     eprintln!("third station exited in {took:?}: {}", err.trim());
 
-    // Both runs complete, side by side, untouched by the third.
+    // Both runs complete, side by side, untouched by the third, each within its
+    // uncertainty of the built-in simulator's lever arms (2 U: the gross-error check).
+    let truth = table_driver::sim::SimConfig::default()
+        .imu
+        .accelerometers
+        .map(|a| a.rho0_mm);
     for (api, id) in [(&api_a, &id_a), (&api_b, &id_b)] {
         let v = api.wait_end(id, RUN_TIMEOUT).await.unwrap();
         assert_eq!(v["state"], "completed", "{v}");
+        let (status, result) = api.get(&format!("/api/runs/{id}/result")).await.unwrap();
+        assert_eq!(status, 200, "{result}");
+        station_tests::assert_within_k_uncertainty(&result, &truth, 2.0);
     }
     // Each station lists both runs, each with its station; `?station=` filters.
     let (a_, b_) = (json!("A"), json!("B"));
