@@ -165,6 +165,44 @@ async fn main() -> anyhow::Result<()> {
         writer_rate / old_rate,
         writer_rate / raw_rate
     );
+
+    // The lab engine, when a PostgreSQL server is named (`INGEST_PG=postgres://USER@HOST:PORT`):
+    // the same writer task into a fresh database (chunks as bytea).
+    if let Some(server) = std::env::var("INGEST_PG").ok().filter(|s| !s.is_empty()) {
+        let url = format!(
+            "{}/ingest_{}",
+            server.trim_end_matches('/'),
+            std::process::id()
+        );
+        let store = Store::open(&url).await?;
+        let run_id = store.create_run(&new_run()).await?;
+        let (writer, stats, task) = store.spawn_writer(256);
+        let t0 = Instant::now();
+        for batch in all.chunks(1000) {
+            writer
+                .send(Write::Samples {
+                    run_id,
+                    step: Some(0),
+                    samples: batch.to_vec(),
+                })
+                .await?;
+        }
+        writer.flush().await?;
+        let pg_s = t0.elapsed().as_secs_f64();
+        drop(writer);
+        task.await?;
+        assert_eq!(
+            store.sample_count(run_id).await? as u64,
+            n,
+            "writer lost samples"
+        );
+        assert_eq!(stats.errors.load(std::sync::atomic::Ordering::Relaxed), 0);
+        println!(
+            "  PostgreSQL writer     : {pg_s:7.2} s  {:>10.0} samples/s  (bytea chunks, {url})",
+            n as f64 / pg_s
+        );
+        store.close().await;
+    }
     Ok(())
 }
 
