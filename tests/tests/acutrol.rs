@@ -10,8 +10,8 @@ use std::time::Duration;
 
 use serde_json::{Value, json};
 use station_tests::{
-    Api, InProcess, Proc, PtySim, assert_within_k_uncertainty, has_ended, in_step, short_plan,
-    spawn_pty_sim, spawn_station_on, sqlite_url,
+    Api, InProcess, Proc, PtySim, assert_within_k_uncertainty, fresh_db_url, has_ended, in_step,
+    short_plan, spawn_pty_sim, spawn_station_on,
 };
 use table_driver::sim::SimConfig;
 use table_driver::sim::table_model::SimDialect;
@@ -118,7 +118,7 @@ async fn full_run(framing: &str, tcp: bool) {
     let imu = format!("serial:{}", sim.imu);
     let (station, base) = spawn_station_on(
         STATION,
-        &sqlite_url(dir.path()),
+        &fresh_db_url(dir.path()),
         &[
             "--table",
             &table,
@@ -363,7 +363,7 @@ async fn sigterm_mid_run_leaves_every_interlock_open() {
     let imu = format!("serial:{}", sim.imu);
     let (mut station, base) = spawn_station_on(
         STATION,
-        &sqlite_url(dir.path()),
+        &fresh_db_url(dir.path()),
         &[
             "--table",
             &sim.table,

@@ -22,7 +22,7 @@ use anyhow::{Context, Result, bail, ensure};
 use serde_json::json;
 use station_tests::browser::{self, Chromium, fail_on_page_errors};
 use station_tests::{
-    Api, InProcess, artifact, reached_step, short_plan, spawn_station, sqlite_url,
+    Api, InProcess, artifact, fresh_db_url, reached_step, short_plan, spawn_station,
 };
 
 const WIDTH: u32 = 1366;
@@ -614,7 +614,7 @@ fn technician_resumes_an_interrupted_run_from_the_page() -> Result<()> {
     browser::chromium_path()?;
     let rt = tokio::runtime::Runtime::new()?;
     let dir = tempfile::tempdir()?;
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     let args = ["--listen", "127.0.0.1:0", "--db", &db];
     let station = env!("CARGO_BIN_EXE_station");
 

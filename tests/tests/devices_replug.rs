@@ -9,7 +9,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use serde_json::{Value, json};
-use station_tests::{Api, Proc, reached_step, spawn_pty_sim, spawn_station_on, sqlite_url};
+use station_tests::{Api, Proc, fresh_db_url, reached_step, spawn_pty_sim, spawn_station_on};
 
 const STATION: &str = env!("CARGO_BIN_EXE_station");
 const PTY_SIM: &str = env!("CARGO_BIN_EXE_pty-sim");
@@ -44,7 +44,7 @@ async fn absent_plugged_unplugged_and_replugged_devices_reconnect_and_run() {
     let imu_spec = format!("serial:{}", imu.display());
     let (_station, base) = spawn_station_on(
         STATION,
-        &sqlite_url(dir.path()),
+        &fresh_db_url(dir.path()),
         &["--table", &table_spec, "--imu", &imu_spec],
     )
     .expect("the station starts with its devices absent");

@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use futures::StreamExt;
 use serde_json::{Value, json};
-use station_tests::{Api, InProcess, spawn_station_cmd, sqlite_url};
+use station_tests::{Api, InProcess, fresh_db_url, spawn_station_cmd};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 
@@ -58,7 +58,7 @@ async fn an_idle_http2_flood_under_1024_open_files_leaves_stop_answering_within_
         FLOOD + 200
     );
     let dir = tempfile::tempdir().unwrap();
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     let mut cmd = Command::new(STATION);
     cmd.args(["--listen", "127.0.0.1:0", "--db", &db]);
     // The common limit, soft and hard: the station cannot raise it.

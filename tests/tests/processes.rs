@@ -6,8 +6,8 @@ use std::time::Duration;
 
 use serde_json::json;
 use station_tests::{
-    Api, assert_within_k_uncertainty, csv_rows, in_step, reached_step, short_plan, spawn_pty_sim,
-    spawn_station_on, sqlite_url,
+    Api, assert_within_k_uncertainty, csv_rows, fresh_db_url, in_step, reached_step, short_plan,
+    spawn_pty_sim, spawn_station_on,
 };
 
 const STATION: &str = env!("CARGO_BIN_EXE_station");
@@ -25,7 +25,7 @@ async fn short_plan_over_real_ptys_completes_within_2u() {
     let imu = format!("serial:{}", sim.imu);
     let (station, base) = spawn_station_on(
         STATION,
-        &sqlite_url(dir.path()),
+        &fresh_db_url(dir.path()),
         &["--table", &table, "--imu", &imu],
     )
     .unwrap();
@@ -51,7 +51,7 @@ async fn short_plan_over_real_ptys_completes_within_2u() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion() {
     let dir = tempfile::tempdir().unwrap();
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     let (mut station, base) = spawn_station_on(STATION, &db, &[]).unwrap();
     let api = Api::new(base);
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
@@ -138,7 +138,7 @@ async fn killed_mid_run_then_restarted_is_interrupted_and_resumes_to_completion(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
     let dir = tempfile::tempdir().unwrap();
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     let (mut station, base) = spawn_station_on(STATION, &db, &[]).unwrap();
     let api = Api::new(base);
     let id = api.start_run(&json!({"plan": short_plan()})).await.unwrap();
@@ -173,7 +173,7 @@ async fn sigterm_mid_run_stops_the_table_and_leaves_the_run_resumable() {
 async fn a_station_restarted_after_sigkill_mid_spin_brings_the_table_to_rest() {
     let sim = spawn_pty_sim(PTY_SIM, &[]).unwrap();
     let dir = tempfile::tempdir().unwrap();
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     let table = format!("serial:{}?baud=115200", sim.table);
     let imu = format!("serial:{}", sim.imu);
     let args = ["--table", table.as_str(), "--imu", imu.as_str()];

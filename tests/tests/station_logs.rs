@@ -6,14 +6,14 @@ use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use station_tests::{Proc, sqlite_url};
+use station_tests::{Proc, fresh_db_url};
 
 const STATION: &str = env!("CARGO_BIN_EXE_station");
 
 #[test]
 fn logs_to_a_pipe_have_no_colour_codes_and_name_an_absent_device() {
     let dir = tempfile::tempdir().unwrap();
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     let mut child = Command::new(STATION)
         .args(["--listen", "127.0.0.1:0", "--db", &db])
         .args(["--table", "serial:/nonexistent/ttyUSB-table"])

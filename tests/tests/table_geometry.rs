@@ -10,8 +10,8 @@ use std::time::Duration;
 
 use serde_json::json;
 use station_tests::{
-    Api, InProcess, assert_within_uncertainty, ideal_imu_sim, short_plan, spawn_pty_sim,
-    spawn_station_on, sqlite_url,
+    Api, InProcess, assert_within_uncertainty, fresh_db_url, ideal_imu_sim, short_plan,
+    spawn_pty_sim, spawn_station_on,
 };
 use table_driver::table::Wiring;
 
@@ -107,7 +107,7 @@ async fn a_rewired_pty_simulator_calibrates_within_u_with_the_same_file() {
     );
     let (_station, base) = spawn_station_on(
         STATION,
-        &sqlite_url(dir.path()),
+        &fresh_db_url(dir.path()),
         &["--table", &table, "--imu", &imu, "--table-geometry", &file],
     )
     .unwrap();
@@ -122,7 +122,7 @@ async fn a_rewired_pty_simulator_calibrates_within_u_with_the_same_file() {
 #[test]
 fn a_bad_geometry_file_stops_the_station_naming_the_key() {
     let dir = tempfile::tempdir().unwrap();
-    let db = sqlite_url(dir.path());
+    let db = fresh_db_url(dir.path());
     for (text, words) in [
         ("[middle]\nsign = 2\n", "middle.sign must be +1 or -1"),
         (
